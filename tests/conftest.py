@@ -1,0 +1,32 @@
+"""Shared fixtures of the project's own test suite."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+
+import pytest
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def router_port(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """Host a zenoh router on a fresh loopback port in this process; export it as CAWS_ZENOH_PORT.
+
+    Child processes started by the test inherit the variable and so join this router.
+    """
+    from bridge.zenoh_session import PORT_ENV, host_router
+
+    port = free_port()
+    monkeypatch.setenv(PORT_ENV, str(port))
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    with host_router(port):
+        yield port
+    os.environ.pop(PORT_ENV, None)
