@@ -1,0 +1,366 @@
+"""Vehicle description (DESIGN §3, a contract): a TOML file per vehicle, loaded into one typed,
+validated, immutable :class:`Vehicle` that every process (planner, follower, VCU, sim, metrics)
+shares. One description, so the search, the optimizer and the VCU can never disagree on a limit.
+
+File format (units are explicit in every key name; angles may be given in ``_deg`` or ``_rad``)::
+
+    name = "baggage_carrier"
+    description = "..."
+    wheel_radius_m = 0.25
+
+    [limits]
+    wheel_speed_mps = 2.5           # |contact-point speed| of every wheel
+    wheel_accel_mps2 = 2.5          # |contact-point acceleration| (paper eq. 7)
+    steer_rate_degps = 60.0         # |d delta / dt| of every steering servo
+    yaw_rate_degps = 60.0           # |body yaw rate|
+    yaw_accel_degps2 = 45.0         # |body yaw acceleration|
+
+    [steering]
+    mode = "independent"            # or "symmetric": rear = mirrored front (S-AWS)
+
+    [[wheels]]                      # order FL, FR, RL, RR; body frame: x forward, y left
+    name = "FL"
+    x_m = 1.26
+    y_m = 0.55
+    steer_min_deg = -75.0           # steering angle: 0 = rolling along +x, CCW positive
+    steer_max_deg = 75.0
+
+    [footprint]                     # either a box ...
+    box = { length_m = 3.62, width_m = 2.20, center_x_m = 0.0, center_y_m = 0.0 }
+    # ... or a polygon: polygon_m = [[x, y], ...] (body frame, metres)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PRESET_DIR = Path(str(files("bridge").joinpath("vehicles")))
+DEFAULT_VEHICLE = "baggage_carrier"
+STEERING_MODES = ("independent", "symmetric")
+#: Absolute bound on any configured limit: a typo like 2500 m/s is an error, not a fast robot.
+_SANITY = {"m": 100.0, "mps": 100.0, "mps2": 100.0, "radps": 100.0, "radps2": 100.0}
+
+
+@dataclass(frozen=True, slots=True)
+class Wheel:
+    """One steerable wheel module."""
+
+    name: str  #: e.g. "FL"
+    x: float  #: m, body frame, forward +, from the control centre
+    y: float  #: m, body frame, left +
+    steer_min: float  #: rad, lower steering limit (0 = rolling along +x, CCW +)
+    steer_max: float  #: rad, upper steering limit, > steer_min
+
+    @property
+    def steer_range(self) -> float:
+        """Width of the steering range in rad."""
+        return self.steer_max - self.steer_min
+
+    @property
+    def unlimited(self) -> bool:
+        """True when, with the 180° flip, every rolling direction is reachable (range >= π)."""
+        return self.steer_range >= math.pi - 1e-12
+
+
+@dataclass(frozen=True, slots=True)
+class Vehicle:
+    """A validated vehicle description. All values SI (m, s, rad)."""
+
+    name: str
+    description: str
+    wheels: tuple[Wheel, ...]
+    wheel_radius: float  #: m
+    max_wheel_speed: float  #: m/s, per wheel contact point
+    max_wheel_accel: float  #: m/s², per wheel contact point
+    max_steer_rate: float  #: rad/s, per steering servo
+    max_yaw_rate: float  #: rad/s, body
+    max_yaw_accel: float  #: rad/s², body
+    steering_mode: str  #: "independent" or "symmetric" (S-AWS: no lateral velocity at the centre)
+    footprint: tuple[tuple[float, float], ...]  #: polygon vertices, body frame, m, CCW
+    source: str = ""  #: file the description came from
+    positions: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) wheel x, y
+    steer_limits: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) min, max
+
+    def __post_init__(self) -> None:
+        pos = np.array([[w.x, w.y] for w in self.wheels], dtype=float)
+        lim = np.array([[w.steer_min, w.steer_max] for w in self.wheels], dtype=float)
+        pos.setflags(write=False)
+        lim.setflags(write=False)
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "steer_limits", lim)
+
+    @property
+    def wheel_names(self) -> tuple[str, ...]:
+        return tuple(w.name for w in self.wheels)
+
+    @property
+    def n_wheels(self) -> int:
+        return len(self.wheels)
+
+    @property
+    def symmetric(self) -> bool:
+        return self.steering_mode == "symmetric"
+
+    def with_steer_limits(self, lower: float, upper: float, name: str | None = None) -> Vehicle:
+        """A copy with the same limits on every wheel (e.g. the paper's ±90° or OMNI variants)."""
+        wheels = tuple(
+            Wheel(w.name, w.x, w.y, float(lower), float(upper)) for w in self.wheels
+        )
+        return _replace(self, wheels=wheels, name=name or self.name)
+
+
+def _replace(v: Vehicle, **changes: Any) -> Vehicle:
+    kwargs = {
+        f: getattr(v, f)
+        for f in (
+            "name", "description", "wheels", "wheel_radius", "max_wheel_speed", "max_wheel_accel",
+            "max_steer_rate", "max_yaw_rate", "max_yaw_accel", "steering_mode", "footprint", "source",
+        )
+    }
+    kwargs.update(changes)
+    return Vehicle(**kwargs)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class _Reader:
+    """Reads typed values from a parsed TOML table, raising ConfigError naming file and field."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, field_name: str, message: str) -> ConfigError:
+        return ConfigError(message, source=self.source, field=field_name)
+
+    def table(self, data: Mapping[str, Any], key: str, prefix: str = "") -> Mapping[str, Any]:
+        value = data.get(key)
+        if not isinstance(value, Mapping):
+            raise self.fail(prefix + key, "missing table" if value is None else "must be a table")
+        return value
+
+    def string(self, data: Mapping[str, Any], key: str, prefix: str = "", default: str | None = None) -> str:
+        value = data.get(key, default)
+        if not isinstance(value, str) or not value:
+            raise self.fail(prefix + key, f"must be a non-empty string, got {value!r}")
+        return value
+
+    def number(self, data: Mapping[str, Any], key: str, prefix: str = "") -> float:
+        if key not in data:
+            raise self.fail(prefix + key, "missing")
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(prefix + key, f"must be a number, got {type(value).__name__} {value!r}")
+        if not math.isfinite(value):
+            raise self.fail(prefix + key, f"must be finite, got {value!r}")
+        return float(value)
+
+    def positive(self, data: Mapping[str, Any], key: str, unit: str, prefix: str = "") -> float:
+        value = self.number(data, key, prefix)
+        if value <= 0.0:
+            raise self.fail(prefix + key, f"must be > 0, got {value!r}")
+        limit = _SANITY.get(unit)
+        if limit is not None and value > limit:
+            raise self.fail(prefix + key, f"{value!r} is implausibly large (> {limit} in SI units)")
+        return value
+
+    def angle(self, data: Mapping[str, Any], stem: str, prefix: str = "") -> float:
+        """An angle given as ``<stem>_deg`` or ``<stem>_rad`` (exactly one), returned in rad."""
+        has_deg, has_rad = f"{stem}_deg" in data, f"{stem}_rad" in data
+        if has_deg and has_rad:
+            raise self.fail(prefix + stem, f"give either {stem}_deg or {stem}_rad, not both")
+        if has_deg:
+            return math.radians(self.number(data, f"{stem}_deg", prefix))
+        if has_rad:
+            return self.number(data, f"{stem}_rad", prefix)
+        raise self.fail(prefix + stem, f"missing (give {stem}_deg or {stem}_rad)")
+
+    def positive_rate(self, data: Mapping[str, Any], stem: str, unit_rad: str, prefix: str = "") -> float:
+        """A positive angular rate given as ``<stem>_deg<suffix>`` or ``<stem>_rad<suffix>``."""
+        suffix = unit_rad.removeprefix("rad")
+        deg_key, rad_key = f"{stem}_deg{suffix}", f"{stem}_rad{suffix}"
+        has_deg, has_rad = deg_key in data, rad_key in data
+        if has_deg and has_rad:
+            raise self.fail(prefix + stem, f"give either {deg_key} or {rad_key}, not both")
+        if has_deg:
+            value = math.radians(self.positive(data, deg_key, "deg", prefix))
+        elif has_rad:
+            value = self.positive(data, rad_key, unit_rad, prefix)
+        else:
+            raise self.fail(prefix + stem, f"missing (give {deg_key} or {rad_key})")
+        if value > _SANITY[unit_rad]:
+            raise self.fail(prefix + stem, f"{value!r} rad-based is implausibly large")
+        return value
+
+
+def _footprint(r: _Reader, data: Mapping[str, Any]) -> tuple[tuple[float, float], ...]:
+    from shapely.geometry import Polygon
+    from shapely.validation import explain_validity
+
+    fp = r.table(data, "footprint")
+    has_box, has_poly = "box" in fp, "polygon_m" in fp
+    if has_box == has_poly:
+        raise r.fail("footprint", "give exactly one of footprint.box or footprint.polygon_m")
+    if has_box:
+        box = r.table(fp, "box", "footprint.")
+        length = r.positive(box, "length_m", "m", "footprint.box.")
+        width = r.positive(box, "width_m", "m", "footprint.box.")
+        cx = r.number(box, "center_x_m", "footprint.box.") if "center_x_m" in box else 0.0
+        cy = r.number(box, "center_y_m", "footprint.box.") if "center_y_m" in box else 0.0
+        hl, hw = length / 2.0, width / 2.0
+        pts = [(cx - hl, cy - hw), (cx + hl, cy - hw), (cx + hl, cy + hw), (cx - hl, cy + hw)]
+    else:
+        raw = fp["polygon_m"]
+        if not isinstance(raw, list) or len(raw) < 3:
+            raise r.fail("footprint.polygon_m", "must be a list of at least 3 [x, y] points")
+        pts = []
+        for i, p in enumerate(raw):
+            key = f"footprint.polygon_m[{i}]"
+            if not isinstance(p, list) or len(p) != 2:
+                raise r.fail(key, f"must be [x, y], got {p!r}")
+            xy = []
+            for c in p:
+                if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c):
+                    raise r.fail(key, f"coordinates must be finite numbers, got {p!r}")
+                if abs(c) > _SANITY["m"]:
+                    raise r.fail(key, f"{p!r} is implausibly far from the control centre")
+                xy.append(float(c))
+            pts.append((xy[0], xy[1]))
+    poly = Polygon(pts)
+    if not poly.is_valid or poly.area <= 0.0:
+        raise r.fail("footprint", f"polygon is not a valid simple polygon ({explain_validity(poly)})")
+    # Store counter-clockwise so every consumer can rely on the orientation.
+    if poly.exterior.is_ccw is False:
+        pts = pts[::-1]
+    return tuple(pts)
+
+
+def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicle:
+    """Validate a parsed vehicle description.
+
+    :raises ConfigError: naming the source and the offending field.
+    """
+    r = _Reader(source)
+    name = r.string(data, "name")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise r.fail("description", "must be a string")
+    radius = r.positive(data, "wheel_radius_m", "m")
+    lim = r.table(data, "limits")
+    p = "limits."
+    max_speed = r.positive(lim, "wheel_speed_mps", "mps", p)
+    max_accel = r.positive(lim, "wheel_accel_mps2", "mps2", p)
+    steer_rate = r.positive_rate(lim, "steer_rate", "radps", p)
+    yaw_rate = r.positive_rate(lim, "yaw_rate", "radps", p)
+    yaw_accel = r.positive_rate(lim, "yaw_accel", "radps2", p)
+    steering = data.get("steering", {})
+    if not isinstance(steering, Mapping):
+        raise r.fail("steering", "must be a table")
+    mode = steering.get("mode", "independent")
+    if mode not in STEERING_MODES:
+        raise r.fail("steering.mode", f"must be one of {', '.join(STEERING_MODES)}, got {mode!r}")
+
+    raw_wheels = data.get("wheels")
+    if not isinstance(raw_wheels, list) or not all(isinstance(w, Mapping) for w in raw_wheels):
+        raise r.fail("wheels", "missing: give an array of [[wheels]] tables")
+    if len(raw_wheels) < 3:
+        raise r.fail("wheels", f"a vehicle needs at least 3 wheels, got {len(raw_wheels)}")
+    wheels: list[Wheel] = []
+    for i, w in enumerate(raw_wheels):
+        wp = f"wheels[{i}]."
+        wname = r.string(w, "name", wp)
+        if any(o.name == wname for o in wheels):
+            raise r.fail(wp + "name", f"duplicate wheel name {wname!r}")
+        x = r.number(w, "x_m", wp)
+        y = r.number(w, "y_m", wp)
+        if abs(x) > _SANITY["m"] or abs(y) > _SANITY["m"]:
+            raise r.fail(wp + "x_m", "wheel position implausibly far from the control centre")
+        lo = r.angle(w, "steer_min", wp)
+        hi = r.angle(w, "steer_max", wp)
+        if not -math.pi - 1e-9 <= lo < hi <= math.pi + 1e-9:
+            raise r.fail(
+                wp + "steer_min",
+                f"steering limits must satisfy -180° <= min < max <= 180°, got "
+                f"[{math.degrees(lo):.3f}°, {math.degrees(hi):.3f}°]",
+            )
+        wheels.append(Wheel(wname, x, y, lo, hi))
+    positions = [(w.x, w.y) for w in wheels]
+    if len(set(positions)) != len(positions):
+        raise r.fail("wheels", "two wheels share the same position")
+    if np.linalg.matrix_rank(_ik_matrix(np.array(positions))) < 3:
+        raise r.fail("wheels", "wheel positions are degenerate: the body twist is not observable")
+    if mode == "symmetric":
+        if len(wheels) != 4:
+            raise r.fail("steering.mode", "symmetric steering needs exactly 4 wheels FL, FR, RL, RR")
+    footprint = _footprint(r, data)
+    return Vehicle(
+        name=name,
+        description=description,
+        wheels=tuple(wheels),
+        wheel_radius=radius,
+        max_wheel_speed=max_speed,
+        max_wheel_accel=max_accel,
+        max_steer_rate=steer_rate,
+        max_yaw_rate=yaw_rate,
+        max_yaw_accel=yaw_accel,
+        steering_mode=mode,
+        footprint=footprint,
+        source=source,
+    )
+
+
+def _ik_matrix(positions: np.ndarray) -> np.ndarray:
+    """Rows [1, 0, -y], [0, 1, x] per wheel: contact velocity = A @ (vx, vy, wz)."""
+    n = positions.shape[0]
+    a = np.zeros((2 * n, 3))
+    a[0::2, 0] = 1.0
+    a[0::2, 2] = -positions[:, 1]
+    a[1::2, 1] = 1.0
+    a[1::2, 2] = positions[:, 0]
+    return a
+
+
+def preset_names() -> list[str]:
+    """Names of the shipped vehicle presets."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def load_vehicle(name_or_path: str | Path | None = None) -> Vehicle:
+    """Load a preset by name (``baggage_carrier``) or a vehicle TOML file by path.
+
+    :raises ConfigError: unknown preset, unreadable file, TOML syntax error or invalid field.
+    """
+    spec = str(name_or_path) if name_or_path is not None else DEFAULT_VEHICLE
+    path = Path(spec)
+    if not (spec.endswith(".toml") or path.exists() or "/" in spec):
+        candidate = PRESET_DIR / f"{spec}.toml"
+        if not candidate.exists():
+            raise ConfigError(
+                f"unknown vehicle preset {spec!r}; presets: {', '.join(preset_names())}, "
+                "or give the path of a vehicle .toml file"
+            )
+        path = candidate
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read vehicle file: {exc.strerror}", source=str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"TOML syntax error: {exc}", source=str(path)) from None
+    return vehicle_from_dict(data, source=str(path))
