@@ -59,7 +59,14 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if only is not None and name != only:
             sub.add_parser(name, add_help=False)
             continue
-        module = _load(module_name)
+        try:
+            module = _load(module_name)
+        except ImportError as exc:
+            # A broken or partial install must not take the whole CLI down with a traceback.
+            sub.add_parser(name, help=f"(unavailable: {exc})")
+            if only is not None:
+                parser.error(f"command {name!r} is unavailable ({exc}); reinstall the package")
+            continue
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_module=module)
