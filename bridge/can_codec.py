@@ -45,6 +45,7 @@ __all__ = [
     "COUNTER",
     "ESTOP",
     "EXPECTED_SIGNALS",
+    "MAX_COUNTER_FAULTS",
     "STALE_CYCLES",
     "VCU_STATUS",
     "WHEELS",
@@ -116,6 +117,12 @@ EXPECTED_SIGNALS: Mapping[str, frozenset[str]] = MappingProxyType(
 
 #: A message is stale after this many cycle times without a valid frame (opendbc / panda use 10).
 STALE_CYCLES = 10.0
+
+#: Counter-fault hysteresis of :meth:`FrameReceiver.valid`: +1 per COUNTER error, -1 per frame
+#: received in sequence; the message is not valid while the score is at this value (opendbc's
+#: ``MAX_BAD_COUNTER``). It keeps a sender with a stuck or erratic counter out, even though each
+#: time it goes stale one of its frames is accepted as a "restart".
+MAX_COUNTER_FAULTS = 5
 
 #: What an application signal value may be on encode, and is on decode.
 SignalValue = float | int | str
@@ -794,7 +801,7 @@ class RxStats:
 
 
 class _RxState:
-    __slots__ = ("last_counter", "last_time", "latest", "spec", "timeout_s")
+    __slots__ = ("counter_faults", "last_counter", "last_time", "latest", "spec", "timeout_s")
 
     def __init__(self, spec: _MessageSpec, timeout_s: float) -> None:
         self.spec = spec
@@ -802,6 +809,13 @@ class _RxState:
         self.last_counter: int | None = None
         self.last_time: float | None = None
         self.latest: DecodedFrame | None = None
+        self.counter_faults = 0
+
+    def clear(self) -> None:
+        self.last_counter = None
+        self.last_time = None
+        self.latest = None
+        self.counter_faults = 0
 
 
 class FrameReceiver:
@@ -815,6 +829,10 @@ class FrameReceiver:
     After a *skipped* COUNTER the reference moves to the new value (the frame is still rejected),
     so one lost frame costs one more frame instead of locking the stream out. A *repeated* COUNTER
     leaves the reference alone.
+
+    Because a stale message accepts any COUNTER, a sender whose counter is stuck still gets one
+    frame in about eleven through. :meth:`valid` adds the hysteresis that keeps such a sender out:
+    use :meth:`valid` (not just ``not stale``) to decide whether to trust a message.
 
     All times are given by the caller (seconds, any monotonic base, the same one for every call).
 
@@ -893,7 +911,8 @@ class FrameReceiver:
             logger.debug("rejected frame: %s", exc)
             raise
         last = state.last_counter
-        if last is not None and not self._is_stale(state, now):
+        in_sequence = last is not None and not self._is_stale(state, now)
+        if in_sequence:
             expected = (last + 1) & state.spec.counter_mask
             got = frame.counter
             if got != expected:
@@ -903,6 +922,7 @@ class FrameReceiver:
                 else:
                     n["counter_skipped"] += 1
                     state.last_counter = got
+                state.counter_faults = min(state.counter_faults + 1, MAX_COUNTER_FAULTS)
                 err = CounterError(
                     arbitration_id=state.spec.frame_id,
                     message=state.spec.name,
@@ -913,6 +933,8 @@ class FrameReceiver:
                 )
                 logger.debug("rejected frame: %s", err)
                 raise err
+        if in_sequence and state.counter_faults:
+            state.counter_faults -= 1
         state.last_counter = frame.counter
         state.last_time = now
         state.latest = frame
@@ -929,6 +951,19 @@ class FrameReceiver:
         A message never received is stale.
         """
         return self._is_stale(self._state(name), now)
+
+    def valid(self, name: str, now: float) -> bool:
+        """Whether message ``name`` can be trusted at ``now``: fresh and with a healthy COUNTER.
+
+        False while :meth:`stale`, and while the counter-fault score is at
+        :data:`MAX_COUNTER_FAULTS` (it falls by one per frame received in sequence).
+        """
+        state = self._state(name)
+        return not self._is_stale(state, now) and state.counter_faults < MAX_COUNTER_FAULTS
+
+    def counter_faults(self, name: str) -> int:
+        """The counter-fault score of message ``name`` (0 = healthy, see :meth:`valid`)."""
+        return self._state(name).counter_faults
 
     def any_stale(self, now: float, names: Iterable[str] | None = None) -> bool:
         """Whether any of ``names`` (default: every tracked message) is stale at ``now``."""
@@ -959,8 +994,6 @@ class FrameReceiver:
     def reset(self) -> None:
         """Forget every message's history and the counts (a restarted receiver)."""
         for state in self._by_name.values():
-            state.last_counter = None
-            state.last_time = None
-            state.latest = None
+            state.clear()
         for key in self._n:
             self._n[key] = 0

@@ -4,8 +4,8 @@ Parameters (the Rocksoft model's CRC-8/SAE-J1850): width 8, poly ``0x1D``, init 
 no reflection, final XOR ``0xFF``; the check value over ``b"123456789"`` is ``0x4B``.
 
 Why this CRC: it is the one AUTOSAR E2E profile 1 and the Dataspeed DBW frames use, it detects
-every single-bit and every odd-bit error in a classic CAN payload, and it is cheap with a
-256-entry table (one lookup per byte). The frame CRC covers the arbitration ID as well as the
+every single-bit error and every error burst of up to 8 bits, and it is cheap with a 256-entry
+table (one lookup per byte). The frame CRC covers the arbitration ID as well as the
 payload, so a frame that arrives under the wrong ID (wrong addressing, masquerade) fails it.
 """
 

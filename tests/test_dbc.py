@@ -120,7 +120,7 @@ def test_every_signal_is_intel_integer_with_a_range_that_fits_its_bits(db: Datab
         if s.is_signed:
             assert -(2 ** (s.length - 1)) <= raw_lo and raw_hi <= 2 ** (s.length - 1) - 1, where
         else:
-            assert 0 <= raw_lo and raw_hi <= 2**s.length - 1, where
+            assert raw_lo >= 0 and raw_hi <= 2**s.length - 1, where
 
 
 @pytest.mark.parametrize("name", [*WHEEL_CMD, *WHEEL_FB])

@@ -1,0 +1,336 @@
+"""The launcher: hosts the zenoh router and runs each node as its own OS process.
+
+Nodes are started by module name (``python -m vcu``), never imported, so :mod:`bridge` stays free
+of imports of the other packages. Each child gets its own process group (``start_new_session``),
+its output is prefixed with the node name, and it counts as *ready* once its liveliness token
+``caws/<robot>/alive/<node>`` appears. A child that dies is reported; unless a restart policy
+says otherwise the launcher then stops the rest and exits non-zero. On SIGINT/SIGTERM every child
+gets SIGINT, then SIGTERM, then SIGKILL (each after a grace period): no orphans, no hang.
+
+:class:`Launcher` is the reusable core of ``caws launch``, ``caws demo`` and the pytest fixtures.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+from bridge.errors import ConfigError, StackError
+from bridge.topics import Keys
+from bridge.zenoh_session import PORT_ENV, host_router, resolve_port
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """How to start one node: its module and which common flags it takes."""
+
+    name: str
+    module: str
+    takes_can: bool = True
+    takes_map: bool = False
+    extra: tuple[str, ...] = ()
+
+
+#: The nodes of the stack, in start order (data, not imports). A node whose module is not
+#: installed is skipped with a notice, so the table can name nodes of optional packages.
+NODES: dict[str, NodeSpec] = {
+    "sim": NodeSpec("sim", "sim", takes_map=True),
+    "vcu": NodeSpec("vcu", "vcu"),
+    "planner": NodeSpec("planner", "planner", takes_can=False, takes_map=True),
+    "follower": NodeSpec("follower", "planner.follower", takes_can=False),
+    "bridge": NodeSpec("bridge", "bridge.mirror"),
+}
+#: Nodes started when neither --only nor --without is given (the mirror only makes sense on a
+#: real SocketCAN bus, where it is added automatically).
+DEFAULT_NODES = ("sim", "vcu", "planner", "follower")
+
+
+def module_available(module: str) -> bool:
+    """True when ``python -m <module>`` can run in this environment."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def select_nodes(
+    only: Iterable[str] | None = None, without: Iterable[str] | None = None, *, socketcan: bool = False
+) -> list[NodeSpec]:
+    """The nodes to start, in start order.
+
+    :raises ConfigError: an unknown node name.
+    """
+    only_l = [n for n in (only or []) if n]
+    without_l = [n for n in (without or []) if n]
+    for n in [*only_l, *without_l]:
+        if n not in NODES:
+            raise ConfigError(f"unknown node {n!r}; nodes: {', '.join(NODES)}")
+    if only_l:
+        names = [n for n in NODES if n in only_l]
+    else:
+        names = list(DEFAULT_NODES) + (["bridge"] if socketcan else [])
+    names = [n for n in names if n not in without_l]
+    specs = []
+    for n in names:
+        spec = NODES[n]
+        if module_available(spec.module):
+            specs.append(spec)
+        elif only_l:
+            raise ConfigError(f"node {n!r} is not available in this installation (module {spec.module})")
+        else:
+            log.info("node %s not available (module %s not installed): skipped", n, spec.module)
+    return specs
+
+
+@dataclass
+class Child:
+    """A running node process."""
+
+    spec: NodeSpec
+    argv: list[str]
+    proc: subprocess.Popen[bytes]
+    started: float
+    restarts: int = 0
+    ready: bool = False
+    reader: threading.Thread | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+
+@dataclass
+class LaunchConfig:
+    """What the launcher starts and how."""
+
+    nodes: Sequence[NodeSpec]
+    can: str = "socketcan:vcan0"
+    vehicle: str | None = None
+    map: str | None = None
+    robot: str = "robot0"
+    zenoh_port: int | None = None
+    restart: str = "never"  #: "never" or "on-failure"
+    max_restarts: int = 3
+    node_args: dict[str, list[str]] = field(default_factory=dict)  #: extra argv per node
+    env: dict[str, str] = field(default_factory=dict)
+    output: IO[str] | None = None  #: where prefixed child output goes (default stderr)
+    python: str = sys.executable
+
+
+class Launcher:
+    """Host the router, start the nodes, watch them, stop them. Use as a context manager."""
+
+    def __init__(self, config: LaunchConfig, *, host_router_here: bool = True) -> None:
+        if config.restart not in ("never", "on-failure"):
+            raise ConfigError(f"restart policy must be 'never' or 'on-failure', got {config.restart!r}")
+        self.config = config
+        self.port = resolve_port(config.zenoh_port)
+        self.keys = Keys(config.robot)
+        self.children: dict[str, Child] = {}
+        self._router: Any = None
+        self._host = host_router_here
+        self._alive: set[str] = set()
+        self._alive_cv = threading.Condition()
+        self._liveliness_sub: Any = None
+        self._out_lock = threading.Lock()
+        self.failures: list[str] = []
+        self._stopping = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> Launcher:
+        self.start_router()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def session(self) -> Any:
+        """The router's own zenoh session (usable for publishing/subscribing in-process)."""
+        return self._router
+
+    def start_router(self) -> None:
+        if self._router is not None:
+            return
+        if self._host:
+            self._router = host_router(self.port)
+        else:
+            from bridge.zenoh_session import open_session
+
+            self._router = open_session(self.port)
+        self._liveliness_sub = self._router.liveliness().declare_subscriber(
+            self.keys.alive_all, self._on_liveliness, history=True
+        )
+        log.info("zenoh router on tcp/127.0.0.1:%d", self.port)
+
+    def _on_liveliness(self, sample: Any) -> None:
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        kind = str(sample.kind)
+        with self._alive_cv:
+            if kind.endswith("PUT"):
+                self._alive.add(node)
+            else:
+                self._alive.discard(node)
+            self._alive_cv.notify_all()
+
+    def alive_nodes(self) -> set[str]:
+        with self._alive_cv:
+            return set(self._alive)
+
+    def _argv(self, spec: NodeSpec) -> list[str]:
+        c = self.config
+        argv = [c.python, "-m", spec.module, "--robot", c.robot, "--zenoh-port", str(self.port)]
+        if c.vehicle:
+            argv += ["--vehicle", c.vehicle]
+        if spec.takes_can:
+            argv += ["--can", c.can]
+        if spec.takes_map and c.map:
+            argv += ["--map", c.map]
+        argv += list(spec.extra) + list(c.node_args.get(spec.name, []))
+        return argv
+
+    def start(self, spec: NodeSpec) -> Child:
+        """Start one node (own process group, output prefixed)."""
+        argv = self._argv(spec)
+        env = dict(os.environ)
+        env.update(self.config.env)
+        env[PORT_ENV] = str(self.port)
+        env["CAWS_ROBOT"] = self.config.robot
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log.debug("starting %s: %s", spec.name, " ".join(argv))
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            env=env, start_new_session=True,
+        )
+        child = Child(spec, argv, proc, time.monotonic())
+        prev = self.children.get(spec.name)
+        if prev is not None:
+            child.restarts = prev.restarts + 1
+        child.reader = threading.Thread(target=self._pump, args=(spec.name, proc), daemon=True)
+        child.reader.start()
+        self.children[spec.name] = child
+        return child
+
+    def _pump(self, name: str, proc: subprocess.Popen[bytes]) -> None:
+        out = self.config.output or sys.stderr
+        assert proc.stdout is not None
+        for raw in iter(proc.stdout.readline, b""):
+            line = raw.decode("utf-8", "replace").rstrip("\n")
+            with self._out_lock:
+                try:
+                    out.write(f"[{name}] {line}\n")
+                    out.flush()
+                except (ValueError, OSError):  # output closed during shutdown
+                    pass
+
+    def start_all(self) -> None:
+        for spec in self.config.nodes:
+            self.start(spec)
+
+    def wait_ready(self, timeout: float = 60.0, names: Iterable[str] | None = None) -> None:
+        """Block until every node's liveliness token is up.
+
+        :raises StackError: a node died first, or the timeout passed (naming the late nodes).
+        """
+        want = set(names) if names is not None else set(self.children)
+        deadline = time.monotonic() + timeout
+        with self._alive_cv:
+            while True:
+                missing = want - self._alive
+                if not missing:
+                    break
+                for n in missing:
+                    rc = self.children[n].proc.poll() if n in self.children else None
+                    if rc is not None:
+                        raise StackError(f"node {n} exited with code {rc} before it was ready")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise StackError(
+                        f"nodes not ready after {timeout:.0f} s: {', '.join(sorted(missing))}"
+                    )
+                self._alive_cv.wait(min(left, 0.2))
+        for n in want:
+            if n in self.children:
+                self.children[n].ready = True
+
+    def check(self) -> list[str]:
+        """Reap dead children; restart them per policy. Returns failure messages (new ones)."""
+        new: list[str] = []
+        for name, child in list(self.children.items()):
+            rc = child.proc.poll()
+            if rc is None or self._stopping:
+                continue
+            msg = f"node {name} (pid {child.pid}) exited with code {rc}"
+            if rc < 0:
+                msg += f" (killed by {signal.Signals(-rc).name})"
+            log.error(msg)
+            if self.config.restart == "on-failure" and rc != 0 and child.restarts < self.config.max_restarts:
+                log.warning("restarting %s (%d/%d)", name, child.restarts + 1, self.config.max_restarts)
+                self.start(child.spec)
+                continue
+            del self.children[name]
+            new.append(msg)
+        self.failures.extend(new)
+        return new
+
+    def run(self, stop: threading.Event, on_tick: Callable[[], None] | None = None) -> int:
+        """Supervise until ``stop`` is set or a node fails. Returns the exit code."""
+        while not stop.is_set():
+            if self.check():
+                return 1
+            if not self.children:
+                log.error("no node left running")
+                return 1
+            if on_tick is not None:
+                on_tick()
+            stop.wait(0.2)
+        return 0
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """Stop every child (SIGINT → SIGTERM → SIGKILL per process group), then the router."""
+        self._stopping = True
+        children = list(self.children.values())
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            live = [c for c in children if c.proc.poll() is None]
+            if not live:
+                break
+            for c in live:
+                try:
+                    os.killpg(c.pid, sig)  # the child's own group: it leads it (new session)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + (grace_s if sig != signal.SIGKILL else 5.0)
+            while time.monotonic() < deadline and any(c.proc.poll() is None for c in live):
+                time.sleep(0.05)
+            if sig != signal.SIGKILL and any(c.proc.poll() is None for c in live):
+                log.warning(
+                    "nodes still running after %s: %s", sig.name,
+                    ", ".join(c.spec.name for c in live if c.proc.poll() is None),
+                )
+        for c in children:
+            if c.reader is not None:
+                c.reader.join(timeout=2.0)
+            if c.proc.stdout is not None:
+                c.proc.stdout.close()
+        self.children.clear()
+        if self._liveliness_sub is not None:
+            try:
+                self._liveliness_sub.undeclare()
+            except Exception:  # noqa: BLE001 - best effort during shutdown
+                pass
+            self._liveliness_sub = None
+        if self._router is not None:
+            self._router.close()
+            self._router = None
