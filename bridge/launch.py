@@ -12,6 +12,7 @@ gets SIGINT, then SIGTERM, then SIGKILL (each after a grace period): no orphans,
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import logging
 import os
@@ -49,7 +50,7 @@ NODES: dict[str, NodeSpec] = {
     "vcu": NodeSpec("vcu", "vcu"),
     "planner": NodeSpec("planner", "planner", takes_can=False, takes_map=True),
     "follower": NodeSpec("follower", "planner.follower", takes_can=False),
-    "bridge": NodeSpec("bridge", "bridge.mirror"),
+    "bridge": NodeSpec("bridge", "bridge"),
 }
 #: Nodes started when neither --only nor --without is given (the mirror only makes sense on a
 #: real SocketCAN bus, where it is added automatically).
@@ -59,7 +60,12 @@ DEFAULT_NODES = ("sim", "vcu", "planner", "follower")
 def module_available(module: str) -> bool:
     """True when ``python -m <module>`` can run in this environment."""
     try:
-        return importlib.util.find_spec(module) is not None
+        spec = importlib.util.find_spec(module)
+        if spec is None:
+            return False
+        if spec.submodule_search_locations is not None:  # a package runs through its __main__
+            return importlib.util.find_spec(f"{module}.__main__") is not None
+        return True
     except (ImportError, ValueError):
         return False
 
@@ -326,10 +332,8 @@ class Launcher:
                 c.proc.stdout.close()
         self.children.clear()
         if self._liveliness_sub is not None:
-            try:
+            with contextlib.suppress(Exception):
                 self._liveliness_sub.undeclare()
-            except Exception:  # noqa: BLE001 - best effort during shutdown
-                pass
             self._liveliness_sub = None
         if self._router is not None:
             self._router.close()

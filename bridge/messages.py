@@ -130,7 +130,12 @@ def _check_trajectory(doc: Any, where: str) -> None:
 #: schema name → field specification (besides "schema" itself).
 SCHEMAS: dict[str, dict[str, Field]] = {
     "caws.body_twist/1": {**_COMMON, **_TWIST},
-    "caws.pose/1": {**_COMMON, **_POSE, **_TWIST},
+    "caws.pose/1": {
+        **_COMMON, **_POSE, **_TWIST,
+        # optional, from the simulator: footprint hits an occupied cell; largest wheel slip (m/s)
+        "collision": Field("bool", required=False),
+        "max_lateral_slip": _num(0.0, MAX_SPEED, required=False),
+    },
     "caws.goal/1": {**_COMMON, **_POSE, "method": Field("str", required=False, choices=METHODS)},
     "caws.estop/1": {**_COMMON, "engage": Field("bool"), "source": Field("str", required=False)},
     "caws.sim_reset/1": {**_COMMON, **_POSE},
@@ -152,6 +157,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "reason": Field("str", required=False),
         "solve_ms": _num(0.0, 1.0e6, required=False, nullable=True),
     },
+    "caws.can_signals/1": {**_COMMON, "message": Field("str"), "signals": Field("dict")},
     "caws.plan_request/1": {
         **{k: v for k, v in _COMMON.items()},
         "start": Field("dict", check=_check_pose_obj),

@@ -116,7 +116,7 @@ def run_periodic(
         t0 = now
         try:
             step(now)
-        except Exception:  # noqa: BLE001 - the loop must survive; the error is logged
+        except Exception:
             errors += 1
             if errors <= 5 or errors % 1000 == 0:
                 log.exception("cycle failed (%d so far)", errors)

@@ -5,7 +5,7 @@ The DBC is the single source of truth for frame IDs, layouts, scaling, ranges an
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from importlib.resources import files
 from pathlib import Path
 
@@ -16,7 +16,7 @@ from cantools.database.can import Database
 DBC_PATH: Path = Path(str(files(__name__).joinpath("caws.dbc")))
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_database(path: str | None = None) -> Database:
     """Load the DBC with ``strict=True`` (overlapping or ill-fitting signals are errors).
 

@@ -1,0 +1,7 @@
+"""``python -m bridge``: the CAN ⇄ zenoh mirror node."""
+
+import sys
+
+from bridge.mirror import main
+
+sys.exit(main())

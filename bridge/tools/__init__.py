@@ -1,0 +1,1 @@
+"""Small command-line tools: ``caws twist``, ``caws estop``, ``caws status``."""

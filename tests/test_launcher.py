@@ -1,0 +1,147 @@
+"""The launcher: readiness by liveliness, death reported, clean stop with no orphan."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.errors import ConfigError
+from bridge.launch import NODES, LaunchConfig, Launcher, select_nodes
+
+BRIDGE_ARGS = {"bridge": ["--channel", "mirror0"]}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); read its state
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def test_select_nodes_validates_names() -> None:
+    with pytest.raises(ConfigError, match="unknown node 'teleporter'"):
+        select_nodes(["teleporter"])
+    assert [n.name for n in select_nodes(["bridge"])] == ["bridge"]
+    assert "bridge" not in [n.name for n in select_nodes(without=["bridge"])]
+
+
+@pytest.mark.integration
+def test_kill_9_of_a_child_is_reported(caws_router: int) -> None:
+    cfg = LaunchConfig(nodes=[NODES["bridge"]], can="zenoh:vcan0", zenoh_port=caws_router, node_args=BRIDGE_ARGS)
+    with Launcher(cfg, host_router_here=False) as launcher:
+        launcher.start_all()
+        launcher.wait_ready(60)
+        assert "bridge" in launcher.alive_nodes()
+        pid = launcher.children["bridge"].pid
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        failures: list[str] = []
+        while not failures and time.monotonic() < deadline:
+            failures = launcher.check()
+            time.sleep(0.05)
+        assert failures and "SIGKILL" in failures[0] and "bridge" in failures[0]
+        # the token of the dead node disappears too
+        deadline = time.monotonic() + 30
+        while "bridge" in launcher.alive_nodes() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert "bridge" not in launcher.alive_nodes()
+
+
+@pytest.mark.integration
+def test_restart_policy_restarts_a_dead_child(caws_router: int) -> None:
+    cfg = LaunchConfig(
+        nodes=[NODES["bridge"]], can="zenoh:vcan0", zenoh_port=caws_router, node_args=BRIDGE_ARGS,
+        restart="on-failure",
+    )
+    with Launcher(cfg, host_router_here=False) as launcher:
+        launcher.start_all()
+        launcher.wait_ready(60)
+        first = launcher.children["bridge"].pid
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while launcher.children["bridge"].pid == first and time.monotonic() < deadline:
+            assert launcher.check() == []
+            time.sleep(0.05)
+        assert launcher.children["bridge"].pid != first
+        assert launcher.children["bridge"].restarts == 1
+        launcher.wait_ready(60)
+
+
+@pytest.mark.integration
+def test_stop_leaves_no_process_behind(caws_router: int) -> None:
+    cfg = LaunchConfig(nodes=[NODES["bridge"]], can="zenoh:vcan0", zenoh_port=caws_router, node_args=BRIDGE_ARGS)
+    launcher = Launcher(cfg, host_router_here=False)
+    launcher.start_router()
+    launcher.start_all()
+    launcher.wait_ready(60)
+    pids = [c.pid for c in launcher.children.values()]
+    t0 = time.monotonic()
+    launcher.stop()
+    assert time.monotonic() - t0 < 20
+    assert not any(_alive(p) for p in pids)
+
+
+@pytest.mark.integration
+def test_caws_launch_sigint_stops_everything(tmp_path: Path) -> None:
+    from tests.conftest import free_port
+
+    port = free_port()
+    env = dict(os.environ, CAWS_ZENOH_PORT=str(port))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "launch", "--can", "zenoh:vcan0", "--zenoh-port", str(port),
+         "--only", "vcu,sim"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True, text=True,
+    )
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 120
+        assert proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "ready" in line and "caws launch" in line:
+                break
+        assert any("caws launch: ready" in ln for ln in lines), "".join(lines)
+        children = [int(p) for p in subprocess.run(
+            ["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True
+        ).stdout.split()]
+        assert len(children) == 2
+        os.kill(proc.pid, signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, "".join(lines) + rest
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in children)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def test_launch_refuses_missing_socketcan_with_the_fix() -> None:
+    from bridge.canbus import socketcan_available
+
+    if socketcan_available("vcan0")[0]:
+        pytest.skip("vcan0 exists on this host")
+    out = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "launch", "--can", "socketcan:vcan0"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 2
+    assert "modprobe vcan" in out.stderr and "zenoh:vcan0" in out.stderr
+    assert "Traceback" not in out.stderr
