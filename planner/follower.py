@@ -1,0 +1,314 @@
+"""The 10 Hz trajectory follower (``python -m planner.follower``, ``caws follower``).
+
+Core (:class:`FollowerCore`, pure, no clock reads): every period it takes the latest pose and
+returns the body twist to apply over the next period. It tracks the trajectory **by time** — the
+reference at ``now − t_start`` — with the C-AWS MPC of :mod:`planner.mpc`, warm-started. If a solve
+misses its deadline or fails it uses the shifted previous plan; if that happens too often in a row,
+if the robot leaves the tolerance tube around the reference, or if the pose stream stops, it
+commands zero (the VCU ramps the wheels down at their acceleration limit) and reports *failed*
+with the reason. There is no replanning inside: that is the planner's job, on request. At the goal
+it commands zero and reports *arrived*.
+
+Shell (:func:`main`): zenoh subscriptions to ``planner/trajectory`` and ``state/pose``, a fixed
+10 Hz loop, publications of ``cmd/body_twist`` and ``follower/status``, liveliness ``follower``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridge.errors import ConfigError, StackError
+from bridge.kinematics import wrap_angle
+from bridge.vehicle import Vehicle, load_vehicle
+from planner.mpc import Mpc, MpcParams, world_to_body
+from planner.path import Trajectory
+
+log = logging.getLogger("planner.follower")
+HELP = "run the 10 Hz MPC trajectory follower (zenoh node)"
+
+
+@dataclass(frozen=True)
+class FollowerParams:
+    """Tunables of the follower (SI units)."""
+
+    period_s: float = 0.1  #: control period (10 Hz)
+    tube_m: float = 1.5  #: position error beyond which the robot is stopped (failed)
+    tube_rad: float = 0.7  #: heading error beyond which the robot is stopped (failed)
+    max_failures: int = 3  #: consecutive failed/late solves before stopping
+    goal_tol_m: float = 0.05  #: arrival: position error to the goal
+    goal_tol_rad: float = 0.03  #: arrival: heading error to the goal
+    rest_speed: float = 0.05  #: arrival: |v| (m/s) + |ω| (rad/s) below this counts as at rest
+    settle_timeout_s: float = 15.0  #: after the trajectory's end, time allowed to arrive
+    pose_timeout_s: float = 0.35  #: pose older than this: the stream is lost, stop
+    mpc: MpcParams = field(default_factory=MpcParams)
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """A measured pose and body twist, with the time it was received (follower clock)."""
+
+    x: float
+    y: float
+    yaw: float
+    vx: float  #: body frame, m/s
+    vy: float
+    wz: float  #: rad/s
+    t: float  #: receive time, s
+
+
+@dataclass(frozen=True)
+class FollowerOutput:
+    """What one step decided."""
+
+    twist: tuple[float, float, float] | None  #: body twist to publish; None: publish nothing
+    state: str  #: idle | tracking | arrived | failed | stopped
+    progress: float  #: 0..1, elapsed trajectory time / duration
+    tracking_error_m: float | None
+    heading_error_rad: float | None
+    reason: str = ""
+    solve_s: float | None = None
+    late: bool = False  #: the solve failed or missed its deadline; the shifted plan was used
+
+
+class FollowerCore:
+    """Deterministic follower: ``start(trajectory, now)``, then ``step(now, pose)`` every period."""
+
+    def __init__(self, vehicle: Vehicle, params: FollowerParams | None = None) -> None:
+        self.vehicle = vehicle
+        self.params = params or FollowerParams()
+        if abs(self.params.mpc.dt - self.params.period_s) > 1e-9:
+            raise ConfigError("follower: the MPC interval must equal the control period")
+        self.mpc = Mpc(vehicle, self.params.mpc)
+        self.trajectory: Trajectory | None = None
+        self.t_start = 0.0
+        self.state = "idle"
+        self.reason = ""
+        self._failures = 0
+        self._steps_since_ok = 0
+        self._world_vel = np.zeros((0, 2))
+        self.solve_times: list[float] = []
+        self.late_steps = 0
+
+    # ------------------------------------------------------------------ reference
+
+    def start(self, trajectory: Trajectory, now: float) -> None:
+        """Follow ``trajectory`` with its time 0 at ``now``."""
+        self.trajectory = trajectory
+        self.t_start = now
+        self.state = "tracking"
+        self.reason = ""
+        self._failures = 0
+        self.mpc.reset()
+        yaw = trajectory.pose[:, 2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        vb = trajectory.twist
+        self._world_vel = np.column_stack([c * vb[:, 0] - s * vb[:, 1], s * vb[:, 0] + c * vb[:, 1]])
+
+    def reference(self, tau: float) -> np.ndarray:
+        """(6, N+1) world-frame reference states at trajectory times τ + k·dt (held at the end)."""
+        traj = self.trajectory
+        assert traj is not None
+        n, dt = self.params.mpc.horizon, self.params.mpc.dt
+        times = tau + dt * np.arange(n + 1)
+        tc = np.clip(times, traj.t[0], traj.t[-1])
+        ref = np.empty((6, n + 1))
+        ref[0] = np.interp(tc, traj.t, traj.pose[:, 0])
+        ref[1] = np.interp(tc, traj.t, traj.pose[:, 1])
+        ref[2] = np.interp(tc, traj.t, traj.pose[:, 2])
+        ref[3] = np.interp(tc, traj.t, self._world_vel[:, 0])
+        ref[4] = np.interp(tc, traj.t, self._world_vel[:, 1])
+        ref[5] = np.interp(tc, traj.t, traj.twist[:, 2])
+        after = times >= traj.t[-1]
+        ref[3:, after] = 0.0
+        return ref
+
+    # ------------------------------------------------------------------ step
+
+    def _out(self, twist: tuple[float, float, float] | None, progress: float,
+             err: float | None, yerr: float | None, **kw: object) -> FollowerOutput:
+        return FollowerOutput(twist, self.state, progress, err, yerr, self.reason, **kw)  # type: ignore[arg-type]
+
+    def _stop(self, reason: str, progress: float, err: float | None, yerr: float | None) -> FollowerOutput:
+        self.state = "failed"
+        self.reason = reason
+        log.warning("stopping the robot: %s", reason)
+        return self._out((0.0, 0.0, 0.0), progress, err, yerr)
+
+    def step(self, now: float, pose: PoseSample | None) -> FollowerOutput:
+        """One control period at time ``now`` with the latest pose (None: none received yet)."""
+        p = self.params
+        traj = self.trajectory
+        if traj is None or self.state == "idle":
+            return self._out(None, 0.0, None, None)
+        tau = now - self.t_start
+        progress = float(min(max(tau / traj.duration, 0.0), 1.0)) if traj.duration > 0 else 1.0
+        if self.state in ("failed", "arrived", "stopped"):
+            return self._out((0.0, 0.0, 0.0), progress, None, None)
+        if pose is None or now - pose.t > p.pose_timeout_s:
+            return self._stop("pose stream lost" if pose is not None else "no pose received", progress, None, None)
+        ref0 = self.reference(tau)[:, 0]
+        err = math.hypot(pose.x - ref0[0], pose.y - ref0[1])
+        yaw = float(ref0[2] + wrap_angle(pose.yaw - ref0[2]))  # measured yaw, unwrapped near the ref
+        yerr = abs(yaw - ref0[2])
+        if err > p.tube_m or yerr > p.tube_rad:
+            return self._stop(
+                f"left the tolerance tube ({err:.2f} m, {yerr:.2f} rad from the reference)", progress, err, yerr
+            )
+        goal = traj.pose[-1]
+        gerr = math.hypot(pose.x - goal[0], pose.y - goal[1])
+        gyaw = abs(float(wrap_angle(pose.yaw - goal[2])))
+        still = math.hypot(pose.vx, pose.vy) + abs(pose.wz) < p.rest_speed
+        if tau >= traj.duration and gerr <= p.goal_tol_m and gyaw <= p.goal_tol_rad and still:
+            self.state = "arrived"
+            return self._out((0.0, 0.0, 0.0), 1.0, err, yerr)
+        if tau > traj.duration + p.settle_timeout_s:
+            return self._stop(
+                f"not at the goal {p.settle_timeout_s:.0f} s after the trajectory's end "
+                f"({gerr:.3f} m, {gyaw:.3f} rad off)", progress, err, yerr,
+            )
+        c, s = math.cos(yaw), math.sin(yaw)
+        s0 = np.array([pose.x, pose.y, yaw, c * pose.vx - s * pose.vy, s * pose.vx + c * pose.vy, pose.wz])
+        sol = self.mpc.solve(s0, self.reference(tau))
+        self.solve_times.append(sol.solve_s)
+        late = (not sol.ok) or sol.solve_s > p.mpc.max_wall_s
+        if late:
+            self._failures += 1
+            self.late_steps += 1
+            self._steps_since_ok += 1
+            if self._failures >= p.max_failures:
+                return self._stop(f"MPC failed {self._failures} times in a row ({sol.status})", progress, err, yerr)
+            shifted = self.mpc.shifted_previous(self._steps_since_ok)
+            if shifted is None:
+                return self._stop(f"MPC failed with no previous plan ({sol.status})", progress, err, yerr)
+            sol = shifted
+        else:
+            self._failures = 0
+            self._steps_since_ok = 0
+        twist = world_to_body(sol.states[1])
+        return self._out(twist, progress, err, yerr, solve_s=sol.solve_s, late=late)
+
+
+# ---------------------------------------------------------------------- shell
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from bridge.node import add_common_arguments
+
+    add_common_arguments(parser, can=False)
+    parser.add_argument("--rate", type=float, default=10.0, help="control rate in Hz (default 10)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from bridge.messages import Inbox, Outbox
+    from bridge.node import apply_common, declare_alive, run_periodic, setup_node_logging, stop_event
+    from bridge.zenoh_session import open_session
+
+    setup_node_logging("follower", args.verbose)
+    keys = apply_common(args)
+    if not 1.0 <= args.rate <= 100.0:
+        raise ConfigError(f"--rate {args.rate}: must be within 1..100 Hz")
+    period = 1.0 / args.rate
+    vehicle = load_vehicle(args.vehicle)
+    core = FollowerCore(vehicle, FollowerParams(period_s=period, mpc=MpcParams(dt=period)))
+    lock = threading.Lock()
+    latest: dict[str, object] = {"pose": None, "traj": None}
+    pose_in = Inbox("caws.pose/1", keys.pose)
+    traj_in = Inbox("caws.trajectory/1", keys.trajectory)
+
+    def on_pose(sample: object) -> None:
+        msg = pose_in.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        if msg is not None:
+            ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], time.monotonic())
+            with lock:
+                latest["pose"] = ps
+
+    def on_traj(sample: object) -> None:
+        msg = traj_in.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        if msg is None:
+            return
+        if not msg["ok"]:
+            log.info("planner reported no trajectory: %s", msg["error"]["message"])
+            return
+        try:
+            traj = Trajectory.from_json(msg)
+        except (ValueError, KeyError) as exc:
+            log.warning("unusable trajectory: %s", exc)
+            return
+        if len(traj.wheel_names) != vehicle.n_wheels:
+            log.warning("trajectory has %d wheels, the vehicle %d: ignored", len(traj.wheel_names), vehicle.n_wheels)
+            return
+        with lock:
+            latest["traj"] = traj
+
+    stop = stop_event()
+    twist_out = Outbox("caws.body_twist/1")
+    status_out = Outbox("caws.follower_status/1")
+    with open_session() as session:
+        subs = [session.declare_subscriber(keys.pose, on_pose),
+                session.declare_subscriber(keys.trajectory, on_traj)]
+        pub_twist = session.declare_publisher(keys.body_twist)
+        pub_status = session.declare_publisher(keys.follower_status)
+        token = declare_alive(session, keys, "follower")
+        zero_left = 0
+
+        def step(now: float) -> None:
+            nonlocal zero_left
+            with lock:
+                new_traj, latest["traj"] = latest["traj"], None
+                pose = latest["pose"]
+            if new_traj is not None:
+                log.info("following a %.1f s trajectory (%d knots)", new_traj.duration, new_traj.n_knots)  # type: ignore[attr-defined]
+                core.start(new_traj, now)  # type: ignore[arg-type]
+            prev_state = core.state
+            out = core.step(now, pose)  # type: ignore[arg-type]
+            if out.state != prev_state:
+                log.info("state %s%s", out.state, f": {out.reason}" if out.reason else "")
+            if out.twist is not None:
+                # after arriving/failing, keep sending zero for 1 s, then go quiet (the VCU holds)
+                if out.state == "tracking":
+                    zero_left = int(1.0 / period)
+                if out.state == "tracking" or zero_left > 0:
+                    vx, vy, wz = out.twist
+                    pub_twist.put(twist_out.make(vx=vx, vy=vy, wz=wz))
+                    if out.state != "tracking":
+                        zero_left -= 1
+            if out.state != "idle" or core.trajectory is not None:
+                pub_status.put(status_out.make(
+                    state=out.state, progress=out.progress, tracking_error_m=out.tracking_error_m,
+                    heading_error_rad=out.heading_error_rad, reason=out.reason,
+                    solve_ms=None if out.solve_s is None else 1000.0 * out.solve_s,
+                ))
+
+        run_periodic(period, step, stop)
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m planner.follower``."""
+    parser = argparse.ArgumentParser(prog="python -m planner.follower", description=HELP)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"follower: error: {exc}", file=sys.stderr)
+        return 2
+    except StackError as exc:
+        print(f"follower: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""The follower's model-predictive controller: the C-AWS model over a short horizon, fixed dt.
+
+Model (the optimizer's, paper eqs. 1–7): world-frame state ``s = [x, y, θ, ẋ, ẏ, θ̇]`` driven by
+accelerations ``u = [ẍ, ÿ, θ̈]`` held constant over each interval (a double integrator, which the
+zero-order-hold discretisation below integrates exactly). Wheel contact velocities come from the
+body-frame twist through :func:`bridge.kinematics.wheel_velocity`; the steering limit is the
+paper's cross-product constraint :func:`bridge.kinematics.limit_product` ≤ 0; wheel speed,
+wheel contact acceleration (eq. 7, with the centripetal term), yaw rate and yaw acceleration are
+bounded. Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a
+real robot can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz would
+leave the robot without a command. The first state is the measurement (hard).
+
+The NLP is built once per (vehicle, params) with every reference as a parameter, solved with
+IPOPT warm-started from the shifted previous solution.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from bridge.kinematics import limit_product, wheel_velocity
+from bridge.vehicle import Vehicle
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MpcParams:
+    """Tunables of the follower's MPC (SI units)."""
+
+    horizon: int = 10  #: intervals
+    dt: float = 0.1  #: s per interval (= the follower period)
+    w_pos: float = 20.0  #: weight on position error (1/m²)
+    w_yaw: float = 20.0  #: weight on heading error (1/rad²)
+    w_vel: float = 1.0  #: weight on velocity error against the reference
+    w_acc: float = 0.2  #: weight on linear acceleration
+    w_yaw_acc: float = 0.2  #: weight on yaw acceleration
+    w_terminal: float = 5.0  #: multiplier of the tracking weights at the last knot
+    w_slack: float = 1.0e3  #: L1 weight of wheel-constraint slack
+    max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
+    max_iter: int = 60
+    margin: float = 0.98  #: fraction of each limit the MPC plans with (room for tracking)
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """One solve: the planned states and controls, and how it went."""
+
+    states: np.ndarray  #: (N+1, 6) world frame
+    controls: np.ndarray  #: (N, 3)
+    ok: bool
+    status: str
+    solve_s: float
+    max_slack: float
+
+
+class Mpc:
+    """Build once; :meth:`solve` each cycle with the measured state and the reference window."""
+
+    def __init__(self, vehicle: Vehicle, params: MpcParams | None = None) -> None:
+        self.vehicle = vehicle
+        self.params = p = params or MpcParams()
+        n = p.horizon
+        self.n = n
+        s = ca.SX.sym("s", 6, n + 1)
+        u = ca.SX.sym("u", 3, n)
+        n_w = vehicle.n_wheels
+        # per knot k ≥ 1: one slack per wheel-constraint family
+        e = ca.SX.sym("e", 3, n)
+        s0 = ca.SX.sym("s0", 6)
+        ref = ca.SX.sym("ref", 6, n + 1)
+        dt = p.dt
+        g: list[ca.SX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        cost = 0
+        g.append(s[:, 0] - s0)
+        lbg += [0.0] * 6
+        ubg += [0.0] * 6
+        vmax = p.margin * vehicle.max_wheel_speed
+        amax = p.margin * vehicle.max_wheel_accel
+        for k in range(n):
+            pos, vel = s[0:3, k], s[3:6, k]
+            acc = u[:, k]
+            nxt = ca.vertcat(pos + vel * dt + 0.5 * acc * dt * dt, vel + acc * dt)
+            g.append(s[:, k + 1] - nxt)
+            lbg += [0.0] * 6
+            ubg += [0.0] * 6
+            cost += p.w_acc * (acc[0] ** 2 + acc[1] ** 2) + p.w_yaw_acc * acc[2] ** 2
+        for k in range(1, n + 1):
+            th, vx_w, vy_w, om = s[2, k], s[3, k], s[4, k], s[5, k]
+            c, si = ca.cos(th), ca.sin(th)
+            vbx, vby = c * vx_w + si * vy_w, -si * vx_w + c * vy_w
+            slack = e[:, k - 1]
+            acc = u[:, min(k, n - 1)] if k < n else u[:, n - 1]
+            for w in vehicle.wheels:
+                wx_, wy_ = wheel_velocity(vbx, vby, om, w.x, w.y)
+                g.append(wx_**2 + wy_**2 - slack[0])
+                lbg.append(-ca.inf)
+                ubg.append(vmax**2)
+                if not w.unlimited:
+                    # normalised by the speed scale so the slack is comparable across speeds
+                    g.append(limit_product(wx_, wy_, w.steer_min, w.steer_max) - slack[1])
+                    lbg.append(-ca.inf)
+                    ubg.append(0.0)
+                # contact acceleration (eq. 7): a + θ̈·K·w − θ̇²·w, w rotated to the world frame
+                wxw, wyw = c * w.x - si * w.y, si * w.x + c * w.y
+                ax = acc[0] - acc[2] * wyw - om**2 * wxw
+                ay = acc[1] + acc[2] * wxw - om**2 * wyw
+                g.append(ax**2 + ay**2 - slack[2])
+                lbg.append(-ca.inf)
+                ubg.append(amax**2)
+            if vehicle.symmetric:
+                g.append(vby)
+                lbg.append(0.0)
+                ubg.append(0.0)
+            cost += p.w_slack * ca.sum1(slack)
+        for k in range(n + 1):
+            wt = p.w_terminal if k == n else 1.0
+            d = s[:, k] - ref[:, k]
+            cost += wt * (p.w_pos * (d[0] ** 2 + d[1] ** 2) + p.w_yaw * d[2] ** 2)
+            cost += wt * p.w_vel * (d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
+        x = ca.vertcat(ca.vec(s), ca.vec(u), ca.vec(e))
+        self._nx = x.shape[0]
+        lbx = np.full(self._nx, -np.inf)
+        ubx = np.full(self._nx, np.inf)
+        # bounds: yaw rate on states, yaw acceleration on controls, slack ≥ 0
+        n_s = 6 * (n + 1)
+        for k in range(1, n + 1):
+            lbx[6 * k + 5] = -p.margin * vehicle.max_yaw_rate
+            ubx[6 * k + 5] = p.margin * vehicle.max_yaw_rate
+        for k in range(n):
+            lbx[n_s + 3 * k + 2] = -vehicle.max_yaw_accel
+            ubx[n_s + 3 * k + 2] = vehicle.max_yaw_accel
+        lbx[n_s + 3 * n :] = 0.0
+        self._lbx, self._ubx = lbx, ubx
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._n_s = n_s
+        del n_w
+        opts = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": p.max_iter,
+            "ipopt.max_wall_time": p.max_wall_s,
+            "ipopt.tol": 1e-6,
+            "ipopt.acceptable_tol": 1e-4,
+            "ipopt.acceptable_iter": 3,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-3,
+            "ipopt.linear_solver": "mumps",
+        }
+        self._solver = ca.nlpsol(
+            "follower_mpc", "ipopt", {"x": x, "p": ca.vertcat(s0, ca.vec(ref)), "f": cost, "g": ca.vertcat(*g)}, opts
+        )
+        self._last: MpcSolution | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def initial_guess(self, s0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """Warm start: the previous solution shifted by one interval, else the reference."""
+        n = self.n
+        if self._last is not None and self._last.ok:
+            st = np.vstack([self._last.states[1:], self._last.states[-1:]])
+            st[0] = s0
+            ctl = np.vstack([self._last.controls[1:], self._last.controls[-1:]])
+        else:
+            st = ref.T.copy()
+            st[0] = s0
+            ctl = np.zeros((n, 3))
+        return np.concatenate([st.reshape(-1), ctl.reshape(-1), np.zeros(3 * n)])
+
+    def solve(self, s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
+        """Solve for the measured state ``s0`` (6,) and the reference ``ref`` (6, N+1), world frame."""
+        n = self.n
+        x0 = self.initial_guess(s0, ref)
+        pv = np.concatenate([s0, ref.T.reshape(-1)])
+        args = {"x0": x0, "p": pv, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
+        if self._lam_x is not None:
+            args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
+        t0 = time.perf_counter()
+        out = self._solver(**args)
+        solve_s = time.perf_counter() - t0
+        stats = self._solver.stats()
+        status = str(stats.get("return_status", "?"))
+        ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level",)
+        x = np.asarray(out["x"]).reshape(-1)
+        if not np.all(np.isfinite(x)):
+            ok = False
+        states = x[: self._n_s].reshape(n + 1, 6)
+        controls = x[self._n_s : self._n_s + 3 * n].reshape(n, 3)
+        max_slack = float(np.max(x[self._n_s + 3 * n :])) if n else 0.0
+        sol = MpcSolution(states, controls, ok, status, solve_s, max_slack)
+        if ok:
+            self._last = sol
+            self._lam_x = np.asarray(out["lam_x"]).reshape(-1)
+            self._lam_g = np.asarray(out["lam_g"]).reshape(-1)
+        return sol
+
+    def shifted_previous(self, steps: int = 1) -> MpcSolution | None:
+        """The last good plan advanced by ``steps`` intervals (for a missed deadline)."""
+        if self._last is None or steps > self.n:
+            return None
+        st = np.vstack([self._last.states[steps:]] + [self._last.states[-1:]] * steps)
+        ctl = np.vstack([self._last.controls[steps:]] + [np.zeros((1, 3))] * steps)
+        return MpcSolution(st, ctl, True, "shifted", 0.0, self._last.max_slack)
+
+    def reset(self) -> None:
+        """Forget the warm start (new trajectory)."""
+        self._last = None
+        self._lam_x = self._lam_g = None
+
+
+def world_to_body(state: np.ndarray) -> tuple[float, float, float]:
+    """Body-frame twist (vx, vy, wz) of a world-frame state row [x, y, θ, ẋ, ẏ, θ̇]."""
+    th = float(state[2])
+    c, s = math.cos(th), math.sin(th)
+    return (float(c * state[3] + s * state[4]), float(-s * state[3] + c * state[4]), float(state[5]))

@@ -1,0 +1,152 @@
+"""Follower core: tracks by time, recovers, degrades gracefully, stops safely."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bridge.kinematics import wheel_states, wheel_velocity
+from bridge.vehicle import load_vehicle
+from planner.follower import FollowerCore, FollowerParams, PoseSample
+from planner.mpc import MpcSolution
+from planner.path import Trajectory
+
+V = load_vehicle("baggage_carrier")
+
+
+def crab_arc_trajectory(duration: float = 5.0, heading: float = 0.5, dt: float = 0.05) -> Trajectory:
+    """Trapezoidal speed profile (1 m/s², 1 m/s) along a crab direction with a slow yaw."""
+    ts = np.arange(0.0, duration + 1e-9, dt)
+    speed = np.clip(np.minimum(ts, duration - ts), 0.0, 1.0)
+    twist = np.column_stack([speed * math.cos(heading), speed * math.sin(heading), 0.1 * speed])
+    pose = np.zeros((len(ts), 3))
+    for i in range(1, len(ts)):
+        x, y, th = pose[i - 1]
+        a, b, w = twist[i - 1]
+        pose[i] = (x + (math.cos(th) * a - math.sin(th) * b) * dt, y + (math.sin(th) * a + math.cos(th) * b) * dt,
+                   th + w * dt)
+    ws = [wheel_states(V, *tw) for tw in twist]
+    return Trajectory(
+        ts, pose, twist, np.array([w.steer for w in ws]), np.array([w.speed for w in ws]),
+        np.array([w.direction for w in ws]), np.zeros(len(ts), dtype=int), V.wheel_names,
+    )
+
+
+def run_ideal(core: FollowerCore, traj: Trajectory, start: tuple[float, float, float], steps: int = 200,
+              pose_until: float = math.inf) -> tuple[list, np.ndarray]:
+    """Close the loop with an ideal plant that realises each commanded twist exactly."""
+    core.start(traj, 0.0)
+    st = np.array(start, dtype=float)
+    cmd = (0.0, 0.0, 0.0)
+    outs = []
+    now = 0.0
+    last_pose = None
+    for _ in range(steps):
+        if now <= pose_until:
+            last_pose = PoseSample(st[0], st[1], st[2], *cmd, now)
+        out = core.step(now, last_pose)
+        outs.append(out)
+        if out.twist is None:
+            break
+        cmd = out.twist
+        for _ in range(10):
+            c, s = math.cos(st[2]), math.sin(st[2])
+            st += np.array([c * cmd[0] - s * cmd[1], s * cmd[0] + c * cmd[1], cmd[2]]) * 0.01
+        now += 0.1
+        if out.state != "tracking":
+            break
+    return outs, st
+
+
+def test_tracks_by_time_and_arrives() -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    outs, st = run_ideal(core, traj, (0.0, 0.0, 0.0))
+    assert outs[-1].state == "arrived"
+    errs = [o.tracking_error_m for o in outs if o.tracking_error_m is not None]
+    assert max(errs) < 0.1
+    goal = traj.pose[-1]
+    assert math.hypot(st[0] - goal[0], st[1] - goal[1]) <= core.params.goal_tol_m
+    assert abs(st[2] - goal[2]) <= core.params.goal_tol_rad
+    assert outs[-1].twist == (0.0, 0.0, 0.0)
+    # every command respects the wheel limits (MPC plans within 98 % of them)
+    for o in outs:
+        vx, vy, wz = o.twist
+        vwx, vwy = wheel_velocity(vx, vy, wz, V.positions[:, 0], V.positions[:, 1])
+        assert np.all(np.hypot(vwx, vwy) <= V.max_wheel_speed + 1e-6)
+        assert wheel_states(V, vx, vy, wz).feasible.all()
+
+
+def test_recovers_from_a_perturbed_start() -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    outs, _ = run_ideal(core, traj, (0.3, -0.25, 0.1))
+    assert outs[-1].state == "arrived"
+    errs = [o.tracking_error_m for o in outs if o.tracking_error_m is not None]
+    assert errs[0] > 0.35 and errs[-1] < 0.05
+
+
+def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    real = core.mpc.solve
+    calls = {"n": 0}
+
+    def slow_every_third(s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
+        calls["n"] += 1
+        sol = real(s0, ref)
+        if calls["n"] % 3 == 0:  # a solve that took longer than its deadline
+            return replace(sol, solve_s=core.params.mpc.max_wall_s * 2)
+        return sol
+
+    monkeypatch.setattr(core.mpc, "solve", slow_every_third)
+    outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
+    assert outs[-1].state == "arrived"
+    late = [o for o in outs if o.late]
+    assert len(late) >= 10
+    assert all(o.twist is not None and o.state == "tracking" for o in late)
+
+
+def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    real = core.mpc.solve
+    calls = {"n": 0}
+
+    def failing_after_ten(s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
+        calls["n"] += 1
+        sol = real(s0, ref)
+        return sol if calls["n"] <= 10 else replace(sol, ok=False, status="Infeasible_Problem_Detected")
+
+    monkeypatch.setattr(core.mpc, "solve", failing_after_ten)
+    outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
+    assert outs[-1].state == "failed" and "3 times" in outs[-1].reason
+    assert outs[-1].twist == (0.0, 0.0, 0.0)
+    assert sum(o.late for o in outs) == 2  # two shifted plans; the third failure stops
+
+
+def test_pose_stream_stops_means_stop() -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V, FollowerParams())
+    outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0), pose_until=1.5)
+    assert outs[-1].state == "failed" and "pose" in outs[-1].reason
+    assert outs[-1].twist == (0.0, 0.0, 0.0)
+    # it stopped within the pose timeout of the last pose
+    assert len(outs) * 0.1 <= 1.5 + core.params.pose_timeout_s + 0.2
+
+
+def test_leaving_the_tube_stops() -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    core.start(traj, 0.0)
+    out = core.step(0.0, PoseSample(3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert out.state == "failed" and "tube" in out.reason and out.twist == (0.0, 0.0, 0.0)
+
+
+def test_idle_without_trajectory() -> None:
+    core = FollowerCore(V)
+    out = core.step(0.0, PoseSample(0, 0, 0, 0, 0, 0, 0.0))
+    assert out.state == "idle" and out.twist is None
