@@ -304,9 +304,8 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
         raise r.fail("wheels", "two wheels share the same position")
     if np.linalg.matrix_rank(_ik_matrix(np.array(positions))) < 3:
         raise r.fail("wheels", "wheel positions are degenerate: the body twist is not observable")
-    if mode == "symmetric":
-        if len(wheels) != 4:
-            raise r.fail("steering.mode", "symmetric steering needs exactly 4 wheels FL, FR, RL, RR")
+    if mode == "symmetric" and len(wheels) != 4:
+        raise r.fail("steering.mode", "symmetric steering needs exactly 4 wheels FL, FR, RL, RR")
     footprint = _footprint(r, data)
     return Vehicle(
         name=name,
