@@ -13,7 +13,7 @@ The receiver reads through the public path (``bus.recv()`` on a ``ZenohCanBus``)
 include decoding, the receive queue and python-can's filtering, i.e. what a stack node sees.
 
 Run: ``.venv/bin/python benchmarks/zenoh_can_bench.py`` (``--help`` for the knobs, e.g.
-``--no-express`` to compare zenoh batching, ``--handler fifo`` to compare a raw FifoChannel
+``--express`` to compare with zenoh batching off, ``--handler fifo`` to compare a raw FifoChannel
 subscriber with the bus's callback-fed queue).
 """
 
@@ -65,7 +65,7 @@ def _receive_bus(args: argparse.Namespace) -> dict[str, Any]:
     """Receive through ZenohCanBus.recv() until the stop frame; check order and data."""
     arrivals: list[tuple[float, float, int]] = []  # (arrival, sender timestamp, index)
     errors = 0
-    with ZenohCanBus(CHANNEL, express=args.express, receive_queue_size=0) as bus:
+    with ZenohCanBus(CHANNEL, express=args.express) as bus:
         print("READY", flush=True)
         expected = 0
         while True:
@@ -93,7 +93,8 @@ def _receive_fifo(args: argparse.Namespace) -> dict[str, Any]:
     arrivals: list[tuple[float, float, int]] = []
     errors = 0
     with open_session() as session:
-        sub = session.declare_subscriber(Keys(resolve_robot()).can_frames(CHANNEL), zenoh.handlers.FifoChannel(65536))
+        key = Keys(resolve_robot()).can_frames(CHANNEL)
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(65536))
         print("READY", flush=True)
         expected = 0
         for sample in sub:
@@ -227,8 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=50_000, help="frames in the burst test (default 50000)")
     p.add_argument("--rate", type=float, default=1000.0, help="paced rate of the latency test, Hz")
     p.add_argument("--duration", type=float, default=10.0, help="length of the latency test, s")
-    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=True,
-                   help="zenoh express flag on the publishers (default on)")
+    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
+                   help="zenoh express flag on the publishers (default off, like the bus)")
     p.add_argument("--handler", choices=["bus", "fifo"], default="bus",
                    help="receiver: ZenohCanBus.recv() (default) or a raw zenoh FifoChannel")
     p.add_argument("--only", choices=["burst", "latency"], help="run one test only")
@@ -258,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
             lat = r.get("lat_ms", {})
             lost = r["sent"] - r["received"]
             ok &= lost == 0 and r["errors"] == 0
-            print(f"latency : {r['received']}/{r['sent']} frames at {args.rate:.0f} Hz for {args.duration:.0f} s, "
-                  f"lost {lost}, sender late {r['sender_late']}")
+            print(f"latency : {r['received']}/{r['sent']} frames at {args.rate:.0f} Hz "
+                  f"for {args.duration:.0f} s, lost {lost}, sender late {r['sender_late']}")
             print(f"          one-way p50 {lat.get('p50', float('nan')):.3f} ms, "
                   f"p99 {lat.get('p99', float('nan')):.3f} ms, p99.9 {lat.get('p999', float('nan')):.3f} ms, "
                   f"max {lat.get('max', float('nan')):.3f} ms")

@@ -80,10 +80,12 @@ __all__ = [
 DEFAULT_CHANNEL = "vcan0"
 #: Frames held for a slow reader before new ones are dropped (and counted).
 DEFAULT_QUEUE_SIZE = 65_536
-#: ``express`` sends each frame in its own transport batch at once instead of letting zenoh
-#: coalesce it with the next ones. Measured by benchmarks/zenoh_can_bench.py on the 2-core dev
-#: machine; see DEFAULT_EXPRESS's use in ZenohCanBus.__init__ for the figures.
-DEFAULT_EXPRESS = True
+#: zenoh ``express`` (send each frame in its own transport batch at once) is off: zenoh's automatic
+#: batching only coalesces frames that are already queued, so it costs no latency at the stack's
+#: rates and triples throughput. Measured with benchmarks/zenoh_can_bench.py, 2-core dev machine,
+#: two processes: express on ~31k frames/s, p99 0.49-0.52 ms at 1 kHz; express off ~87k frames/s,
+#: p99 0.52-0.56 ms at 1 kHz.
+DEFAULT_EXPRESS = False
 
 WIRE_VERSION = 1
 _HEADER = struct.Struct("<BBBxIQId")
@@ -169,7 +171,8 @@ def encode_frame(msg: can.Message, sender_id: int, seq: int, timestamp: float) -
     problem = _frame_problem(flags, dlc, msg.arbitration_id, len(data))
     if problem:
         raise ValueError(f"cannot send {msg!r}: {problem}")
-    return _HEADER.pack(WIRE_VERSION, flags, dlc, msg.arbitration_id, sender_id, seq & _SEQ_MASK, timestamp) + data
+    header = _HEADER.pack(WIRE_VERSION, flags, dlc, msg.arbitration_id, sender_id, seq & _SEQ_MASK, timestamp)
+    return header + data
 
 
 def decode_frame(payload: bytes, channel: str | None = None) -> DecodedFrame:
@@ -276,7 +279,8 @@ class ZenohCanBus(can.BusABC):
     :param fd: advertise CAN FD (:attr:`protocol`); FD frames are carried either way.
     :param receive_queue_size: frames kept for a slow reader; beyond it new frames are dropped and
         counted in ``stats.rx_overruns``. 0 means unbounded (memory grows with the backlog).
-    :param express: zenoh ``express`` flag of the publisher (see :data:`DEFAULT_EXPRESS`).
+    :param express: zenoh ``express`` flag of the publisher (see :data:`DEFAULT_EXPRESS`; off by
+        default, which measured as fast in latency and three times the throughput).
     :param kwargs: other python-can settings (``bitrate``, ``single_handle``, ...) mean nothing on
         a software bus and are ignored.
     :raises ValueError: a bad channel, robot name or port.
@@ -340,17 +344,23 @@ class ZenohCanBus(can.BusABC):
             raise can.CanInitializationError(str(exc)) from exc
         # REMOTE on both ends: this session never delivers to itself; own frames are looped back
         # in send() (only when asked), everything else goes through the router, including other
-        # bus instances of this process (they have their own sessions).
-        self._subscriber = self._session.declare_subscriber(
-            self.key, self._on_sample, allowed_origin=zenoh.Locality.REMOTE
-        )
-        self._publisher = self._session.declare_publisher(
-            self.key,
-            encoding=_ENCODING,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            express=express,
-            allowed_destination=zenoh.Locality.REMOTE,
-        )
+        # bus instances of this process (they have their own sessions). The subscriber uses a
+        # plain callback (zenoh runs it in one Python thread, in arrival order): measured faster
+        # than a direct (indirect=False) callback, and unlike a FifoChannel it lets recv() wait
+        # with a timeout on our own queue instead of polling.
+        try:
+            self._subscriber = self._session.declare_subscriber(
+                self.key, self._on_sample, allowed_origin=zenoh.Locality.REMOTE
+            )
+            self._publisher = self._session.declare_publisher(
+                self.key,
+                encoding=_ENCODING,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=express,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+        except zenoh.ZError as exc:
+            raise can.CanInitializationError(f"cannot declare zenoh entities on {self.key}: {exc}") from exc
 
     # -- receive path -------------------------------------------------------------------------
 

@@ -1,0 +1,212 @@
+"""Zenoh stays on loopback: the configs of bridge.zenoh_session, and the sockets a live session opens.
+
+DESIGN §4: client mode to the stack's router on tcp/127.0.0.1:<port>, multicast scouting off;
+``ZENOH_CONFIG`` overrides the defaults. The live check reads the kernel's socket tables
+(/proc/self/net/{tcp,tcp6,udp,udp6}) for the sockets this process owns (/proc/self/fd) while a
+router, a client session and a zenoh CAN bus are open, and requires every one of them to be bound
+and connected to 127.0.0.1 only: no wildcard address, no IPv6 "::", no multicast group.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import re
+import socket
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from bridge.errors import ConfigError
+from bridge.zenoh_can import ZenohCanBus
+from bridge.zenoh_session import client_config, effective_config, open_session, router_config
+
+LOOPBACK = "127.0.0.1"
+
+
+def _endpoints(section: dict[str, Any]) -> list[str]:
+    """Endpoints of a connect/listen section: a list, or a dict per mode (router/peer/client)."""
+    eps = section.get("endpoints") or []
+    if isinstance(eps, dict):
+        return [e for per_mode in eps.values() for e in (per_mode or [])]
+    return list(eps)
+
+
+def _host(endpoint: str) -> str:
+    """``tcp/127.0.0.1:7447#meta`` -> ``127.0.0.1``; ``tcp/[::1]:7447`` -> ``::1``."""
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    _proto, _, address = locator.partition("/")
+    host = address.rsplit(":", 1)[0]
+    return host.strip("[]")
+
+
+def _assert_loopback_only(cfg: dict[str, Any]) -> None:
+    assert cfg["scouting"]["multicast"]["enabled"] is False
+    for section in ("connect", "listen"):
+        for ep in _endpoints(cfg[section]):
+            assert _host(ep) == LOOPBACK, f"{section} endpoint {ep} is not on {LOOPBACK}"
+
+
+@pytest.fixture(autouse=True)
+def _no_user_zenoh_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+
+
+def test_client_config_is_loopback_client_without_multicast() -> None:
+    cfg = effective_config(client_config(7447))
+    assert cfg["mode"] == "client"
+    assert _endpoints(cfg["connect"]) == ["tcp/127.0.0.1:7447"]
+    assert _endpoints(cfg["listen"]) == []  # a client listens nowhere (default would be tcp/[::]:0)
+    assert cfg["scouting"]["gossip"]["enabled"] is False
+    _assert_loopback_only(cfg)
+
+
+def test_router_config_listens_on_loopback_only() -> None:
+    cfg = effective_config(router_config(17447))
+    assert cfg["mode"] == "router"
+    assert _endpoints(cfg["listen"]) == ["tcp/127.0.0.1:17447"]
+    assert _endpoints(cfg["connect"]) == []
+    _assert_loopback_only(cfg)
+
+
+def test_port_comes_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CAWS_ZENOH_PORT", "23456")
+    assert _endpoints(effective_config(client_config())["connect"]) == ["tcp/127.0.0.1:23456"]
+    assert _endpoints(effective_config(router_config())["listen"]) == ["tcp/127.0.0.1:23456"]
+    monkeypatch.setenv("CAWS_ZENOH_PORT", "not-a-port")
+    with pytest.raises(ConfigError, match="CAWS_ZENOH_PORT"):
+        client_config()
+
+
+def test_zenoh_config_file_overrides_the_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "zenoh.json5"
+    path.write_text(
+        """{
+          // a user's multi-host deployment file (kept on loopback here)
+          mode: "peer",
+          connect: { endpoints: ["tcp/127.0.0.1:9"] },
+          listen: { endpoints: ["tcp/127.0.0.1:0"] },
+          scouting: { multicast: { enabled: false } },
+        }"""
+    )
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    client = effective_config(client_config(7447))
+    assert client["mode"] == "peer"  # the file wins over the stack's client default
+    assert _endpoints(client["connect"]) == ["tcp/127.0.0.1:9"]
+    assert _endpoints(client["listen"]) == ["tcp/127.0.0.1:0"]
+    router = effective_config(router_config(7447))
+    assert router["mode"] == "router"  # hosting a router still means router mode
+    assert _endpoints(router["connect"]) == ["tcp/127.0.0.1:9"]
+    _assert_loopback_only(client)
+
+
+def test_bad_zenoh_config_file_is_a_config_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ZENOH_CONFIG", str(tmp_path / "missing.json5"))
+    with pytest.raises(ConfigError, match="ZENOH_CONFIG"):
+        client_config()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    monkeypatch.setenv("ZENOH_CONFIG", str(bad))
+    with pytest.raises(ConfigError, match="cannot load zenoh config"):
+        router_config()
+
+
+# -- live sockets ----------------------------------------------------------------------------
+
+_TCP_STATES = {"01": "ESTABLISHED", "0A": "LISTEN", "06": "TIME_WAIT", "07": "CLOSE", "08": "CLOSE_WAIT"}
+
+
+@dataclass(frozen=True)
+class InetSocket:
+    table: str
+    local: tuple[str, int]
+    remote: tuple[str, int]
+    state: str
+
+    def __str__(self) -> str:
+        return f"{self.table} {self.local[0]}:{self.local[1]} -> {self.remote[0]}:{self.remote[1]} [{self.state}]"
+
+
+def _addr(hex_addr: str) -> tuple[str, int]:
+    """Decode /proc/net's ``0100007F:1D27`` (IPv4) or 32-hex-digit IPv6 address and port."""
+    host_hex, port_hex = hex_addr.split(":")
+    raw = bytes.fromhex(host_hex)
+    if len(raw) == 4:
+        host = socket.inet_ntop(socket.AF_INET, raw[::-1])
+    else:  # four 32-bit words, each in host (little-endian) byte order
+        words = struct.unpack("<4I", raw)
+        host = socket.inet_ntop(socket.AF_INET6, struct.pack(">4I", *words))
+    return host, int(port_hex, 16)
+
+
+def own_inet_sockets() -> list[InetSocket]:
+    """Every TCP/UDP socket (v4 and v6) that this process holds open."""
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        m = re.fullmatch(r"socket:\[(\d+)\]", target)
+        if m:
+            inodes.add(m.group(1))
+    found = []
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        path = Path(f"/proc/self/net/{table}")
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            f = line.split()
+            if len(f) > 9 and f[9] in inodes:
+                found.append(InetSocket(table, _addr(f[1]), _addr(f[2]), _TCP_STATES.get(f[3], f[3])))
+    return found
+
+
+def _is_loopback_v4(host: str) -> bool:
+    return host == LOOPBACK or host == "::ffff:127.0.0.1"
+
+
+def test_proc_parser_sees_a_known_socket() -> None:
+    """Guard against a vacuous live check: the parser must find a socket we just made."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((LOOPBACK, 0))
+        s.listen()
+        port = s.getsockname()[1]
+        mine = [x for x in own_inet_sockets() if x.local == (LOOPBACK, port)]
+        assert len(mine) == 1 and mine[0].state == "LISTEN" and mine[0].table == "tcp"
+
+
+@pytest.mark.integration
+def test_live_sessions_use_loopback_sockets_only(router_port: int) -> None:
+    with open_session() as session, ZenohCanBus(f"cfg{router_port}") as a, ZenohCanBus(f"cfg{router_port}") as b:
+        # Exercise the data path so every lazily opened socket exists.
+        assert a.wait_for_peers(10)
+        a.send(can.Message(arbitration_id=0x1, is_extended_id=False))
+        assert b.recv(timeout=10) is not None
+        session.put("caws/robot0/test/ping", b"x")
+        time.sleep(0.1)
+        sockets = own_inet_sockets()
+
+    assert sockets, "no inet sockets found: the check would be vacuous"
+    listening = [s for s in sockets if s.state == "LISTEN"]
+    assert [s.local for s in listening] == [(LOOPBACK, router_port)], [str(s) for s in sockets]
+    # three client sessions (session, a, b), each seen from both ends of its TCP connection
+    to_router = [s for s in sockets if s.state == "ESTABLISHED" and s.remote == (LOOPBACK, router_port)]
+    assert len(to_router) >= 3, [str(s) for s in sockets]
+
+    for s in sockets:
+        local_host, _ = s.local
+        remote_host, remote_port = s.remote
+        assert _is_loopback_v4(local_host), f"bound beyond loopback: {s}"
+        unconnected = remote_port == 0 and ipaddress.ip_address(remote_host).is_unspecified
+        assert unconnected or _is_loopback_v4(remote_host), f"connected beyond loopback: {s}"
+        if unconnected:
+            assert s.state in ("LISTEN", "CLOSE"), f"unexpected unconnected socket: {s}"
+        assert not ipaddress.ip_address(local_host).is_multicast, f"multicast socket: {s}"
+        assert s.table in ("tcp", "udp") or local_host == "::ffff:127.0.0.1", f"IPv6 socket: {s}"
+    assert not [s for s in sockets if s.table.startswith("udp")], "zenoh opened a UDP socket (scouting?)"
