@@ -1,0 +1,694 @@
+"""The VCU emulator's pure core: body twist in, limited ``WHEEL_CMD_*`` and ``VCU_STATUS`` frames out.
+
+:class:`VcuCore` reads no clock and does no I/O: every input carries its receive time and every call
+gets the current time ``t`` (s, any monotonic base, the same for all inputs). The real-time shell
+(:mod:`vcu.node`) and a lockstep benchmark run the very same code. One call is one cycle::
+
+    out = core.step(CommandInput(twists=..., estops=...), FeedbackInput(frames=..., tx_failed=...), t)
+    for msg in out.frames: bus.send(msg)        # report failures in the next call's tx_failed
+
+Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of :mod:`vcu.stages`:
+
+1. **Validate** each twist: non-finite or absurd (beyond twice a limit of the vehicle file) →
+   rejected, ``FAULT_CMD_INVALID`` (until the next valid twist), the last good command is kept.
+2. **Mode**: ``ESTOP`` (latched) > ``FAULT`` > ``INIT`` (no usable command yet) > ``TIMEOUT`` (the
+   command is older than ``cmd_timeout_s``) > ``ACTIVE``. In every mode but ACTIVE the target
+   speed is 0 and the steering is held, and the acceleration stage turns that into a ramp at
+   the acceleration limit.
+3. **Body limits**: S-AWS drops vy (flag); the yaw-rate limit scales the whole twist.
+4. **Kinematics** with the 180° flip and hold-heading at zero speed, and the **steering-limit
+   guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``).
+5. **Steering-rate limit** per wheel, then speed × cos(remaining angle error) (0 beyond 90°).
+6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
+7. **Acceleration limit**: one common fraction of the way for all wheels (see
+   :func:`vcu.stages.limit_accel` for why common).
+8. **Encode** with the COUNTER of the last frame *actually sent* + 1.
+
+Stages 5–8 work on raw DBC integers, starting from the raw values of the last frame of each wheel
+that was actually sent (a frame reported in ``tx_failed`` is rolled back: neither its values nor
+its COUNTER count), and with ``dt = min(t − t_sent, period)``. So every frame is within every limit
+relative to the previous frame on the bus, both per frame (``limit × period``) and per elapsed
+time (``limit × Δt``), whatever the timing of the calls. See ``vcu/__init__.py`` for the decisions
+on feedback faults, E-stop frames and event-triggered frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+from types import MappingProxyType
+
+import can
+
+from bridge.can_codec import (
+    ESTOP,
+    VCU_STATUS,
+    WHEEL_CMD,
+    WHEEL_FB,
+    CanCodec,
+    ChecksumError,
+    CodecError,
+    CounterError,
+    FrameReceiver,
+)
+from bridge.errors import ConfigError
+from bridge.vehicle import Vehicle
+from vcu import stages
+from vcu.stages import CommandBounds, RawLimits
+
+__all__ = [
+    "DEFAULT_CMD_TIMEOUT_S",
+    "DEFAULT_PERIOD_S",
+    "FAULT_NAMES",
+    "LIMIT_NAMES",
+    "STATE_FAULTS",
+    "CommandInput",
+    "EstopRequest",
+    "FeedbackInput",
+    "Mode",
+    "RxFrame",
+    "StepOutput",
+    "TwistCommand",
+    "VcuConfig",
+    "VcuCore",
+    "VcuStatus",
+    "WheelOutput",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PERIOD_S = 0.02  #: 50 Hz, the DBC's GenMsgCycleTime of WHEEL_CMD_* and VCU_STATUS
+DEFAULT_CMD_TIMEOUT_S = 0.3  #: 3 follower periods (DESIGN §6)
+#: ``CMD_AGE`` saturates here (ms); it also means "never received".
+CMD_AGE_MAX_MS = 10_000
+#: WHEEL_FB FAULT values that stop the vehicle (the module itself says it cannot steer or drive).
+#: CMD_TIMEOUT / CMD_INVALID are about our frames (expected at start-up) and are only counted.
+WHEEL_FAULTS_STOPPING = frozenset({"STEER_FAULT", "DRIVE_FAULT"})
+#: Repeated warnings of one kind are logged at most once per this many seconds (core time).
+LOG_BURST_S = 5.0
+
+#: Keys of :attr:`VcuStatus.limits` (zenoh status); the CAN flag each maps to is in ``_CAN_LIMIT``.
+LIMIT_NAMES = ("steer_angle", "steer_rate", "wheel_speed", "wheel_accel", "yaw_rate", "vy_dropped")
+#: Keys of :attr:`VcuStatus.faults`.
+FAULT_NAMES = ("cmd_invalid", "fb_crc", "fb_counter", "fb_stale", "fb_wheel_fault", "can_tx")
+# CAN has four LIMIT bits: S-AWS's dropped vy is a steering-geometry limit and the yaw-rate limit
+# slows the wheels, so they are reported on the nearest bit rather than hidden from CAN listeners.
+_CAN_LIMIT = {
+    "LIMIT_STEER_ANGLE": ("steer_angle", "vy_dropped"),
+    "LIMIT_STEER_RATE": ("steer_rate",),
+    "LIMIT_WHEEL_SPEED": ("wheel_speed", "yaw_rate"),
+    "LIMIT_WHEEL_ACCEL": ("wheel_accel",),
+}
+_CAN_FAULT = {
+    "FAULT_CMD_INVALID": "cmd_invalid",
+    "FAULT_FB_CRC": "fb_crc",
+    "FAULT_FB_COUNTER": "fb_counter",
+    "FAULT_FB_STALE": "fb_stale",
+    "FAULT_CAN_TX": "can_tx",
+}
+#: Faults that describe a state (reported as they are now); the others are events since the last
+#: report ("since the last VCU_STATUS", DBC comments).
+STATE_FAULTS = frozenset({"cmd_invalid", "fb_stale", "fb_wheel_fault"})
+
+
+class Mode(IntEnum):
+    """``VCU_STATUS.MODE`` (the DBC's ``VAL_`` table)."""
+
+    INIT = 0
+    ACTIVE = 1
+    TIMEOUT = 2
+    ESTOP = 3
+    FAULT = 4
+
+
+# --------------------------------------------------------------------------------------------------
+# Inputs and outputs
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class TwistCommand:
+    """A body-twist command as received (not yet validated: may be NaN or absurd)."""
+
+    vx: float  #: m/s, body frame, forward +
+    vy: float  #: m/s, body frame, left +
+    wz: float  #: rad/s, counter-clockwise +
+    t: float  #: s, receive time (core time base)
+
+
+@dataclass(frozen=True, slots=True)
+class EstopRequest:
+    """An E-stop request from zenoh (``caws.estop/1``); CAN ``ESTOP`` frames come as raw frames."""
+
+    engage: bool  #: True = engage (latch), False = clear
+    t: float  #: s, receive time
+    source: str = "zenoh"
+
+
+@dataclass(frozen=True, slots=True)
+class CommandInput:
+    """Commands received since the previous step, oldest first."""
+
+    twists: tuple[TwistCommand, ...] = ()
+    estops: tuple[EstopRequest, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class RxFrame:
+    """A CAN frame as received from the bus, with its receive time (core time base)."""
+
+    msg: can.Message
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackInput:
+    """What came back from the bus since the previous step.
+
+    :ivar frames: received frames, oldest first (WHEEL_FB_*, ESTOP; anything else is counted).
+    :ivar tx_failed: names of frames returned by the *previous* step that could not be sent.
+    """
+
+    frames: tuple[RxFrame, ...] = ()
+    tx_failed: frozenset[str] = frozenset()
+
+
+@dataclass(frozen=True, slots=True)
+class WheelOutput:
+    """One wheel's set-point as put in its frame."""
+
+    name: str  #: wheel name (FL, FR, RL, RR)
+    steer: float  #: rad
+    speed: float  #: m/s, signed contact speed along the heading
+    enable: bool
+    steer_raw: int  #: STEER_ANGLE in raw DBC units (0.01°)
+    speed_raw: int  #: WHEEL_SPEED in raw DBC units (0.001 m/s)
+
+
+@dataclass(frozen=True, slots=True)
+class VcuStatus:
+    """The VCU's state after one step (what ``caws/<robot>/vcu/status`` publishes).
+
+    :ivar mode: the mode this step ran in.
+    :ivar limits: :data:`LIMIT_NAMES` → whether the limit acted *this step*.
+    :ivar faults: :data:`FAULT_NAMES` → state faults as they are now, event faults if they
+        happened this step.
+    :ivar cmd_age_s: s since the last accepted twist was received; None if none ever was.
+    :ivar counters: cumulative counts (commands, frames, errors).
+    :ivar wheels: the set-points of this step's frames (vehicle order); the last sent values
+        when this step sent no wheel frame.
+    :ivar t: s, the step time.
+    """
+
+    mode: Mode
+    limits: Mapping[str, bool]
+    faults: Mapping[str, bool]
+    cmd_age_s: float | None
+    counters: Mapping[str, int]
+    wheels: tuple[WheelOutput, ...]
+    t: float
+
+    def to_message(self) -> dict[str, object]:
+        """The fields of a ``caws.vcu_status/1`` message (``Outbox.make(**status.to_message())``)."""
+        return {
+            "mode": self.mode.name,
+            "limits": dict(self.limits),
+            "faults": dict(self.faults),
+            "cmd_age_s": self.cmd_age_s,
+            "counters": dict(self.counters),
+            "wheels": [
+                {"name": w.name, "steer": w.steer, "speed": w.speed, "enable": w.enable} for w in self.wheels
+            ],
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    """Frames to send this cycle (WHEEL_CMD FL, FR, RL, RR, then VCU_STATUS) and the status."""
+
+    frames: tuple[can.Message, ...]
+    status: VcuStatus
+
+
+@dataclass(frozen=True, slots=True)
+class VcuConfig:
+    """Tunables of the VCU core.
+
+    :ivar period_s: nominal cycle (s); the per-frame limits are ``limit × period`` at most.
+    :ivar cmd_timeout_s: a twist older than this stops the vehicle (TIMEOUT).
+    :ivar expect_feedback: WHEEL_FB frames are expected: once a wheel's feedback has been seen,
+        losing it (stale, bad counter history) or a STEER/DRIVE fault → MODE FAULT. False
+        (``--no-feedback``): feedback is reported but never stops the vehicle.
+    :ivar bound_factor: commands beyond this many times a vehicle limit are rejected as invalid.
+    """
+
+    period_s: float = DEFAULT_PERIOD_S
+    cmd_timeout_s: float = DEFAULT_CMD_TIMEOUT_S
+    expect_feedback: bool = True
+    bound_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_s) and 0.0005 <= self.period_s <= 1.0):
+            raise ConfigError(f"VCU period must be in 0.5 ms .. 1 s, got {self.period_s!r} s")
+        if not (math.isfinite(self.cmd_timeout_s) and self.cmd_timeout_s > 0.0):
+            raise ConfigError(f"command timeout must be > 0 s, got {self.cmd_timeout_s!r}")
+        if not (math.isfinite(self.bound_factor) and self.bound_factor >= 1.0):
+            raise ConfigError(f"bound factor must be >= 1, got {self.bound_factor!r}")
+
+
+@dataclass(slots=True)
+class _Sent:
+    """The last frame of one wheel that was actually sent (the reference of every limit)."""
+
+    steer_raw: int
+    speed_raw: int
+    t: float | None  # None: nothing sent yet (the first frame may use one full period)
+    counter: int  # COUNTER of the next frame
+
+
+@dataclass(slots=True)
+class _Pending:
+    """Frames returned by the last step, not yet confirmed sent."""
+
+    wheels: dict[int, _Sent] = field(default_factory=dict)  # vehicle index → state if sent
+    status_counter: int | None = None
+    status_events: dict[str, bool] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------------
+# The core
+# --------------------------------------------------------------------------------------------------
+
+
+class VcuCore:
+    """Deterministic VCU: see the module docstring for the pipeline.
+
+    :param vehicle: the vehicle (wheels FL, FR, RL, RR; any order in the file).
+    :param config: :class:`VcuConfig`.
+    :param codec: the DBC codec (default: the shipped DBC). The core sets COUNTER itself.
+    :raises ConfigError: a vehicle the DBC cannot carry.
+    """
+
+    def __init__(self, vehicle: Vehicle, config: VcuConfig | None = None, codec: CanCodec | None = None) -> None:
+        self.vehicle = vehicle
+        self.config = config or VcuConfig()
+        self.codec = codec or CanCodec()
+        self.limits = RawLimits.from_vehicle(vehicle, self.codec)
+        self.bounds = CommandBounds.for_vehicle(vehicle, self.config.bound_factor)
+        self._names = vehicle.wheel_names
+        self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
+        self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
+        self._cmd_index = {n: i for i, n in enumerate(self._cmd_names)}
+        self.receiver = FrameReceiver(self.codec, [*self._fb_names, ESTOP])
+        self._estop_id = self.codec.message_id(ESTOP)
+        self._counter_mask = 0xF
+        # Start at 0 (or the nearest angle inside the limits), speed 0.
+        self._sent = [
+            _Sent(min(max(0, lo), hi), 0, None, 0)
+            for lo, hi in zip(self.limits.angle_lo, self.limits.angle_hi, strict=True)
+        ]
+        self._status_counter = 0
+        self._pending = _Pending()
+        self._last_twist: TwistCommand | None = None  # last accepted (valid) twist
+        self._cmd_invalid = False
+        self._release_t = -math.inf  # twists received at or before this are not obeyed
+        self._estop = False
+        self._fault = False
+        self._t: float | None = None
+        self._mode_now = Mode.INIT
+        self._log_state: dict[str, tuple[float, int]] = {}
+        self._targets_memo: tuple[tuple[float, float, float, tuple[int, ...]], stages.WheelTargets] | None = None
+        self._events = dict.fromkeys(FAULT_NAMES, False)  # event faults since the last VCU_STATUS
+        self._limits_acc = dict.fromkeys(LIMIT_NAMES, False)  # limits since the last VCU_STATUS
+        self._wheels_out: tuple[WheelOutput, ...] = self._wheel_outputs(
+            [s.steer_raw for s in self._sent], [0] * len(self._sent), False
+        )
+        self._n: dict[str, int] = dict.fromkeys(
+            (
+                "steps",
+                "twists_accepted",
+                "twists_rejected",
+                "estop_engaged",
+                "estop_cleared",
+                "estop_ignored",
+                "frames_encoded",
+                "tx_failed",
+                "encode_errors",
+                "time_backwards",
+            ),
+            0,
+        )
+
+    # ---- public state ----------------------------------------------------------------------
+
+    @property
+    def mode(self) -> Mode:
+        """The mode of the last step (INIT before the first)."""
+        return self._mode_now
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Cumulative counts of the core and of its CAN receiver (``rx_*``)."""
+        rx = self.receiver.stats
+        return {
+            **self._n,
+            "rx_accepted": rx.accepted,
+            "rx_ignored": rx.ignored,
+            "rx_unknown": rx.unknown,
+            "rx_dlc": rx.dlc,
+            "rx_checksum": rx.checksum,
+            "rx_counter_repeated": rx.counter_repeated,
+            "rx_counter_skipped": rx.counter_skipped,
+            "rx_range": rx.range,
+        }
+
+    # ---- the cycle -------------------------------------------------------------------------
+
+    def step(
+        self, command: CommandInput | None, feedback: FeedbackInput | None, t: float, *, cyclic: bool = True
+    ) -> StepOutput:
+        """Run one cycle at time ``t``.
+
+        :param command: twists and zenoh E-stop requests received since the last step.
+        :param feedback: CAN frames received since the last step, and which of the last step's
+            frames failed to send.
+        :param t: s, now (same base as the inputs' receive times; must not go backwards — if it
+            does, the step allows no change at all).
+        :param cyclic: True for the fixed cycle (wheel frames and VCU_STATUS). False for an
+            event-triggered step on a fresh command: wheel frames only, and only if a set-point
+            changed (the limits hold all the same: they use the time since the last frame).
+        """
+        command = command or CommandInput()
+        feedback = feedback or FeedbackInput()
+        if self._t is not None and t < self._t:
+            self._n["time_backwards"] += 1
+            self._warn("time", self._t, "step time went backwards (%.6f < %.6f): no change allowed", t, self._t)
+            t = self._t
+        self._t = t
+        self._n["steps"] += 1
+
+        self._commit(feedback.tx_failed)
+        step_faults = dict.fromkeys(FAULT_NAMES, False)
+        if feedback.tx_failed:
+            step_faults["can_tx"] = True
+        estops = self._receive_frames(feedback.frames, step_faults)
+        estops.extend(command.estops)
+        estops.sort(key=lambda e: e.t)  # stable: zenoh and CAN requests in arrival order
+        for req in estops:
+            self._apply_estop(req)
+        for twist in command.twists:
+            self._accept_twist(twist)
+        step_faults["cmd_invalid"] = self._cmd_invalid
+
+        # ---- mode
+        fb_stale, fb_invalid, wheel_fault = self._feedback_health(t)
+        step_faults["fb_stale"] = fb_stale
+        step_faults["fb_wheel_fault"] = wheel_fault
+        fault = self.config.expect_feedback and (fb_invalid or wheel_fault)
+        if self._fault and not fault:
+            self._release_t = t  # recovered: obey only twists received from now on
+            log.info("feedback fault cleared; waiting for a fresh command")
+        elif fault and not self._fault:
+            log.warning("feedback fault: stopping (stale=%s invalid=%s wheel=%s)", fb_stale, fb_invalid, wheel_fault)
+        self._fault = fault
+        mode = self._mode(t)
+        self._mode_now = mode
+
+        # ---- targets
+        limits = dict.fromkeys(LIMIT_NAMES, False)
+        last_steer = [s.steer_raw for s in self._sent]
+        last_speed = [s.speed_raw for s in self._sent]
+        if mode is Mode.ACTIVE:
+            assert self._last_twist is not None
+            tw = self._last_twist
+            body = stages.body_limits(self.vehicle, tw.vx, tw.vy, tw.wz)
+            limits["vy_dropped"] = body.vy_dropped
+            limits["yaw_rate"] = body.yaw_limited
+            key = (body.vx, body.vy, body.wz, tuple(last_steer))
+            if self._targets_memo is not None and self._targets_memo[0] == key:
+                tg = self._targets_memo[1]  # steady state: same twist, same angles (saves ~1/4 step)
+            else:
+                prev = [self.limits.angle_rad(r) for r in last_steer]
+                tg = stages.wheel_targets(self.vehicle, body.vx, body.vy, body.wz, prev)
+                self._targets_memo = (key, tg)
+            limits["steer_angle"] = any(tg.infeasible)
+            steer_target = stages.quantise_steer(tg.steer, self.limits)
+            speed_wanted = tg.speed
+        else:
+            steer_target = tuple(last_steer)
+            if mode is Mode.INIT:
+                steer_target = self._measured_steer(t, steer_target)
+            speed_wanted = (0.0,) * len(last_steer)
+
+        # ---- rate, alignment, speed, acceleration (raw units, from the last frame sent)
+        dts = [self._dt(s, t) for s in self._sent]
+        steer_new, limits["steer_rate"] = stages.limit_steer_rate(
+            steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts]
+        )
+        speed_aligned = stages.align_speed(speed_wanted, steer_target, steer_new, self.limits)
+        speed_target, limits["wheel_speed"] = stages.desaturate(speed_aligned, self.limits)
+        speed_new, limits["wheel_accel"] = stages.limit_accel(
+            speed_target, last_speed, [self.limits.speed_step(dt) for dt in dts]
+        )
+        enable = mode is Mode.ACTIVE or any(v != 0 for v in speed_new)
+
+        # ---- frames
+        changed = steer_new != tuple(last_steer) or speed_new != tuple(last_speed)
+        frames: list[can.Message] = []
+        if cyclic or changed:
+            frames.extend(self._encode_wheels(steer_new, speed_new, enable, t, step_faults))
+            self._wheels_out = self._wheel_outputs(steer_new, speed_new, enable)
+        for k, v in limits.items():
+            self._limits_acc[k] = self._limits_acc[k] or v
+        for k in FAULT_NAMES:
+            if k not in STATE_FAULTS and step_faults[k]:
+                self._events[k] = True
+        if cyclic:
+            status_frame = self._encode_status(mode, t, step_faults)
+            if status_frame is not None:
+                frames.append(status_frame)
+        status = VcuStatus(
+            mode=mode,
+            limits=MappingProxyType(limits),
+            faults=MappingProxyType(step_faults),
+            cmd_age_s=self._cmd_age(t),
+            counters=MappingProxyType(self.counters),
+            wheels=self._wheels_out,
+            t=t,
+        )
+        return StepOutput(tuple(frames), status)
+
+    # ---- commands --------------------------------------------------------------------------
+
+    def _accept_twist(self, twist: TwistCommand) -> None:
+        reason = stages.validate_twist(self.vehicle, self.bounds, twist.vx, twist.vy, twist.wz)
+        if reason is not None:
+            self._n["twists_rejected"] += 1
+            self._warn("twist", twist.t, "rejected body twist: %s (keeping the last valid command)", reason)
+            self._cmd_invalid = True
+            return
+        self._n["twists_accepted"] += 1
+        self._cmd_invalid = False
+        if self._last_twist is None or twist.t >= self._last_twist.t:
+            self._last_twist = twist
+
+    def _warn(self, key: str, t: float, fmt: str, *args: object) -> None:
+        """Log at most once per :data:`LOG_BURST_S` of core time per ``key`` (a flood of bad input
+        must stay visible without drowning the log), with the count suppressed since."""
+        last, suppressed = self._log_state.get(key, (-math.inf, 0))
+        if t - last < LOG_BURST_S:
+            self._log_state[key] = (last, suppressed + 1)
+            return
+        if suppressed:
+            fmt += " (%d similar not logged)"
+            args = (*args, suppressed)
+        self._log_state[key] = (t, 0)
+        log.warning(fmt, *args)
+
+    def _apply_estop(self, req: EstopRequest) -> None:
+        if req.engage:
+            self._n["estop_engaged"] += 1
+            if not self._estop:
+                log.warning("E-stop engaged (%s)", req.source)
+            self._estop = True
+        else:
+            self._n["estop_cleared"] += 1
+            if self._estop:
+                log.warning("E-stop cleared (%s); waiting for a fresh command", req.source)
+                self._estop = False
+                self._release_t = req.t
+
+    def _receive_frames(self, frames: tuple[RxFrame, ...], faults: dict[str, bool]) -> list[EstopRequest]:
+        """Check every frame; bad ones are counted and dropped. Returns the E-stop requests.
+
+        ESTOP frames: ENGAGE is honoured even with a bad COUNTER (a repeated or replayed stop can
+        only stop the robot). CLEAR only in sequence on a live stream: with a good COUNTER *and*
+        after another valid ESTOP frame within the stream's timeout — the receiver accepts any
+        COUNTER as the first frame after silence, so a lone replayed CLEAR would pass the counter
+        check alone. (A sender repeats its request every 100 ms, DBC; its second CLEAR clears.)
+        A bad CRC means the REQUEST bits cannot be trusted at all: dropped.
+        """
+        estops: list[EstopRequest] = []
+        estop_id = self._estop_id
+        for rx in frames:
+            live = rx.msg.arbitration_id == estop_id and not self.receiver.stale(ESTOP, rx.t)
+            try:
+                frame = self.receiver.receive(rx.msg, rx.t)
+            except CounterError as exc:
+                if exc.message == ESTOP:
+                    if exc.frame["REQUEST"] == "ENGAGE":
+                        estops.append(EstopRequest(True, rx.t, "CAN (counter error)"))
+                    else:
+                        self._n["estop_ignored"] += 1
+                else:
+                    faults["fb_counter"] = True
+                continue
+            except ChecksumError as exc:
+                if exc.message in self._fb_names:
+                    faults["fb_crc"] = True
+                continue
+            except CodecError:
+                continue  # unknown ID, DLC, range: counted by the receiver
+            if frame is None or frame.name != ESTOP:
+                continue
+            request = frame["REQUEST"]
+            if request == "ENGAGE" or (request == "CLEAR" and live):
+                estops.append(EstopRequest(request == "ENGAGE", rx.t, "CAN"))
+            else:
+                self._n["estop_ignored"] += 1  # NONE is invalid by the DBC; a lone CLEAR, see above
+        return estops
+
+    def _feedback_health(self, t: float) -> tuple[bool, bool, bool]:
+        """(stale, invalid, stopping wheel fault) over the wheels whose feedback was ever seen.
+
+        A wheel never heard from counts as none of these: before the first feedback frame (or
+        with no wheel modules at all) the VCU runs; losing feedback it had is what is a fault.
+        """
+        stale = invalid = wheel_fault = False
+        rx = self.receiver
+        for name in self._fb_names:
+            latest = rx.latest(name)
+            if latest is None:
+                continue
+            is_stale = rx.stale(name, t)
+            stale = stale or is_stale
+            invalid = invalid or not rx.valid(name, t)
+            if not is_stale and latest["FAULT"] in WHEEL_FAULTS_STOPPING:
+                wheel_fault = True
+        if not self.config.expect_feedback:
+            stale = False
+        return stale, invalid, wheel_fault
+
+    def _measured_steer(self, t: float, held: tuple[int, ...]) -> tuple[int, ...]:
+        """INIT: steer toward the measured angles (rate-limited later), so the first ACTIVE frame
+        starts where the wheels really are instead of stepping them to our start value."""
+        out = list(held)
+        for i, name in enumerate(self._fb_names):
+            if self.receiver.valid(name, t):
+                latest = self.receiver.latest(name)
+                assert latest is not None
+                deg = float(latest["STEER_ANGLE"])
+                raw = round(deg / self.limits.angle_res_deg)
+                out[i] = min(max(raw, self.limits.angle_lo[i]), self.limits.angle_hi[i])
+        return tuple(out)
+
+    def _mode(self, t: float) -> Mode:
+        if self._estop:
+            return Mode.ESTOP
+        if self._fault:
+            return Mode.FAULT
+        tw = self._last_twist
+        if tw is None or tw.t <= self._release_t:
+            return Mode.INIT
+        if t - tw.t > self.config.cmd_timeout_s:
+            return Mode.TIMEOUT
+        return Mode.ACTIVE
+
+    def _cmd_age(self, t: float) -> float | None:
+        tw = self._last_twist
+        return None if tw is None else max(0.0, t - tw.t)
+
+    def _dt(self, sent: _Sent, t: float) -> float:
+        if sent.t is None:
+            return self.config.period_s
+        return max(0.0, min(t - sent.t, self.config.period_s))
+
+    # ---- transmit bookkeeping --------------------------------------------------------------
+
+    def _commit(self, failed: frozenset[str]) -> None:
+        """Make the last step's frames the reference, except those that failed to send."""
+        pending = self._pending
+        for i, state in pending.wheels.items():
+            name = self._cmd_names[i]
+            if name in failed:
+                self._n["tx_failed"] += 1
+            else:
+                self._sent[i] = state
+        if pending.status_counter is not None:
+            if VCU_STATUS in failed:
+                self._n["tx_failed"] += 1
+                # The report did not go out: its events are still unreported.
+                for k, v in pending.status_events.items():
+                    self._events[k] = self._events[k] or v
+            else:
+                self._status_counter = (pending.status_counter + 1) & self._counter_mask
+        unknown = failed - {*self._cmd_names, VCU_STATUS}
+        if unknown:
+            log.debug("tx_failed names not sent by the last step: %s", sorted(unknown))
+        self._pending = _Pending()
+
+    def _encode_wheels(
+        self, steer: tuple[int, ...], speed: tuple[int, ...], enable: bool, t: float, faults: dict[str, bool]
+    ) -> list[can.Message]:
+        out = []
+        res_a, res_s = self.limits.angle_res_deg, self.limits.speed_res
+        for i, name in enumerate(self._cmd_names):
+            counter = self._sent[i].counter
+            try:
+                msg = self.codec.encode(
+                    name,
+                    {"STEER_ANGLE": steer[i] * res_a, "WHEEL_SPEED": speed[i] * res_s, "ENABLE": int(enable)},
+                    counter=counter,
+                    timestamp=t,
+                )
+            except CodecError as exc:  # cannot happen with in-range raw values; never crash the loop
+                self._n["encode_errors"] += 1
+                faults["can_tx"] = True
+                log.error("cannot encode %s: %s (frame not sent)", name, exc)
+                continue
+            self._n["frames_encoded"] += 1
+            self._pending.wheels[i] = _Sent(steer[i], speed[i], t, (counter + 1) & self._counter_mask)
+            out.append(msg)
+        return out
+
+    def _encode_status(self, mode: Mode, t: float, faults: dict[str, bool]) -> can.Message | None:
+        signals: dict[str, int] = {"MODE": int(mode)}
+        for flag, names in _CAN_LIMIT.items():
+            signals[flag] = int(any(self._limits_acc[n] for n in names))
+        for flag, name in _CAN_FAULT.items():
+            value = faults[name] if name in STATE_FAULTS else self._events[name] or faults[name]
+            signals[flag] = int(value)
+        age = self._cmd_age(t)
+        signals["CMD_AGE"] = CMD_AGE_MAX_MS if age is None else min(int(age * 1000.0), CMD_AGE_MAX_MS)
+        try:
+            msg = self.codec.encode(VCU_STATUS, signals, counter=self._status_counter, timestamp=t)
+        except CodecError as exc:
+            self._n["encode_errors"] += 1
+            log.error("cannot encode %s: %s", VCU_STATUS, exc)
+            return None
+        self._n["frames_encoded"] += 1
+        self._pending.status_counter = self._status_counter
+        self._pending.status_events = dict(self._events)
+        self._events = dict.fromkeys(FAULT_NAMES, False)
+        self._limits_acc = dict.fromkeys(LIMIT_NAMES, False)
+        return msg
+
+    def _wheel_outputs(self, steer: Sequence[int], speed: Sequence[int], enable: bool) -> tuple[WheelOutput, ...]:
+        res_s = self.limits.speed_res
+        return tuple(
+            WheelOutput(name, self.limits.angle_rad(a), round(v * res_s, 6), enable, a, v)
+            for name, a, v in zip(self._names, steer, speed, strict=True)
+        )
