@@ -1,0 +1,277 @@
+"""The closed loop in **real time** through the real process set (zenoh + CAN).
+
+Starts the router and the nodes (sim, vcu, follower, and the planner when a goal is given) as OS
+processes, hands them a trajectory (or a goal for the planner), and records what a user would see:
+the pose stream, the follower's status and commands, and every frame on the CAN bus (checked
+against the vehicle's limits as it arrives, optionally written as a candump log). The result has
+the same shape as a lockstep run, so both can be compared and scored with :mod:`sim.metrics`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from bridge.can_codec import WHEEL_FB, CanCodec
+from bridge.errors import StackError
+from bridge.launch import NODES, LaunchConfig, Launcher
+from bridge.messages import Inbox, Outbox
+from bridge.vehicle import Vehicle
+from sim.bus_check import LimitChecker
+from sim.closed_loop import violation_counts
+from sim.metrics import RunRecord
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RealtimeResult:
+    """What a real-time run recorded."""
+
+    record: RunRecord
+    trajectory: dict[str, Any] | None  #: the caws.trajectory/1 document followed
+    follower_state: str
+    follower_reason: str
+    solve_ms: list[float]
+    bus_violations: dict[str, int]
+    peak_steer_fraction: float
+    frames: int
+    wall_time_s: float
+    bus_time_tolerance_s: float
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def limit_violations(self) -> int:
+        return int(sum(self.bus_violations.values()))
+
+
+class _Recorder:
+    """Collects pose, status and CAN traffic from zenoh/python-can threads (thread-safe)."""
+
+    def __init__(self, vehicle: Vehicle, checker: LimitChecker, log_file: IO[str] | None, channel: str) -> None:
+        self.lock = threading.Lock()
+        self.vehicle = vehicle
+        self.checker = checker
+        self.log_file = log_file
+        self.channel = channel
+        self.codec = CanCodec()
+        self.poses: list[dict[str, Any]] = []
+        self.statuses: list[dict[str, Any]] = []
+        self.trajectories: list[dict[str, Any]] = []
+        self.frames = 0
+        self.fb_ids = {self.codec.message_id(WHEEL_FB[w.name]): i for i, w in enumerate(vehicle.wheels)}
+        self.wheel_steer = [0.0] * vehicle.n_wheels
+        self.wheel_speed = [0.0] * vehicle.n_wheels
+        self.pose_in = Inbox("caws.pose/1", "pose")
+        self.status_in = Inbox("caws.follower_status/1", "follower/status")
+        self.traj_in = Inbox("caws.trajectory/1", "planner/trajectory")
+
+    def on_frame(self, msg: Any) -> None:
+        from bridge.dump import format_candump
+
+        with self.lock:
+            self.frames += 1
+            self.checker.add(msg, msg.timestamp)
+            idx = self.fb_ids.get(msg.arbitration_id)
+            if idx is not None:
+                try:
+                    sig = self.codec.decode(msg).signals
+                    self.wheel_steer[idx] = math.radians(float(sig["STEER_ANGLE"]))
+                    self.wheel_speed[idx] = float(sig["WHEEL_SPEED"])
+                except Exception:
+                    pass
+            if self.log_file is not None:
+                self.log_file.write(format_candump(msg, self.channel) + "\n")
+
+    def on_pose(self, sample: Any) -> None:
+        msg = self.pose_in.decode(sample.payload.to_bytes())
+        if msg is not None:
+            with self.lock:
+                msg["_steer"] = list(self.wheel_steer)
+                msg["_speed"] = list(self.wheel_speed)
+                self.poses.append(msg)
+
+    def on_status(self, sample: Any) -> None:
+        msg = self.status_in.decode(sample.payload.to_bytes())
+        if msg is not None:
+            with self.lock:
+                self.statuses.append(msg)
+
+    def on_trajectory(self, sample: Any) -> None:
+        msg = self.traj_in.decode(sample.payload.to_bytes())
+        if msg is not None:
+            with self.lock:
+                self.trajectories.append(msg)
+
+
+def _bus_pump(bus: Any, rec: _Recorder, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            msg = bus.recv(timeout=0.2)
+        except Exception as exc:
+            log.warning("CAN receive failed: %s", exc)
+            continue
+        if msg is not None:
+            rec.on_frame(msg)
+
+
+def run_realtime(
+    vehicle: Vehicle,
+    *,
+    trajectory: dict[str, Any] | None = None,
+    goal: tuple[float, float, float] | None = None,
+    method: str = "c-aws",
+    start_pose: tuple[float, float, float],
+    can: str = "zenoh:vcan0",
+    vehicle_arg: str | None = None,
+    map_path: str | None = None,
+    robot: str = "robot0",
+    zenoh_port: int | None = None,
+    timeout_s: float = 180.0,
+    candump_path: str | Path | None = None,
+    on_progress: Callable[[dict[str, Any], dict[str, Any] | None], None] | None = None,
+    output: IO[str] | None = None,
+    bus_time_tolerance_s: float = 0.005,
+) -> RealtimeResult:
+    """Run the process set on ``can`` and follow ``trajectory`` (or plan to ``goal`` first).
+
+    :param vehicle: the vehicle (for the bus checker and the record).
+    :param vehicle_arg: what to pass the nodes as ``--vehicle`` (default: the vehicle's file).
+    :param on_progress: called about every 0.2 s with the latest follower status and pose.
+    :raises StackError: nodes not ready, no trajectory, or the run timed out.
+    """
+    if (trajectory is None) == (goal is None):
+        raise ValueError("give exactly one of trajectory or goal")
+    from bridge.canbus import open_bus
+    from bridge.zenoh_session import resolve_port
+
+    port = resolve_port(zenoh_port)
+    names = ["sim", "vcu", "follower"] + (["planner"] if goal is not None else [])
+    x0, y0, th0 = start_pose
+    cfg = LaunchConfig(
+        nodes=[NODES[n] for n in names], can=can, vehicle=vehicle_arg or vehicle.source, map=map_path,
+        robot=robot, zenoh_port=port, output=output,
+        node_args={"sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))]},
+    )
+    checker = LimitChecker(vehicle.source or vehicle.name, time_tolerance_s=bus_time_tolerance_s)
+    log_file = open(candump_path, "w", encoding="utf-8") if candump_path else None  # noqa: SIM115
+    channel = can.split(":", 1)[1] if ":" in can else can
+    rec = _Recorder(vehicle, checker, log_file, channel)
+    stop = threading.Event()
+    wall0 = time.monotonic()
+    try:
+        with Launcher(cfg) as launcher:
+            keys = launcher.keys
+            session = launcher.session
+            bus_kwargs = {"zenoh_port": port, "robot": robot} if can.startswith("zenoh:") else {}
+            bus = open_bus(can, **bus_kwargs)
+            pump = threading.Thread(target=_bus_pump, args=(bus, rec, stop), daemon=True)
+            pump.start()
+            subs = [
+                session.declare_subscriber(keys.pose, rec.on_pose),
+                session.declare_subscriber(keys.follower_status, rec.on_status),
+                session.declare_subscriber(keys.trajectory, rec.on_trajectory),
+            ]
+            try:
+                launcher.start_all()
+                launcher.wait_ready(120.0)
+                _wait(lambda: bool(rec.poses), 30.0, "no pose from the sim")
+                if trajectory is not None:
+                    session.put(keys.trajectory, _encode_trajectory(trajectory))
+                else:
+                    gx, gy, gyaw = goal  # type: ignore[misc]
+                    session.put(keys.goal, Outbox("caws.goal/1").make(x=gx, y=gy, yaw=gyaw, method=method))
+                    _wait(lambda: bool(rec.trajectories), 120.0, "the planner published no trajectory")
+                    trajectory = rec.trajectories[-1]
+                    if not trajectory["ok"]:
+                        err = trajectory["error"]
+                        raise StackError(f"planner: {err['code']}: {err['message']}")
+                deadline = time.monotonic() + timeout_s
+                state = "tracking"
+                while time.monotonic() < deadline:
+                    launcher.check()
+                    with rec.lock:
+                        status = rec.statuses[-1] if rec.statuses else None
+                        pose = rec.poses[-1] if rec.poses else None
+                    if on_progress is not None and status is not None:
+                        on_progress(status, pose)
+                    if status is not None and status["state"] in ("arrived", "failed", "stopped"):
+                        state = status["state"]
+                        break
+                    if launcher.failures:
+                        raise StackError("; ".join(launcher.failures))
+                    time.sleep(0.2)
+                else:
+                    raise StackError(f"the run did not finish within {timeout_s:.0f} s")
+                time.sleep(0.6)  # record the stop
+            finally:
+                stop.set()
+                pump.join(timeout=2.0)
+                for s in subs:
+                    s.undeclare()
+                bus.shutdown()
+    finally:
+        if log_file is not None:
+            log_file.close()
+    with rec.lock:
+        statuses = list(rec.statuses)
+        poses = list(rec.poses)
+    record = _record_from(poses, statuses, trajectory)
+    last = statuses[-1] if statuses else {"state": state, "reason": ""}
+    report = checker.report()
+    return RealtimeResult(
+        record=record, trajectory=trajectory, follower_state=last["state"], follower_reason=last.get("reason", ""),
+        solve_ms=[s["solve_ms"] for s in statuses if s.get("solve_ms") is not None],
+        bus_violations=violation_counts(report), peak_steer_fraction=float(report.peak["angle"]),
+        frames=rec.frames, wall_time_s=time.monotonic() - wall0, bus_time_tolerance_s=bus_time_tolerance_s,
+        statuses=statuses,
+    )
+
+
+def _encode_trajectory(doc: dict[str, Any]) -> bytes:
+    from bridge.messages import encode
+
+    return encode("caws.trajectory/1", doc)
+
+
+def _wait(cond: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise StackError(f"{what} within {timeout:.0f} s")
+        time.sleep(0.05)
+
+
+def _record_from(poses: list[dict[str, Any]], statuses: list[dict[str, Any]], traj: dict[str, Any] | None) -> RunRecord:
+    """Pose messages → a RunRecord on the trajectory's clock (t = 0 when the follower started it)."""
+    duration = float(traj["knots"][-1]["t"]) if traj and traj.get("ok") else 0.0
+    t_start = None
+    for s in statuses:
+        if s["state"] == "tracking":
+            t_start = s["stamp"] - s["progress"] * duration
+            break
+    if t_start is None:
+        t_start = poses[0]["stamp"] if poses else 0.0
+    poses = [p for p in poses if p["stamp"] >= t_start - 0.05]
+    n = len(poses)
+    n_w = len(poses[0]["_steer"]) if poses else 4
+    slip = np.zeros((n, n_w))
+    if n:
+        slip[:, 0] = [p.get("max_lateral_slip", 0.0) for p in poses]
+    return RunRecord(
+        t=np.array([p["stamp"] - t_start for p in poses]),
+        pose=np.array([[p["x"], p["y"], p["yaw"]] for p in poses]).reshape(n, 3),
+        twist=np.array([[p["vx"], p["vy"], p["wz"]] for p in poses]).reshape(n, 3),
+        steer=np.array([p["_steer"] for p in poses]).reshape(n, n_w),
+        speed=np.array([p["_speed"] for p in poses]).reshape(n, n_w),
+        lateral_slip=slip,
+        collision=np.array([bool(p.get("collision", False)) for p in poses], dtype=bool),
+    )
