@@ -1,0 +1,237 @@
+"""Footprint collision checks against a distance field, for poses and for swept manoeuvres.
+
+The test is conservative and rigorous (it never passes a pose that touches an occupied cell):
+
+* the footprint is tiled with squares of side ≤ ``sample_spacing``; the disc around each tile's
+  centre with the tile's half-diagonal covers it, so the footprint is free when every sample point's
+  clearance (a lower bound, :meth:`bridge.maps.DistanceField.clearance`) exceeds its radius;
+* two pre-checks decide most poses with one look-up at the footprint's centre: free when the centre's
+  clearance exceeds the circumscribed radius, colliding when an *upper* bound of it is below the
+  inscribed radius (Nav2 Smac's inscribed/circumscribed idea); a middle tier of a few large tiles
+  (three 1.26 m discs for the baggage carrier) decides most of the rest, e.g. a robot in a lane;
+* a swept manoeuvre is sampled so that no footprint point moves more than ``sweep_step`` between
+  samples, and every test is tightened by half that travel: any intermediate position of a point is
+  within half a step of a sampled one, so the continuous sweep is covered, not only its samples.
+
+The conservatism is about ``spacing·(√2−1)/2 + field_spacing/√2 + sweep_step/2`` (≈ 0.2 m with the
+defaults): an inflation, never a miss.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bridge.maps import DistanceField
+from planner.primitives import compose, se2_exp
+
+
+@dataclass(frozen=True, eq=False)
+class FootprintChecker:
+    """Collision checks of one footprint polygon against one distance field."""
+
+    field: DistanceField
+    polygon: np.ndarray  #: (V, 2) body frame, m
+    centre: np.ndarray  #: (2,) body frame, centre of the pre-check discs
+    r_circ: float  #: m, circumscribed radius about ``centre``
+    r_in: float  #: m, inscribed radius about ``centre`` (0 if the centre lies outside)
+    points: np.ndarray  #: (K, 2) body-frame sample points
+    radii: np.ndarray  #: (K,) m, radius each sample point must clear
+    coarse_points: np.ndarray  #: (C, 2) body-frame centres of the middle tier's tiles
+    coarse_radii: np.ndarray  #: (C,) m
+
+    @classmethod
+    def build(cls, field: DistanceField, polygon: np.ndarray | list[tuple[float, float]],
+              sample_spacing: float) -> FootprintChecker:
+        """Tile ``polygon`` (body frame) with squares of side ≤ ``sample_spacing`` (m)."""
+        from shapely.geometry import Point, Polygon, box
+
+        poly = np.asarray(polygon, dtype=float)
+        shape = Polygon(poly)
+        x0, y0, x1, y1 = shape.bounds
+        centre = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
+        r_circ = float(np.max(np.hypot(*(poly - centre).T)))
+        c_pt = Point(centre)
+        r_in = float(shape.exterior.distance(c_pt)) if shape.contains(c_pt) else 0.0
+        def tiles(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+            sx, sy = (x1 - x0) / nx, (y1 - y0) / ny
+            pts, radii = [], []
+            for i in range(nx):
+                for j in range(ny):
+                    tile = box(x0 + i * sx, y0 + j * sy, x0 + (i + 1) * sx, y0 + (j + 1) * sy)
+                    part = tile.intersection(shape)
+                    if part.is_empty or part.area <= 0.0:
+                        continue
+                    bx0, by0, bx1, by1 = part.bounds
+                    c = np.array([(bx0 + bx1) / 2.0, (by0 + by1) / 2.0])
+                    verts = np.array(part.convex_hull.exterior.coords)
+                    pts.append(c)
+                    radii.append(float(np.max(np.hypot(*(verts - c).T))))
+            return np.array(pts), np.array(radii)
+
+        nx = max(1, math.ceil((x1 - x0) / sample_spacing - 1e-9))
+        ny = max(1, math.ceil((y1 - y0) / sample_spacing - 1e-9))
+        pts, radii = tiles(nx, ny)
+        # Middle tier: one row of tiles across the short side, about 1.5 per short-side length along
+        # the long one (radius ≈ 1.14 × half the short side).
+        length, width = x1 - x0, y1 - y0
+        if length >= width:
+            c_pts, c_radii = tiles(max(1, math.ceil(1.5 * length / width - 1e-9)), 1)
+        else:
+            c_pts, c_radii = tiles(1, max(1, math.ceil(1.5 * width / length - 1e-9)))
+        return cls(field, poly, centre, r_circ, r_in, pts, radii, c_pts, c_radii)
+
+    # ------------------------------------------------------------------ geometry helpers
+
+    def travel(self, zeta: np.ndarray) -> np.ndarray:
+        """(P,) m, the longest path any footprint point takes during each manoeuvre ``zeta`` (P, 3).
+
+        A rotation by θ about c moves a point p along an arc of length |θ|·|p − c|; the farthest
+        point of a polygon from any c is a vertex. A translation moves every point by |(ζx, ζy)|.
+        """
+        z = np.atleast_2d(np.asarray(zeta, dtype=float))
+        th = z[:, 2]
+        rot = np.abs(th) > 1e-12
+        safe = np.where(rot, th, 1.0)
+        cx = -z[:, 1] / safe
+        cy = z[:, 0] / safe
+        far = np.max(np.hypot(self.polygon[None, :, 0] - cx[:, None], self.polygon[None, :, 1] - cy[:, None]), axis=1)
+        return np.where(rot, np.abs(th) * far, np.hypot(z[:, 0], z[:, 1]))
+
+    def sweep_radius(self, zeta: np.ndarray) -> np.ndarray:
+        """(P,) m: every footprint point stays within this distance of the *start* pose's footprint
+        centre during each manoeuvre. A node whose centre clearance exceeds it needs no other test."""
+        z = np.atleast_2d(np.asarray(zeta, dtype=float))
+        # Bound: the centre's own excursion plus the circumscribed radius; the centre's path is an arc,
+        # whose farthest point from the start is at most its chord to any sample, bounded here by
+        # sampling the arc finely (it is short).
+        s = np.linspace(0.0, 1.0, 9)
+        rel = se2_exp(z[:, None, :] * s[None, :, None])  # (P, 9, 3)
+        c, sn = np.cos(rel[..., 2]), np.sin(rel[..., 2])
+        px = rel[..., 0] + c * self.centre[0] - sn * self.centre[1] - self.centre[0]
+        py = rel[..., 1] + sn * self.centre[0] + c * self.centre[1] - self.centre[1]
+        excursion = np.max(np.hypot(px, py), axis=1)
+        # Between the 9 samples the centre moves at most travel/8; add it so the bound is rigorous.
+        centre_travel = self._point_travel(z, self.centre) / 8.0
+        return excursion + centre_travel + self.r_circ
+
+    def _point_travel(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
+        th = z[:, 2]
+        rot = np.abs(th) > 1e-12
+        safe = np.where(rot, th, 1.0)
+        cx = -z[:, 1] / safe
+        cy = z[:, 0] / safe
+        return np.where(rot, np.abs(th) * np.hypot(p[0] - cx, p[1] - cy), np.hypot(z[:, 0], z[:, 1]))
+
+    def sweep_samples(self, zeta: np.ndarray, sweep_step: float) -> tuple[np.ndarray, float]:
+        """Relative sample poses (S, 3) along one manoeuvre (both ends included) and the margin (m)
+        that makes point checks at them cover the continuous motion."""
+        z = np.asarray(zeta, dtype=float).reshape(3)
+        t = float(self.travel(z[None])[0])
+        n = max(1, math.ceil(t / sweep_step - 1e-9))
+        s = np.linspace(0.0, 1.0, n + 1)
+        return se2_exp(z[None, :] * s[:, None]), t / (2.0 * n)
+
+    # ------------------------------------------------------------------ the tests
+
+    def poses_free(self, poses: np.ndarray, margin: float | np.ndarray = 0.0) -> np.ndarray:
+        """(M,) True where the footprint at each world pose (M, 3), grown by ``margin`` (m), is free."""
+        p = np.atleast_2d(np.asarray(poses, dtype=float))
+        m = np.broadcast_to(np.asarray(margin, dtype=float), (len(p),))
+        c, s, val, off = self._centre(p)
+        free = (val - off) >= self.r_circ + m
+        hit = (val + off) < self.r_in
+        todo = ~(free | hit)
+        if todo.any():
+            idx = np.flatnonzero(todo)
+            ok = self._points_clear(p[idx], c[idx], s[idx], self.coarse_points, self.coarse_radii, m[idx])
+            free[idx[ok]] = True
+            idx = idx[~ok]
+            if idx.size:
+                free[idx] = self._points_clear(p[idx], c[idx], s[idx], self.points, self.radii, m[idx])
+        return free
+
+    def _points_clear(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, pts: np.ndarray, radii: np.ndarray,
+                      m: np.ndarray) -> np.ndarray:
+        ct, st = c[:, None], s[:, None]
+        wx = p[:, 0, None] + ct * pts[None, :, 0] - st * pts[None, :, 1]
+        wy = p[:, 1, None] + st * pts[None, :, 0] + ct * pts[None, :, 1]
+        clear = self.field.clearance(wx, wy)
+        return (clear >= radii[None, :] + m[:, None]).all(axis=1)
+
+    def _centre(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        val, off = self.field.lookup(p[:, 0] + c * self.centre[0] - s * self.centre[1],
+                                     p[:, 1] + s * self.centre[0] + c * self.centre[1])
+        return c, s, val, off
+
+    def _failing(self, p: np.ndarray, m: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray,
+                 off: np.ndarray) -> np.ndarray:
+        todo = np.flatnonzero((val - off) < self.r_circ + m)
+        if todo.size == 0:
+            return todo
+        ok = self._points_clear(p[todo], c[todo], s[todo], self.coarse_points, self.coarse_radii, m[todo])
+        todo = todo[~ok]
+        if todo.size == 0:
+            return todo
+        ok = self._points_clear(p[todo], c[todo], s[todo], self.points, self.radii, m[todo])
+        return todo[~ok]
+
+    def failing(self, poses: np.ndarray, margin: float | np.ndarray = 0.0) -> np.ndarray:
+        """Indices of the poses (M, 3) that are *not* proven free with ``margin``, tier by tier (most
+        poses are settled by one look-up at the footprint centre or a few coarse discs)."""
+        p = np.atleast_2d(np.asarray(poses, dtype=float))
+        m = np.broadcast_to(np.asarray(margin, dtype=float), (len(p),))
+        return self._failing(p, m, *self._centre(p))
+
+    def all_free(self, poses: np.ndarray, margin: float | np.ndarray = 0.0) -> bool:
+        """True when every pose (M, 3) is free with ``margin``; stops at the first tier that proves a
+        collision, so a blocked candidate costs one batched look-up."""
+        p = np.atleast_2d(np.asarray(poses, dtype=float))
+        c, s, val, off = self._centre(p)
+        if ((val + off) < self.r_in).any():
+            return False
+        m = np.broadcast_to(np.asarray(margin, dtype=float), (len(p),))
+        return self._failing(p, m, c, s, val, off).size == 0
+
+    def pose_free(self, pose: np.ndarray) -> bool:
+        """True when the footprint at one world pose is free."""
+        return bool(self.poses_free(np.asarray(pose, dtype=float)[None])[0])
+
+    def sweep_free(self, start: np.ndarray, zeta: np.ndarray, sweep_step: float,
+                   samples: tuple[np.ndarray, float] | None = None, refine: int = 4) -> bool:
+        """True when the footprint stays free while driving ``zeta`` from world pose ``start``.
+
+        Samples every ``sweep_step`` of point travel, each tested with half the travel between
+        samples as margin. A sample that fails only because of that margin (its pose is free without
+        it) is replaced by two samples a quarter interval either side with half the margin, up to
+        ``refine`` times: the test stays rigorous but is only as conservative as a tight spot needs.
+
+        :param samples: precomputed ``sweep_samples(zeta, sweep_step)`` (the search's primitives).
+        """
+        z = np.asarray(zeta, dtype=float).reshape(3)
+        start = np.asarray(start, dtype=float)
+        rel, margin = samples if samples is not None else self.sweep_samples(z, sweep_step)
+        poses = compose(start[None], rel)
+        c, s, val, off = self._centre(poses)
+        if ((val + off) < self.r_in).any():
+            return False
+        bad = self._failing(poses, np.full(len(poses), margin), c, s, val, off)
+        if bad.size == 0:
+            return True
+        n = len(rel) - 1
+        frac = bad / max(n, 1)  # the failing samples' positions along the manoeuvre, in [0, 1]
+        half = 0.5 / max(n, 1)  # half the sampling interval, in the same unit
+        for _ in range(refine):
+            if self.failing(compose(start[None], se2_exp(z[None, :] * frac[:, None])), 0.0).size:
+                return False
+            margin *= 0.5
+            half *= 0.5
+            frac = np.clip(np.concatenate([frac - half, frac + half]), 0.0, 1.0)
+            bad = self.failing(compose(start[None], se2_exp(z[None, :] * frac[:, None])), margin)
+            if bad.size == 0:
+                return True
+            frac = frac[bad]
+        return False

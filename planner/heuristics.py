@@ -1,0 +1,186 @@
+"""Time-to-goal heuristics (seconds) of the search.
+
+* :class:`PaperHeuristic` — the paper's ``max(d_eucl / v_max, |Δθ| / θ̇_max)`` (without the authors'
+  extra 1.3 on the distance term, and with Δθ wrapped correctly). Admissible: the control centre
+  cannot outrun the fastest wheel, and the heading has to change by at least |wrap(Δθ)|.
+* :class:`ObstacleHeuristic` — the same bound with the Euclidean distance replaced by the shortest
+  2-D path of the control centre around the obstacles (never below the Euclidean distance; the
+  grid distance is scaled by the octile factor 1/1.0824 to stay below the true geodesic): a
+  Dijkstra over an 8-connected grid from the goal, on the cells where the centre can be at all
+  (clearance ≥ the footprint's inscribed radius about the control centre, relaxed by half a cell
+  diagonal so the discretisation cannot cut a real passage). The grid graph depends only on
+  (map, resolution, radius) and is cached on the map; the distances are cached per goal cell, so
+  replanning to the same goal costs nothing (Nav2 Smac's ``cache_obstacle_heuristic``). A start
+  the goal's Dijkstra never reaches is proof that no path exists, which turns dead ends into an
+  immediate :class:`~planner.errors.NoPathFound`.
+
+Both are pure functions of their inputs; the weight ``k_h`` is applied by the search.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bridge.kinematics import wrap_angle
+from bridge.maps import OccupancyMap
+from bridge.vehicle import Vehicle
+
+_OCTILE_INV = 1.0 / math.sqrt(4.0 - 2.0 * math.sqrt(2.0))
+
+
+def centre_inscribed_radius(vehicle: Vehicle) -> float:
+    """m, radius of the largest disc about the *control centre* inside the footprint (0 if outside).
+
+    Any collision-free pose has at least this clearance at its control centre.
+    """
+    from shapely.geometry import Point, Polygon
+
+    poly = Polygon(vehicle.footprint)
+    origin = Point(0.0, 0.0)
+    return float(poly.exterior.distance(origin)) if poly.contains(origin) else 0.0
+
+
+@dataclass(frozen=True)
+class PaperHeuristic:
+    """``max(d / v_max, |wrap(θ_g − θ)| / θ̇_max)`` in seconds (the paper's, unweighted)."""
+
+    goal: np.ndarray  #: (3,) goal pose
+    v_max: float  #: m/s
+    yaw_rate: float  #: rad/s
+    build_time_s: float = 0.0
+
+    def distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """m, the distance term (Euclidean here)."""
+        return np.hypot(np.asarray(x) - self.goal[0], np.asarray(y) - self.goal[1])
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        p = np.atleast_2d(poses)
+        t_xy = self.distance(p[:, 0], p[:, 1]) / self.v_max
+        t_yaw = np.abs(wrap_angle(self.goal[2] - p[:, 2])) / self.yaw_rate
+        return np.maximum(t_xy, t_yaw)
+
+
+@dataclass(frozen=True, eq=False)
+class _GridGraph:
+    """The 8-connected grid of cells the control centre can occupy, as a CSR graph."""
+
+    rows: int
+    cols: int
+    resolution: float
+    traversable: np.ndarray  #: (rows, cols) bool
+    graph: object  #: scipy.sparse.csr_matrix, weights in m
+
+
+def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spacing: float) -> _GridGraph:
+    key = ("heuristic-graph", resolution, round(radius, 9), field_spacing)
+    cache = grid.cache()
+    if key in cache:
+        return cache[key]  # type: ignore[no-any-return]
+    from scipy.sparse import csr_matrix
+
+    rows = max(1, math.ceil(grid.height / resolution - 1e-9))
+    cols = max(1, math.ceil(grid.width / resolution - 1e-9))
+    u = (np.arange(cols) + 0.5) * resolution
+    v = (np.arange(rows) + 0.5) * resolution
+    uu, vv = np.meshgrid(u, v)
+    x, y = grid.map_to_world(uu, vv)
+    clear = grid.distance_field(field_spacing).clearance_upper(x, y)
+    # Relaxation: a centre position p with clearance ≥ radius lies in some cell whose centre is
+    # within resolution/√2 of p, and clearance is 1-Lipschitz.
+    trav = clear >= radius - resolution / math.sqrt(2.0)
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    src, dst, w = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        a = trav[r0:r1, c0:c1] & trav[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+        s = idx[r0:r1, c0:c1][a]
+        d = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc][a]
+        length = resolution * math.hypot(dr, dc)
+        src += [s, d]
+        dst += [d, s]
+        w += [np.full(s.size, length), np.full(s.size, length)]
+    n = rows * cols
+    graph = csr_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(n, n))
+    out = _GridGraph(rows, cols, resolution, trav, graph)
+    cache[key] = out
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleHeuristic:
+    """``max(D(x, y) / v_max, |Δθ| / θ̇_max)`` with D the obstacle-aware 2-D distance to the goal."""
+
+    goal: np.ndarray
+    v_max: float
+    yaw_rate: float
+    grid: OccupancyMap
+    resolution: float
+    dist: np.ndarray  #: (rows, cols) m from each cell centre to the goal's cell (inf: unreachable)
+    build_time_s: float = 0.0
+
+    @classmethod
+    def build(cls, grid: OccupancyMap, vehicle: Vehicle, goal: np.ndarray, *, resolution: float,
+              field_spacing: float) -> ObstacleHeuristic:
+        """Dijkstra from the goal (cached per map, resolution, vehicle radius and goal cell)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        t0 = time.perf_counter()
+        radius = centre_inscribed_radius(vehicle)
+        gg = _grid_graph(grid, resolution, radius, field_spacing)
+        u, v = grid.world_to_map(goal[0], goal[1])
+        gr = int(min(max(math.floor(float(v) / resolution), 0), gg.rows - 1))
+        gc = int(min(max(math.floor(float(u) / resolution), 0), gg.cols - 1))
+        key = ("heuristic-dist", resolution, round(radius, 9), field_spacing, gr, gc)
+        cache = grid.cache()
+        if key not in cache:
+            if gg.traversable[gr, gc]:
+                d = dijkstra(gg.graph, directed=False, indices=gr * gg.cols + gc)
+            else:  # cannot happen for a valid goal; keep the heuristic defined anyway
+                d = np.full(gg.rows * gg.cols, np.inf)
+                d[gr * gg.cols + gc] = 0.0
+            d = d.reshape(gg.rows, gg.cols)
+            d.setflags(write=False)
+            cache[key] = d
+        return cls(np.asarray(goal, dtype=float), vehicle.max_wheel_speed, vehicle.max_yaw_rate, grid,
+                   resolution, cache[key], time.perf_counter() - t0)
+
+    def distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """m, obstacle-aware distance to the goal (never below the Euclidean one; inf: unreachable)."""
+        u, v = self.grid.world_to_map(x, y)
+        r = np.floor(np.asarray(v) / self.resolution).astype(np.int64)
+        c = np.floor(np.asarray(u) / self.resolution).astype(np.int64)
+        rows, cols = self.dist.shape
+        inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        d = np.full(np.shape(r), np.inf)
+        d[inside] = self.dist[r[inside], c[inside]]
+        eu = np.hypot(np.asarray(x) - self.goal[0], np.asarray(y) - self.goal[1])
+        # An 8-connected grid measures octile distances, up to √(4 − 2√2) ≈ 1.0824 times the
+        # Euclidean one (at 22.5°). Scaled down by that factor the grid distance never exceeds the
+        # true geodesic, and in open space it never exceeds the Euclidean distance either: the
+        # heuristic is then exactly Euclidean there, without the ridges between grid rows that
+        # make a greedy search weave, and obstacle-aware where obstacles lengthen the way.
+        return np.maximum(d * _OCTILE_INV, eu)
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        p = np.atleast_2d(poses)
+        t_xy = self.distance(p[:, 0], p[:, 1]) / self.v_max
+        t_yaw = np.abs(wrap_angle(self.goal[2] - p[:, 2])) / self.yaw_rate
+        return np.maximum(t_xy, t_yaw)
+
+
+Heuristic = PaperHeuristic | ObstacleHeuristic
+
+
+def make_heuristic(kind: str, grid: OccupancyMap, vehicle: Vehicle, goal: np.ndarray, *,
+                   resolution: float, field_spacing: float) -> Heuristic:
+    """``"paper"`` or ``"obstacle"``."""
+    if kind == "paper":
+        return PaperHeuristic(np.asarray(goal, dtype=float), vehicle.max_wheel_speed, vehicle.max_yaw_rate)
+    if kind == "obstacle":
+        return ObstacleHeuristic.build(grid, vehicle, goal, resolution=resolution, field_spacing=field_spacing)
+    raise ValueError(f"unknown heuristic {kind!r}; use 'paper' or 'obstacle'")

@@ -1,0 +1,111 @@
+"""The planning methods of the paper's comparison, as vehicle variants, and the one ``plan`` entry point.
+
+=========  =====================================================================================
+method     vehicle used by the search (and, later, the optimizer)
+=========  =====================================================================================
+c-aws      the vehicle as described (its own steering limits: the paper's C-AWS)
+omni       the same vehicle without steering limits (``with_steer_limits(−π, π)``: the paper's OMNI)
+s-aws      the same vehicle with symmetric steering (front and rear mirrored, vy = 0 at the centre:
+           the paper's S-AWS, a bicycle with half the wheelbase)
+search     the raw search path with the vehicle's own limits (the paper's "W/O Smooth")
+=========  =====================================================================================
+
+A bicycle layout is a vehicle, not a method: ``--vehicle bicycle``.
+
+:func:`plan` is the single place where the optimizer will be called: today every method returns its
+search path (``Trajectory.method`` records the method, ``timing.optimize_s`` is 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from bridge.errors import ConfigError
+from bridge.maps import OccupancyMap
+from bridge.vehicle import Vehicle
+from planner.path import Timing, Trajectory
+from planner.search import SearchParams, SearchResult, search
+
+METHODS = ("c-aws", "omni", "s-aws", "search")
+DEFAULT_METHOD = "c-aws"
+
+
+def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
+    """The vehicle variant a method plans for.
+
+    :raises ConfigError: unknown method, or S-AWS for a vehicle that cannot steer symmetrically.
+    """
+    if method in ("c-aws", "search"):
+        return vehicle
+    if method == "omni":
+        return vehicle.with_steer_limits(-math.pi, math.pi, name=f"{vehicle.name}+omni")
+    if method == "s-aws":
+        if vehicle.symmetric:
+            return vehicle
+        if vehicle.n_wheels != 4:
+            raise ConfigError(f"s-aws needs a 4-wheel vehicle (FL, FR, RL, RR), {vehicle.name} has {vehicle.n_wheels}")
+        return dataclasses.replace(vehicle, steering_mode="symmetric", name=f"{vehicle.name}+s-aws")
+    raise ConfigError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A planned trajectory plus the search statistics behind it."""
+
+    trajectory: Trajectory
+    search: SearchResult
+    method: str
+    vehicle: Vehicle  #: the variant actually planned for
+
+
+def plan_detailed(
+    grid: OccupancyMap,
+    start: Any,
+    goal: Any,
+    vehicle: Vehicle,
+    method: str = DEFAULT_METHOD,
+    params: SearchParams | None = None,
+    *,
+    should_cancel: Callable[[], bool] | None = None,
+) -> PlanResult:
+    """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
+    variant = vehicle_for_method(vehicle, method)
+    t0 = time.perf_counter()
+    found = search(grid, variant, start, goal, params, should_cancel=should_cancel, method=method)
+    trajectory = found.trajectory
+    # Hook of the optimizer (issue: CasADi smoother): for every method but "search", smooth the
+    # search path here, e.g. ``trajectory = optimize(trajectory, variant, ...)``, and fill
+    # ``Timing.optimize_s`` / ``headless_s``. Until it lands every method returns its search path.
+    timing = Timing(search_s=time.perf_counter() - t0)
+    trajectory = Trajectory(
+        t=trajectory.t, pose=trajectory.pose, twist=trajectory.twist, steer=trajectory.steer,
+        speed=trajectory.speed, direction=trajectory.direction, phase=trajectory.phase,
+        wheel_names=trajectory.wheel_names, method=method, vehicle=vehicle.name, timing=timing,
+    )
+    return PlanResult(trajectory, found, method, variant)
+
+
+def plan(
+    grid: OccupancyMap,
+    start: Any,
+    goal: Any,
+    vehicle: Vehicle,
+    method: str = DEFAULT_METHOD,
+    params: SearchParams | None = None,
+    *,
+    should_cancel: Callable[[], bool] | None = None,
+) -> Trajectory:
+    """Plan a trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) for ``vehicle`` by ``method``.
+
+    A pure function of its arguments (memoised derived data lives on ``grid``).
+
+    :raises ConfigError: unknown method.
+    :raises planner.errors.PoseError, planner.errors.OutsideMap: unusable start or goal.
+    :raises planner.errors.SearchFailed: no trajectory (NoPathFound, PlannerTimedOut, PlannerCancelled).
+    """
+    return plan_detailed(grid, start, goal, vehicle, method, params, should_cancel=should_cancel).trajectory

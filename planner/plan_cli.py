@@ -1,0 +1,128 @@
+"""``caws plan``: plan one trajectory on an occupancy map and print a summary.
+
+Exit codes: 0 with a trajectory; 2 for bad input (unreadable map or vehicle, malformed or non-finite
+pose, pose outside the map or in collision); 3 when no trajectory was found within the budget.
+Failures print one line on stderr and, with ``--json``, write the ``caws.trajectory/1`` error
+document. Poses are ``X,Y,YAW`` in metres and radians (write ``--start=-1,2,0`` for a negative x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+HELP = "plan a trajectory (Hybrid-A* search; the optimizer follows) on an occupancy map"
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_NOT_FOUND = 3
+
+
+def parse_pose(text: str, role: str = "pose") -> tuple[float, float, float]:
+    """``"X,Y,YAW"`` → three finite floats.
+
+    :raises planner.errors.InvalidPose: malformed or not finite.
+    """
+    from planner.errors import InvalidPose
+
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 3:
+        raise InvalidPose(f"{role} must be X,Y,YAW (metres, metres, radians), got {text!r}", role=role, pose=None)
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise InvalidPose(f"{role} must be three numbers X,Y,YAW, got {text!r}", role=role, pose=None) from None
+    if not all(math.isfinite(v) for v in values):
+        raise InvalidPose(f"{role} {text!r} is not finite", role=role, pose=values)
+    return values  # type: ignore[return-value]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from planner.methods import DEFAULT_METHOD, METHODS
+
+    parser.add_argument("--map", metavar="MAP.yaml", default=None,
+                        help="ROS map_server YAML (default: the shipped car park of the paper)")
+    parser.add_argument("--start", metavar="X,Y,YAW", required=True, help="start pose (m, m, rad)")
+    parser.add_argument("--goal", metavar="X,Y,YAW", required=True, help="goal pose (m, m, rad)")
+    parser.add_argument("--vehicle", metavar="NAME|FILE", default="baggage_carrier",
+                        help="vehicle preset or .toml file (default: baggage_carrier)")
+    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                        help=f"planning method (default: {DEFAULT_METHOD})")
+    parser.add_argument("--heuristic", choices=("obstacle", "paper"), default=None,
+                        help="search heuristic (default: obstacle-aware)")
+    parser.add_argument("--max-time", type=float, default=None, metavar="S", help="wall-time budget of the search")
+    parser.add_argument("--max-iterations", type=int, default=None, metavar="N", help="expansion budget")
+    parser.add_argument("--json", metavar="OUT", default=None, help="write the caws.trajectory/1 document here")
+    parser.add_argument("--plot", metavar="OUT.png", default=None, help="write a picture of the trajectory here")
+
+
+def _write_json(path: str | None, doc: dict[str, Any]) -> None:
+    if path:
+        Path(path).write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+
+
+def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> int:
+    from planner.path import error_document
+
+    print(f"caws plan: error: {message}", file=sys.stderr)
+    try:
+        _write_json(args.json, error_document(code, message))
+    except OSError as exc:
+        print(f"caws plan: error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
+    return exit_code
+
+
+def run(args: argparse.Namespace) -> int:
+    from bridge.errors import ConfigError, MapError
+    from bridge.maps import load_map, parking_lot_map_path
+    from bridge.vehicle import load_vehicle
+    from planner.errors import PoseError, SearchFailed, error_code
+    from planner.methods import plan_detailed
+    from planner.search import SearchParams
+
+    # 1. Inputs: every problem here is the user's (exit 2).
+    try:
+        start = parse_pose(args.start, "start")
+        goal = parse_pose(args.goal, "goal")
+        grid = load_map(args.map or parking_lot_map_path())
+        vehicle = load_vehicle(args.vehicle)
+        changes: dict[str, Any] = {}
+        if args.heuristic:
+            changes["heuristic"] = args.heuristic
+        if args.max_time is not None:
+            changes["max_time_s"] = args.max_time
+        if args.max_iterations is not None:
+            changes["max_iterations"] = args.max_iterations
+        params = SearchParams(**changes)
+    except (PoseError, MapError, ConfigError) as exc:
+        return _fail(args, error_code(exc) if not isinstance(exc, ConfigError) else "bad_request", str(exc),
+                     EXIT_BAD_INPUT)
+    # 2. Plan.
+    try:
+        result = plan_detailed(grid, start, goal, vehicle, args.method, params)
+    except (PoseError, MapError, ConfigError) as exc:
+        code = "bad_request" if isinstance(exc, ConfigError) else error_code(exc)
+        return _fail(args, code, str(exc), EXIT_BAD_INPUT)
+    except SearchFailed as exc:
+        return _fail(args, error_code(exc), str(exc), EXIT_NOT_FOUND)
+    traj = result.trajectory
+    # 3. Outputs.
+    try:
+        _write_json(args.json, traj.to_json())
+        if args.plot:
+            from planner.plot import plot_trajectory
+
+            plot_trajectory(args.plot, grid, traj, result.vehicle)
+    except OSError as exc:
+        print(f"caws plan: error: cannot write output: {exc}", file=sys.stderr)
+        return 1
+    s = result.search
+    print(f"{args.method} on {Path(grid.source).name} with {vehicle.name}: trajectory of {traj.duration:.2f} s, "
+          f"{traj.n_knots} knots, {int(traj.phase.max()) + 1} phase(s)")
+    print(f"search {s.search_time_s * 1e3:.1f} ms, {s.expansions} expansions, {s.generated} nodes generated, "
+          f"{s.connection} goal connection")
+    return EXIT_OK

@@ -1,0 +1,363 @@
+"""Search scenarios with known answers, every returned path checked independently of the planner.
+
+The checks re-derive everything from the emitted knots with their own formulas (no planner code):
+wheel contact velocities from the twist and the wheel positions, steering angles against the limits
+given the D_w flags, pose integration along constant-twist arcs, and a swept collision test with
+shapely polygons against the occupied cells' boxes at 5 cm of point travel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from shapely import Polygon, box, intersects, prepare
+from shapely.affinity import rotate, translate
+from shapely.ops import unary_union
+
+from bridge.maps import OccupancyMap, load_parking_lot
+from bridge.vehicle import Vehicle, load_vehicle
+from planner.errors import (
+    GoalOccupied,
+    InvalidPose,
+    NoPathFound,
+    OutsideMap,
+    PlannerCancelled,
+    PlannerTimedOut,
+    StartOccupied,
+)
+from planner.methods import plan, plan_detailed, vehicle_for_method
+from planner.path import Trajectory
+from planner.search import SearchParams, search
+
+RES = 0.25
+CARRIER = load_vehicle("baggage_carrier")
+
+
+# --------------------------------------------------------------------------- independent checks
+
+
+def _arc(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+    """Pose after driving the body twist for dt (closed form, written independently)."""
+    x, y, th = pose
+    vx, vy, wz = twist * dt
+    if abs(wz) < 1e-12:
+        dx, dy = vx, vy
+    else:
+        dx = (math.sin(wz) * vx - (1 - math.cos(wz)) * vy) / wz
+        dy = ((1 - math.cos(wz)) * vx + math.sin(wz) * vy) / wz
+    c, s = math.cos(th), math.sin(th)
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, th + wz])
+
+
+def assert_realisable(traj: Trajectory, vehicle: Vehicle, start: tuple, goal: tuple) -> None:
+    """Every step is drivable: wheel angles inside the limits given the flags, speeds within limits,
+    poses consistent with twist·dt, phases are zero-speed keyframes, exact start and goal."""
+    np.testing.assert_array_equal(traj.pose[0], np.asarray(start, dtype=float))
+    assert traj.pose[-1, 0] == goal[0] and traj.pose[-1, 1] == goal[1]
+    assert math.isclose(math.remainder(traj.pose[-1, 2] - goal[2], 2 * math.pi), 0.0, abs_tol=1e-12)
+    np.testing.assert_array_equal(traj.twist[-1], 0.0)
+    np.testing.assert_array_equal(traj.speed[-1], 0.0)
+    assert np.all(np.diff(traj.t) > 0)
+    lo, hi = vehicle.steer_limits[:, 0], vehicle.steer_limits[:, 1]
+    pos = vehicle.positions
+    dt = np.diff(traj.t)
+    for k in range(traj.n_knots - 1):
+        vx, vy, wz = traj.twist[k]
+        # Wheel contact velocity from the rigid-body model, and the commanded wheel state.
+        vwx = vx - wz * pos[:, 1]
+        vwy = vy + wz * pos[:, 0]
+        cmd_x = traj.speed[k] * np.cos(traj.steer[k])
+        cmd_y = traj.speed[k] * np.sin(traj.steer[k])
+        np.testing.assert_allclose(cmd_x, vwx, atol=1e-7, err_msg=f"knot {k}")
+        np.testing.assert_allclose(cmd_y, vwy, atol=1e-7, err_msg=f"knot {k}")
+        assert np.all(traj.steer[k] >= lo - 1e-9) and np.all(traj.steer[k] <= hi + 1e-9), f"knot {k}"
+        assert np.all(np.abs(traj.speed[k]) <= vehicle.max_wheel_speed + 1e-9), f"knot {k}"
+        assert abs(wz) <= vehicle.max_yaw_rate + 1e-9
+        moving = np.abs(traj.speed[k]) > 1e-9
+        # D_w: the sign of the signed speed along the steering angle.
+        assert np.all(np.sign(traj.speed[k][moving]) == traj.direction[k][moving]), f"knot {k}"
+        if vehicle.symmetric:
+            assert abs(vy) < 1e-9
+        # Constant twist over the step: the next pose follows exactly.
+        np.testing.assert_allclose(_arc(traj.pose[k], traj.twist[k], dt[k]), traj.pose[k + 1], atol=1e-6)
+    # Phases: a change of M happens between two knots at the same pose, the first at rest.
+    for k in np.flatnonzero(np.diff(traj.phase) != 0):
+        assert traj.phase[k + 1] == traj.phase[k] + 1
+        np.testing.assert_array_equal(traj.twist[k], 0.0)
+        np.testing.assert_allclose(traj.pose[k + 1], traj.pose[k], atol=1e-12)
+    # Within a phase no moving wheel flips its direction (that would need a stop).
+    for m in np.unique(traj.phase):
+        idx = np.flatnonzero((traj.phase == m) & np.any(traj.twist != 0, axis=1))
+        for w in range(vehicle.n_wheels):
+            d = traj.direction[idx, w][np.abs(traj.speed[idx, w]) > 1e-9]
+            assert d.size == 0 or np.all(d == d[0]), f"phase {m} wheel {w} flips"
+    # Acceleration and steering rate: the change into each moving step fits within that step.
+    for k in range(1, traj.n_knots - 1):
+        if not np.any(traj.twist[k]) or not np.any(traj.twist[k - 1]) or traj.phase[k] != traj.phase[k - 1]:
+            continue
+        dv = np.abs(traj.speed[k] - traj.speed[k - 1])
+        assert np.all(dv <= vehicle.max_wheel_accel * dt[k] * (1 + 1e-6) + 1e-9), f"knot {k}"
+        rolling = (np.abs(traj.speed[k]) > 1e-9) & (np.abs(traj.speed[k - 1]) > 1e-9)
+        dd = traj.steer[k] - traj.steer[k - 1]
+        # A servo that turns all the way round (range ≥ 2π) takes the short way across ±π.
+        continuous = (hi - lo) >= 2 * math.pi - 1e-9
+        dd = np.abs(np.where(continuous, np.remainder(dd + math.pi, 2 * math.pi) - math.pi, dd))[rolling]
+        assert np.all(dd <= vehicle.max_steer_rate * dt[k] * (1 + 1e-6) + 1e-9), f"knot {k}"
+
+
+def assert_collision_free(traj: Trajectory, vehicle: Vehicle, grid: OccupancyMap, step: float = 0.05) -> None:
+    """Shapely: the footprint swept along every step (≤ 5 cm of travel of any point between samples)
+    never intersects an occupied cell's box or leaves the map."""
+    res = grid.resolution
+    assert grid.origin == (0.0, 0.0, 0.0)
+    rows, cols = np.nonzero(grid.occupied)
+    blocked = unary_union([box(c * res, r * res, (c + 1) * res, (r + 1) * res) for r, c in zip(rows, cols, strict=True)]
+                          + [box(-1e3, -1e3, grid.width + 1e3, grid.height + 1e3).difference(
+                              box(0, 0, grid.width, grid.height))])
+    prepare(blocked)
+    fp = Polygon(vehicle.footprint)
+    far = max(math.hypot(*p) for p in vehicle.footprint)
+    dt = np.diff(traj.t)
+    polys = []
+    for k in range(traj.n_knots - 1):
+        vx, vy, wz = traj.twist[k] * dt[k]
+        travel = abs(wz) * (far + math.hypot(vx, vy) / max(abs(wz), 1e-9)) if abs(wz) > 1e-9 else math.hypot(vx, vy)
+        n = max(1, math.ceil(travel / step))
+        for s in np.linspace(0.0, 1.0, n + 1):
+            x, y, th = _arc(traj.pose[k], traj.twist[k], dt[k] * s)
+            polys.append(translate(rotate(fp, th, origin=(0, 0), use_radians=True), x, y))
+    hits = intersects(np.array(polys, dtype=object), blocked)
+    assert not hits.any(), f"{int(hits.sum())} swept footprints touch an obstacle"
+
+
+def check(grid: OccupancyMap, vehicle: Vehicle, traj: Trajectory, start: tuple, goal: tuple) -> None:
+    assert_realisable(traj, vehicle, start, goal)
+    assert_collision_free(traj, vehicle, grid)
+
+
+# --------------------------------------------------------------------------- maps with known answers
+
+
+def _grid(width: float, height: float) -> np.ndarray:
+    return np.zeros((round(height / RES), round(width / RES)), dtype=bool)
+
+
+def _block(occ: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> None:
+    occ[round(y0 / RES):round(y1 / RES), round(x0 / RES):round(x1 / RES)] = True
+
+
+@pytest.fixture(scope="module")
+def corridor() -> OccupancyMap:
+    occ = _grid(40, 6)
+    _block(occ, 0, 0, 40, 0.5)
+    _block(occ, 0, 5.5, 40, 6)
+    return OccupancyMap.from_array(occ, RES)
+
+
+@pytest.fixture(scope="module")
+def dead_end() -> OccupancyMap:
+    """A closed 8 m × 9 m pen inside a 20 m × 12 m map."""
+    occ = _grid(20, 12)
+    for b in ((1, 1, 10, 1.5), (1, 10.5, 10, 11), (1, 1, 1.5, 11), (9.5, 1, 10, 11)):
+        _block(occ, *b)
+    return OccupancyMap.from_array(occ, RES)
+
+
+@pytest.fixture(scope="module")
+def slot() -> OccupancyMap:
+    """A lane with a 6 m parallel-parking slot between two parked blocks, against a wall."""
+    occ = _grid(30, 10)
+    for b in ((0, 9.5, 30, 10), (5, 6, 11, 10), (17, 6, 23, 10), (0, 0, 30, 0.5)):
+        _block(occ, *b)
+    return OccupancyMap.from_array(occ, RES)
+
+
+@pytest.fixture(scope="module")
+def room() -> OccupancyMap:
+    """A 5.2 m square room: just enough for the 4.24 m rotation circle."""
+    occ = _grid(5.2, 5.2)
+    for b in ((0, 0, 5.2, 0.25), (0, 4.95, 5.2, 5.2), (0, 0, 0.25, 5.2), (4.95, 0, 5.2, 5.2)):
+        _block(occ, *b)
+    return OccupancyMap.from_array(occ, RES)
+
+
+@pytest.fixture(scope="module")
+def tunnel() -> OccupancyMap:
+    """A 4.25 m wide vertical tunnel: the 3.62 m long carrier fits only sideways, and cannot turn."""
+    occ = _grid(20, 20)
+    _block(occ, 0, 6, 10 - 2.125, 20)
+    _block(occ, 10 + 2.125, 6, 20, 20)
+    return OccupancyMap.from_array(occ, RES)
+
+
+@pytest.fixture(scope="module")
+def open_field() -> OccupancyMap:
+    return OccupancyMap.from_array(_grid(20, 20), RES)
+
+
+def test_corridor_is_driven_straight(corridor: OccupancyMap) -> None:
+    start, goal = (3.0, 3.0, 0.0), (37.0, 3.0, 0.0)
+    traj = plan(corridor, start, goal, CARRIER)
+    check(corridor, CARRIER, traj, start, goal)
+    # 34 m at ≤ 2.5 m/s, starting and ending at rest: at least 13.6 s, and no detours.
+    assert 13.6 < traj.duration < 20.0
+    assert np.ptp(traj.pose[:, 1]) < 1.5  # the walls allow ±1.4 m; no weaving
+    assert np.max(np.abs(traj.twist[:, 0])) == pytest.approx(CARRIER.max_wheel_speed, rel=0.02)
+
+
+def test_dead_end_is_no_path_in_budget(dead_end: OccupancyMap) -> None:
+    start, goal = (5.5, 6.0, 0.0), (15.0, 6.0, 0.0)
+    # Obstacle heuristic: the goal's Dijkstra never reaches the pen, proof without a search.
+    with pytest.raises(NoPathFound) as info:
+        search(dead_end, CARRIER, start, goal)
+    assert info.value.expansions == 0 and info.value.pose == goal
+    # Paper heuristic: the pen's state space is exhausted, well within the budget.
+    params = SearchParams(heuristic="paper", xy_resolution=1.0, n_headings=16, max_time_s=30.0)
+    with pytest.raises(NoPathFound) as info:
+        search(dead_end, CARRIER, start, goal, params)
+    assert 0 < info.value.expansions < params.max_iterations
+
+
+def test_crab_into_a_slot(slot: OccupancyMap) -> None:
+    start, goal = (12.5, 3.0, 0.0), (14.0, 7.6, 0.0)  # 71.6° off the heading: C-AWS can crab it
+    traj = plan(slot, start, goal, CARRIER)
+    check(slot, CARRIER, traj, start, goal)
+    # Sideways into the slot without turning: lateral velocity, heading kept.
+    assert np.max(np.abs(traj.twist[:, 1])) > 0.5
+    assert np.max(np.abs(traj.pose[:, 2])) < 0.3
+
+
+def test_s_aws_cannot_crab_into_the_slot_quickly(slot: OccupancyMap) -> None:
+    start, goal = (12.5, 3.0, 0.0), (14.0, 7.6, 0.0)  # 71.6° off the heading: C-AWS can crab it
+    fast = plan(slot, start, goal, CARRIER).duration
+    try:
+        traj = plan(slot, start, goal, CARRIER, "s-aws", SearchParams(max_time_s=2.0))
+    except (PlannerTimedOut, NoPathFound):
+        return
+    assert np.all(np.abs(traj.twist[:, 1]) < 1e-9)
+    assert traj.duration > 1.5 * fast
+
+
+def test_turn_in_place(room: OccupancyMap) -> None:
+    start, goal = (2.6, 2.6, 0.0), (2.6, 2.6, math.pi / 2)
+    traj = plan(room, start, goal, CARRIER)
+    check(room, CARRIER, traj, start, goal)
+    assert np.max(np.hypot(traj.pose[:, 0] - 2.6, traj.pose[:, 1] - 2.6)) < 1e-9
+    assert traj.pose[-1, 2] - traj.pose[0, 2] == pytest.approx(math.pi / 2)
+    # π/2 at ≤ π/3 rad/s is at least 1.5 s.
+    assert traj.duration >= 1.5
+
+
+@pytest.mark.parametrize(("yaw0", "yaw1"), [(3.1, -3.1), (-3.1, 3.1), (3.1, -3.1 - 2 * math.pi), (-3.14, 3.14)])
+def test_wrap_near_pi_is_a_tiny_turn(open_field: OccupancyMap, yaw0: float, yaw1: float) -> None:
+    start, goal = (10.0, 10.0, yaw0), (10.8, 10.3, yaw1)
+    traj = plan(open_field, start, goal, CARRIER)
+    check(open_field, CARRIER, traj, start, goal)
+    turn = math.remainder(yaw1 - yaw0, 2 * math.pi)
+    assert traj.pose[-1, 2] - traj.pose[0, 2] == pytest.approx(turn, abs=1e-9)
+    assert np.max(np.abs(traj.pose[:, 2] - yaw0)) <= abs(turn) + 0.3
+    assert traj.duration < 3.0
+
+
+def test_omni_crabs_where_c_aws_cannot(tunnel: OccupancyMap) -> None:
+    start, goal = (10.0, 3.5, 0.0), (10.0, 15.0, 0.0)
+    omni = plan(tunnel, start, goal, CARRIER, "omni")
+    check(tunnel, vehicle_for_method(CARRIER, "omni"), omni, start, goal)
+    moving = np.any(omni.twist != 0, axis=1)
+    assert np.all(np.abs(omni.twist[moving, 0]) < 1e-9)  # pure sideways: 90° off the heading
+    assert omni.duration < 7.0
+    with pytest.raises((PlannerTimedOut, NoPathFound)):
+        plan(tunnel, start, goal, CARRIER, "c-aws", SearchParams(max_time_s=1.5))
+
+
+# --------------------------------------------------------------------------- the paper's car park
+
+
+@pytest.fixture(scope="module")
+def lot():
+    return load_parking_lot()
+
+
+@pytest.mark.parametrize(("method", "vehicle", "pair"), [
+    ("c-aws", "baggage_carrier", (0, 1)),
+    ("c-aws", "baggage_carrier", (3, 7)),
+    ("search", "baggage_carrier", (5, 8)),
+    ("omni", "baggage_carrier", (2, 3)),
+    ("s-aws", "baggage_carrier", (6, 5)),
+    ("c-aws", "bicycle", (7, 9)),
+])
+def test_car_park_paths_are_realisable_and_collision_free(lot, method: str, vehicle: str, pair: tuple) -> None:
+    base = load_vehicle(vehicle)
+    start, goal = tuple(lot.starts[pair[0]]), tuple(lot.ends[pair[1]])
+    result = plan_detailed(lot.map, start, goal, base, method)
+    traj = result.trajectory
+    assert traj.method == method and traj.vehicle == base.name
+    check(lot.map, result.vehicle, traj, start, goal)
+    # Time cost in real units: no faster than the straight-line distance at the speed limit.
+    assert traj.duration >= math.hypot(goal[0] - start[0], goal[1] - start[1]) / base.max_wheel_speed
+
+
+def test_both_heuristics_find_the_same_kind_of_path(lot) -> None:
+    start, goal = tuple(lot.starts[1]), tuple(lot.ends[9])
+    obstacle = search(lot.map, CARRIER, start, goal)
+    paper = search(lot.map, CARRIER, start, goal, SearchParams(heuristic="paper"))
+    for r in (obstacle, paper):
+        check(lot.map, CARRIER, r.trajectory, start, goal)
+    assert obstacle.expansions < paper.expansions
+
+
+def test_search_is_deterministic(lot) -> None:
+    start, goal = tuple(lot.starts[4]), tuple(lot.ends[2])
+    a = search(lot.map, CARRIER, start, goal).trajectory.to_json()
+    b = search(lot.map, CARRIER, start, goal).trajectory.to_json()
+    a["timing"] = b["timing"] = None
+    assert a == b
+
+
+def test_known_start_steering_costs_time_at_rest(open_field: OccupancyMap) -> None:
+    start, goal = (5.0, 5.0, 0.0), (8.0, 8.0, 0.0)  # a 45° crab
+    free = search(open_field, CARRIER, start, goal).trajectory
+    set_straight = search(open_field, CARRIER, start, goal, start_steer=np.zeros(4)).trajectory
+    # The wheels first turn by 45° at π/3 rad/s while standing: 0.75 s more, at the start pose.
+    assert set_straight.duration == pytest.approx(free.duration + 0.75, abs=1e-6)
+    np.testing.assert_array_equal(set_straight.twist[0], 0.0)
+    np.testing.assert_array_equal(set_straight.pose[1], set_straight.pose[0])
+
+
+# --------------------------------------------------------------------------- budgets and bad input
+
+
+def test_budgets_raise_instead_of_returning_a_partial_path(lot) -> None:
+    start, goal = tuple(lot.starts[0]), tuple(lot.ends[0])
+    with pytest.raises(PlannerTimedOut) as info:
+        search(lot.map, CARRIER, start, goal, SearchParams(max_iterations=3))
+    assert info.value.budget == "iterations" and info.value.pose == goal
+    with pytest.raises(PlannerTimedOut) as info:
+        search(lot.map, CARRIER, start, goal, SearchParams(max_time_s=1e-6, check_every=1))
+    assert info.value.budget == "time"
+    with pytest.raises(PlannerCancelled):
+        search(lot.map, CARRIER, start, goal, SearchParams(check_every=1), should_cancel=lambda: True)
+
+
+def test_bad_endpoints_raise_typed_errors(lot) -> None:
+    ok = tuple(lot.starts[0])
+    with pytest.raises(OutsideMap) as info:
+        search(lot.map, CARRIER, (-5.0, 3.0, 0.0), ok)
+    assert info.value.role == "start" and info.value.pose == (-5.0, 3.0, 0.0)
+    with pytest.raises(StartOccupied):
+        search(lot.map, CARRIER, (24.5, 44.0, 0.0), ok)  # on a parked car
+    with pytest.raises(GoalOccupied) as info:
+        search(lot.map, CARRIER, ok, (79.5, 25.0, 0.0))  # half outside the map
+    assert info.value.role == "goal"
+    with pytest.raises(InvalidPose):
+        search(lot.map, CARRIER, (float("nan"), 1.0, 0.0), ok)
+    with pytest.raises(InvalidPose):
+        search(lot.map, CARRIER, (1.0, 2.0), ok)
+
+
+def test_start_equal_to_goal_is_a_trivial_trajectory(open_field: OccupancyMap) -> None:
+    traj = plan(open_field, (5.0, 5.0, 1.0), (5.0, 5.0, 1.0), CARRIER)
+    assert traj.n_knots == 2 and np.all(traj.twist == 0.0)
+    np.testing.assert_array_equal(traj.pose[-1], (5.0, 5.0, 1.0))
