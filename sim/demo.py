@@ -23,7 +23,7 @@ from bridge.errors import ConfigError
 HELP = "run the whole stack: plan in the car park and follow it in real time over CAN (the main demo)"
 
 #: (start index, end index) of the paper's poses; "short" is quick enough for CI.
-SCENARIOS = {"default": (0, 6), "short": (0, 6)}
+SCENARIOS = {"default": (1, 1), "short": (0, 6)}
 
 
 def _pose(text: str) -> tuple[float, float, float]:

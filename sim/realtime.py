@@ -187,13 +187,7 @@ def run_realtime(
                 if trajectory is not None:
                     session.put(keys.trajectory, _encode_trajectory(trajectory))
                 else:
-                    gx, gy, gyaw = goal  # type: ignore[misc]
-                    session.put(keys.goal, Outbox("caws.goal/1").make(x=gx, y=gy, yaw=gyaw, method=method))
-                    _wait(lambda: bool(rec.trajectories), 120.0, "the planner published no trajectory")
-                    trajectory = rec.trajectories[-1]
-                    if not trajectory["ok"]:
-                        err = trajectory["error"]
-                        raise StackError(f"planner: {err['code']}: {err['message']}")
+                    trajectory = _request_plan(session, keys, rec, goal, method)  # type: ignore[arg-type]
                 deadline = time.monotonic() + timeout_s
                 state = "tracking"
                 while time.monotonic() < deadline:
@@ -234,6 +228,26 @@ def run_realtime(
         frames=rec.frames, wall_time_s=time.monotonic() - wall0, bus_time_tolerance_s=bus_time_tolerance_s,
         statuses=statuses,
     )
+
+
+def _request_plan(session: Any, keys: Any, rec: _Recorder, goal: tuple[float, float, float],
+                  method: str) -> dict[str, Any]:
+    """Publish the goal until the planner answers with a trajectory (it may not have a pose yet)."""
+    gx, gy, gyaw = goal
+    out = Outbox("caws.goal/1")
+    deadline = time.monotonic() + 120.0
+    while True:
+        seen = len(rec.trajectories)
+        session.put(keys.goal, out.make(x=gx, y=gy, yaw=gyaw, method=method))
+        _wait(lambda n=seen: len(rec.trajectories) > n, max(1.0, deadline - time.monotonic()),
+              "the planner published no trajectory")
+        doc = rec.trajectories[-1]
+        if doc["ok"]:
+            return doc
+        err = doc["error"]
+        if err["code"] != "no_pose" or time.monotonic() > deadline:
+            raise StackError(f"planner: {err['code']}: {err['message']}")
+        time.sleep(0.3)  # the planner has not seen the sim's pose yet
 
 
 def _encode_trajectory(doc: dict[str, Any]) -> bytes:
