@@ -139,13 +139,17 @@ def run_realtime(
     candump_path: str | Path | None = None,
     on_progress: Callable[[dict[str, Any], dict[str, Any] | None], None] | None = None,
     output: IO[str] | None = None,
-    bus_time_tolerance_s: float = 0.005,
+    bus_time_tolerance_s: float = 0.02,
 ) -> RealtimeResult:
     """Run the process set on ``can`` and follow ``trajectory`` (or plan to ``goal`` first).
 
     :param vehicle: the vehicle (for the bus checker and the record).
     :param vehicle_arg: what to pass the nodes as ``--vehicle`` (default: the vehicle's file).
     :param on_progress: called about every 0.2 s with the latest follower status and pose.
+    :param bus_time_tolerance_s: slack added to each frame interval by the bus checker. The VCU
+        limits every frame's change to limit × cycle time (the contract a wheel module sees); in
+        real time the send stamps jitter by a few ms, so the default (one cycle) checks exactly
+        that per-frame cap. Lockstep runs check the exact elapsed time (no jitter there).
     :raises StackError: nodes not ready, no trajectory, or the run timed out.
     """
     if (trajectory is None) == (goal is None):
