@@ -6,8 +6,8 @@ suite in the same environment can use them::
     def test_my_controller(caws_stack):
         stack = caws_stack(nodes=("vcu", "sim"))          # real processes, ready when this returns
         bus = stack.bus()                                  # python-can bus on the same CAN channel
-        stack.publish(stack.keys.body_twist, "caws.body_twist/1", vx=0.5, vy=0.0, wz=0.0)
-        frame = stack.wait_frame("WHEEL_CMD_FL", lambda s: s["WHEEL_SPEED"] > 0.4, timeout=10)
+        with stack.stream(stack.keys.body_twist, "caws.body_twist/1", vx=0.5, vy=0.0, wz=0.0):
+            frame = stack.wait_frame("WHEEL_CMD_FL", lambda s: s["WHEEL_SPEED"] > 0.45, timeout=20)
 
 Everything started by a fixture is torn down when the test ends, pass or fail. The bus is chosen
 with ``--caws-can SPEC`` (default ``zenoh:vcan0``, which needs no kernel support; use
@@ -18,7 +18,9 @@ never see each other's traffic.
 from __future__ import annotations
 
 import contextlib
+import contextlib
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -84,6 +86,24 @@ class Stack:
 
         box = self._outboxes.setdefault(key, Outbox(schema))
         self.session.put(key, box.make(**fields))
+
+    @contextlib.contextmanager
+    def stream(self, key: str, schema: str, rate_hz: float = 10.0, **fields: Any) -> Iterator[None]:
+        """Publish one message repeatedly (like a follower at 10 Hz) while the block runs."""
+        stop = threading.Event()
+
+        def pump() -> None:
+            while not stop.is_set():
+                self.publish(key, schema, **fields)
+                stop.wait(1.0 / rate_hz)
+
+        thread = threading.Thread(target=pump, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join(timeout=2.0)
 
     def wait_frame(
         self,
