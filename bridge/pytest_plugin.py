@@ -18,7 +18,6 @@ never see each other's traffic.
 from __future__ import annotations
 
 import contextlib
-import contextlib
 import socket
 import threading
 import time

@@ -20,5 +20,5 @@ def _example() -> str:
 @pytest.mark.integration
 def test_readme_plugin_example(caws_stack) -> None:  # type: ignore[no-untyped-def]
     ns: dict[str, object] = {}
-    exec(compile(_example(), str(README), "exec"), ns)  # noqa: S102 - our own README
+    exec(compile(_example(), str(README), "exec"), ns)
     ns["test_vcu_drives_straight"](caws_stack)  # type: ignore[operator]
