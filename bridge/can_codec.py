@@ -678,7 +678,10 @@ class CanCodec:
         values[COUNTER] = counter
         values[CHECKSUM] = 0
         try:
-            data = bytearray(spec.message.encode(values, scaling=True, padding=False, strict=True))
+            # strict=False: _validate has already checked presence, type, finiteness and the DBC
+            # range of every signal (cantools' strict re-check doubled the encode time); a value
+            # that would still overflow its bits raises OverflowError below.
+            data = bytearray(spec.message.encode(values, scaling=True, padding=False, strict=False))
         except (cantools.database.EncodeError, ValueError, KeyError, OverflowError) as exc:
             raise CodecError(f"{name}: cantools could not encode {values}: {exc}") from exc
         data[spec.checksum_index] = spec.crc(data)
