@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
@@ -150,11 +149,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m bridge``."""
-    parser = argparse.ArgumentParser(prog="python -m bridge", description=HELP)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"bridge: error: {exc}", file=sys.stderr)
-        return 2
+    from bridge.node import node_main
+
+    return node_main("bridge", HELP, add_arguments, run, argv)
+

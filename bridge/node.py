@@ -129,3 +129,33 @@ def run_periodic(
             next_t += period_s * (int(late / period_s) + 1)
         stop.wait(max(0.0, next_t - clock()))
     return stats
+
+
+def node_main(
+    node: str,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    argv: list[str] | None = None,
+) -> int:
+    """The ``python -m <node>`` entry of every node: flags, logging, and exit codes.
+
+    A :class:`~bridge.errors.ConfigError` (bad input) becomes one log line and exit 2, another
+    :class:`~bridge.errors.StackError` exit 1, Ctrl-C exit 130 — never a traceback.
+    """
+    from bridge.errors import ConfigError, StackError
+
+    parser = argparse.ArgumentParser(prog=f"python -m {node}", description=description)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    setup_node_logging(node.rsplit(".", 1)[-1], args.verbose)
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    except StackError as exc:
+        log.error("%s", exc)
+        return 1

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.errors import ConfigError, StackError
+from bridge.errors import ConfigError
 from bridge.kinematics import wrap_angle
 from bridge.vehicle import Vehicle, load_vehicle
 from planner.mpc import Mpc, MpcParams, world_to_body
@@ -297,17 +297,9 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m planner.follower``."""
-    parser = argparse.ArgumentParser(prog="python -m planner.follower", description=HELP)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"follower: error: {exc}", file=sys.stderr)
-        return 2
-    except StackError as exc:
-        print(f"follower: error: {exc}", file=sys.stderr)
-        return 1
+    from bridge.node import node_main
+
+    return node_main("planner.follower", HELP, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

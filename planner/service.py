@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -234,17 +233,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m planner``."""
-    from bridge.node import setup_node_logging
+    from bridge.node import node_main
 
-    parser = argparse.ArgumentParser(prog="python -m planner", description=HELP)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    setup_node_logging(NODE, args.verbose)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"planner: error: {exc}", file=sys.stderr)
-        return 2
-    except StackError as exc:
-        print(f"planner: error: {exc}", file=sys.stderr)
-        return 1
+    return node_main("planner", HELP, add_arguments, run, argv)
+
