@@ -1,0 +1,109 @@
+"""`caws twist`, `caws estop`, `caws status` against the real VCU + sim processes, and the loop closed
+through them: a constant twist for 5 s moves the pose as integrated by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+import pytest
+
+from bridge.tools.status import format_status
+
+pytestmark = pytest.mark.integration
+
+
+def _caws(port: int, *args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, CAWS_ZENOH_PORT=str(port))
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+class _Latest:
+    def __init__(self) -> None:
+        self.msgs: list[dict[str, Any]] = []
+
+    def __call__(self, sample: Any) -> None:
+        self.msgs.append(json.loads(sample.payload.to_bytes()))
+
+
+def _poll(cond: Any, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_twist_drives_the_sim_along_the_hand_integrated_arc(caws_stack) -> None:  # type: ignore[no-untyped-def]
+    stack = caws_stack(nodes=("vcu", "sim"))
+    poses = _Latest()
+    sub = stack.session.declare_subscriber(stack.keys.pose, poses)
+    try:
+        assert _poll(lambda: poses.msgs, 30)
+        vx, wz, secs = 0.6, 0.15, 5.0
+        out = _caws(stack.port, "twist", str(vx), "0", str(wz), "--for", str(secs))
+        assert out.returncode == 0, out.stderr
+        assert "sent" in out.stderr
+        # wait until the robot is at rest again
+        assert _poll(lambda: len(poses.msgs) > 10 and all(
+            abs(p["vx"]) < 1e-3 and abs(p["wz"]) < 1e-3 for p in poses.msgs[-10:]), 30)
+        end = poses.msgs[-1]
+        # by hand: an arc of radius vx/wz; the distance driven is vx·T give or take the ramps
+        # (0.24 s up and down at 2.5 m/s²) and the command latency: compare the end point against
+        # the closed-form arc for the distance actually driven
+        radius = vx / wz
+        heading = end["yaw"]
+        x_arc, y_arc = radius * math.sin(heading), radius * (1 - math.cos(heading))
+        assert math.hypot(end["x"] - x_arc, end["y"] - y_arc) < 0.05  # on the circle
+        driven = radius * heading
+        assert vx * (secs - 0.5) < driven < vx * (secs + 0.5)
+        assert end["max_lateral_slip"] < 0.05
+    finally:
+        sub.undeclare()
+
+
+def test_estop_and_clear_confirmed_and_status(caws_stack) -> None:  # type: ignore[no-untyped-def]
+    stack = caws_stack(nodes=("vcu", "sim"))
+    out = _caws(stack.port, "estop", "--wait", "20")
+    assert out.returncode == 0 and "engaged; VCU mode ESTOP" in out.stderr, out.stderr
+    status = _caws(stack.port, "status", "--once", "--timeout", "2")
+    assert status.returncode == 0
+    assert "mode ESTOP" in status.stdout and "sim" in status.stdout and "vcu" in status.stdout
+    out = _caws(stack.port, "estop", "--clear", "--wait", "20")
+    assert out.returncode == 0 and "cleared" in out.stderr, out.stderr
+
+
+def test_estop_without_a_vcu_says_so() -> None:
+    from tests.conftest import free_port
+
+    port = free_port()
+    from bridge.zenoh_session import host_router
+
+    with host_router(port):
+        out = _caws(port, "estop", "--wait", "1")
+    assert out.returncode == 1 and "not confirmed" in out.stderr
+
+
+def test_twist_refuses_bad_numbers_and_no_router() -> None:
+    from tests.conftest import free_port
+
+    port = free_port()
+    out = _caws(port, "twist", "nan", "0", "0")
+    assert out.returncode == 2 and "not finite" in out.stderr
+    out = _caws(port, "twist", "0.1", "0", "0", "--for", "0.1")
+    assert out.returncode == 2 and "router" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_format_status_is_readable() -> None:
+    text = format_status({"vcu", "sim"}, {"mode": "TIMEOUT", "limits": {"steer_rate": True}, "faults": {},
+                                         "cmd_age_s": 0.5, "counters": {"rejected": 2}, "wheels": []}, None)
+    assert "nodes alive: sim, vcu" in text and "mode TIMEOUT" in text and "steer_rate" in text
+    assert "rejected=2" in text
+    assert "no status" in format_status(set(), None, None)
