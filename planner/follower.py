@@ -47,6 +47,9 @@ class FollowerParams:
     rest_speed: float = 0.05  #: arrival: |v| (m/s) + |ω| (rad/s) below this counts as at rest
     settle_timeout_s: float = 15.0  #: after the trajectory's end, time allowed to arrive
     pose_timeout_s: float = 0.35  #: pose older than this: the stream is lost, stop
+    #: s, the commanded twist is the plan's at one period plus this ahead: it compensates the
+    #: actuation delay (VCU cycle, servo and drive lags) the kinematic MPC model does not see
+    command_lead_s: float = 0.1
     mpc: MpcParams = field(default_factory=MpcParams)
 
 
@@ -191,8 +194,17 @@ class FollowerCore:
         else:
             self._failures = 0
             self._steps_since_ok = 0
-        twist = world_to_body(sol.states[1])
+        twist = world_to_body(self._command_state(sol.states))
         return self._out(twist, progress, err, yerr, solve_s=sol.solve_s, late=late)
+
+
+    def _command_state(self, states: np.ndarray) -> np.ndarray:
+        """The planned state one period plus the command lead ahead (linear interpolation)."""
+        p = self.params
+        pos = (p.period_s + p.command_lead_s) / p.mpc.dt
+        i = min(int(pos), states.shape[0] - 2)
+        f = min(pos - i, 1.0)
+        return (1.0 - f) * states[i] + f * states[i + 1]
 
 
 # ---------------------------------------------------------------------- shell

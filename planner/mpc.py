@@ -36,15 +36,15 @@ class MpcParams:
 
     horizon: int = 10  #: intervals
     dt: float = 0.1  #: s per interval (= the follower period)
-    w_pos: float = 20.0  #: weight on position error (1/m²)
-    w_yaw: float = 20.0  #: weight on heading error (1/rad²)
+    w_pos: float = 60.0  #: weight on position error (1/m²)
+    w_yaw: float = 60.0  #: weight on heading error (1/rad²)
     w_vel: float = 1.0  #: weight on velocity error against the reference
     w_acc: float = 0.2  #: weight on linear acceleration
     w_yaw_acc: float = 0.2  #: weight on yaw acceleration
     w_terminal: float = 5.0  #: multiplier of the tracking weights at the last knot
     w_slack: float = 1.0e3  #: L1 weight of wheel-constraint slack
     max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
-    max_iter: int = 60
+    max_iter: int = 200  #: bounded in time by max_wall_s anyway
     margin: float = 0.98  #: fraction of each limit the MPC plans with (room for tracking)
 
 
