@@ -119,6 +119,10 @@ def error_code(exc: BaseException) -> str:
         return code
     if isinstance(exc, MapError):
         return "bad_map"
+    from bridge.errors import SolverError
+
+    if isinstance(exc, SolverError):
+        return "optimization_failed"
     return "internal_error"
 
 

@@ -12,8 +12,9 @@ search     the raw search path with the vehicle's own limits (the paper's "W/O S
 
 A bicycle layout is a vehicle, not a method: ``--vehicle bicycle``.
 
-:func:`plan` is the single place where the optimizer will be called: today every method returns its
-search path (``Trajectory.method`` records the method, ``timing.optimize_s`` is 0).
+:func:`plan` is the single place where search and optimizer are chained: every method but
+``search`` runs the CasADi optimizer (:mod:`planner.optimizer`) on the search path, with the map's
+distance field for obstacle avoidance; ``search`` returns the raw search path.
 """
 
 from __future__ import annotations
@@ -72,16 +73,29 @@ def plan_detailed(
     params: SearchParams | None = None,
     *,
     should_cancel: Callable[[], bool] | None = None,
+    start_state: Any = None,
 ) -> PlanResult:
     """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
     variant = vehicle_for_method(vehicle, method)
     t0 = time.perf_counter()
     found = search(grid, variant, start, goal, params, should_cancel=should_cancel, method=method)
+    search_s = time.perf_counter() - t0
     trajectory = found.trajectory
-    # Hook of the optimizer (issue: CasADi smoother): for every method but "search", smooth the
-    # search path here, e.g. ``trajectory = optimize(trajectory, variant, ...)``, and fill
-    # ``Timing.optimize_s`` / ``headless_s``. Until it lands every method returns its search path.
-    timing = Timing(search_s=time.perf_counter() - t0)
+    optimize_s = headless_s = 0.0
+    if method != "search":
+        # The paper's second stage: smooth the search path into a time-optimal trajectory that
+        # keeps every constraint (and, beyond the paper, the footprint clear of obstacles). The
+        # optimizer verifies its result independently and raises SolverError rather than
+        # return a trajectory that fails the check.
+        from planner.optimizer import optimize
+
+        field = grid.distance_field()
+        trajectory = optimize(
+            trajectory, variant, start_state=start_state,
+            distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=method,
+        )
+        optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
+    timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s)
     trajectory = Trajectory(
         t=trajectory.t, pose=trajectory.pose, twist=trajectory.twist, steer=trajectory.steer,
         speed=trajectory.speed, direction=trajectory.direction, phase=trajectory.phase,
@@ -99,6 +113,7 @@ def plan(
     params: SearchParams | None = None,
     *,
     should_cancel: Callable[[], bool] | None = None,
+    start_state: Any = None,
 ) -> Trajectory:
     """Plan a trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) for ``vehicle`` by ``method``.
 
@@ -106,6 +121,11 @@ def plan(
 
     :raises ConfigError: unknown method.
     :raises planner.errors.PoseError, planner.errors.OutsideMap: unusable start or goal.
+    :param start_state: the measured start state for the optimizer (x, y, yaw, vx, vy, wz with a
+        body-frame twist; the robot may be moving). None: at rest at ``start``.
     :raises planner.errors.SearchFailed: no trajectory (NoPathFound, PlannerTimedOut, PlannerCancelled).
+    :raises bridge.errors.SolverError: the optimizer found no trajectory that passes verification.
     """
-    return plan_detailed(grid, start, goal, vehicle, method, params, should_cancel=should_cancel).trajectory
+    return plan_detailed(
+        grid, start, goal, vehicle, method, params, should_cancel=should_cancel, start_state=start_state
+    ).trajectory

@@ -77,7 +77,7 @@ def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.errors import ConfigError, MapError
+    from bridge.errors import ConfigError, MapError, SolverError
     from bridge.maps import load_map, parking_lot_map_path
     from bridge.vehicle import load_vehicle
     from planner.errors import PoseError, SearchFailed, error_code
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     except (PoseError, MapError, ConfigError) as exc:
         code = "bad_request" if isinstance(exc, ConfigError) else error_code(exc)
         return _fail(args, code, str(exc), EXIT_BAD_INPUT)
-    except SearchFailed as exc:
+    except (SearchFailed, SolverError) as exc:
         return _fail(args, error_code(exc), str(exc), EXIT_NOT_FOUND)
     traj = result.trajectory
     # 3. Outputs.
@@ -116,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             from planner.plot import plot_trajectory
 
-            plot_trajectory(args.plot, grid, traj, result.vehicle)
+            initial = result.search.trajectory if traj.timing.optimize_s > 0 else None
+            plot_trajectory(args.plot, grid, traj, result.vehicle, initial=initial)
     except OSError as exc:
         print(f"caws plan: error: cannot write output: {exc}", file=sys.stderr)
         return 1
@@ -125,4 +126,7 @@ def run(args: argparse.Namespace) -> int:
           f"{traj.n_knots} knots, {int(traj.phase.max()) + 1} phase(s)")
     print(f"search {s.search_time_s * 1e3:.1f} ms, {s.expansions} expansions, {s.generated} nodes generated, "
           f"{s.connection} goal connection")
+    if traj.timing.optimize_s > 0:
+        print(f"optimize {traj.timing.optimize_s * 1e3:.1f} ms (solver {traj.timing.headless_s * 1e3:.1f} ms), "
+              "verified")
     return EXIT_OK

@@ -29,10 +29,12 @@ def _icms(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plot_trajectory(path: str | Path, grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *,
-                    title: str = "", every: int | None = None) -> None:
+                    title: str = "", every: int | None = None, initial: Trajectory | None = None) -> None:
     """Write a PNG of ``traj`` on ``grid`` to ``path``.
 
     :param every: draw the footprint every this many knots (default: about 40 footprints).
+    :param initial: the search path the optimizer started from: drawn dashed, with its ICMs
+        beside the refined ones (the paper's Fig. 7–8 comparison).
     """
     import matplotlib
 
@@ -49,6 +51,8 @@ def plot_trajectory(path: str | Path, grid: OccupancyMap, traj: Trajectory, vehi
     # 2. The path and footprints.
     pose = traj.pose
     ax.plot(pose[:, 0], pose[:, 1], "-", color="tab:cyan", lw=1.5, label="control centre")
+    if initial is not None:
+        ax.plot(initial.pose[:, 0], initial.pose[:, 1], "--", color="tab:orange", lw=1.2, label="search path (initial)")
     k = traj.n_knots
     step = every or max(1, k // 40)
     cmap = plt.get_cmap("tab10")
@@ -103,7 +107,17 @@ def plot_trajectory(path: str | Path, grid: OccupancyMap, traj: Trajectory, vehi
     psi_icm = np.where(turning, np.arctan2(icm[:, 1], icm[:, 0]),
                        np.arctan2(traj.twist[:, 0], -traj.twist[:, 1]))  # translation: ICM at infinity
     sel = moving
-    ax_icm.scatter(psi_icm[sel], e_icm[sel], c=traj.t[sel], cmap="winter", s=14, marker="+")
+    if initial is not None:
+        icm0, turning0 = _icms(initial)
+        moving0 = np.any(np.abs(initial.twist) > 1e-9, axis=1)
+        e0 = np.where(turning0, np.arctan(np.hypot(icm0[:, 0], icm0[:, 1])), math.pi / 2)
+        p0 = np.where(turning0, np.arctan2(icm0[:, 1], icm0[:, 0]),
+                      np.arctan2(initial.twist[:, 0], -initial.twist[:, 1]))
+        ax_icm.scatter(p0[moving0], e0[moving0], color="tab:orange", s=10, marker="o", label="before", alpha=0.7)
+    ax_icm.scatter(psi_icm[sel], e_icm[sel], c=traj.t[sel], cmap="winter", s=14, marker="+",
+                   label="after" if initial is not None else None)
+    if initial is not None:
+        ax_icm.legend(loc="lower right", fontsize=7)
     ax_icm.set_rmax(math.pi / 2)
     ax_icm.set_title("ICM (ψ, ε = atan r); red: feasible", fontsize=9)
     fig.tight_layout()

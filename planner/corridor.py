@@ -1,0 +1,266 @@
+"""Safe corridors: one convex, obstacle-free box per NLP interval, grown around the search path.
+
+Why boxes and not distance-field constraints. Obstacle avoidance is the one part of the problem the
+paper leaves open. The two usual smooth formulations are (a) footprint-covering circles whose
+centres must keep their radius of clearance in an interpolated distance field, and (b) a safe
+corridor: per interval, a convex free region the footprint must stay in. We use (b) with *oriented
+boxes* and the footprint's exact convex hull because
+
+- the rows are linear in the footprint vertex positions with constant data: convex per interval,
+  no gradients of a grid-interpolated field (an EDT is only Lipschitz; a B-spline of it has ripples
+  at cell scale and a kink on every medial axis), so the solver's convergence does not degrade
+  near obstacles;
+- the box contains the whole polygon, not circles that overhang a 3.62 m × 2.20 m box by decimetres
+  and so reject the narrow passages the search found (the search certifies the *box* footprint);
+- a box is certified free by sampling the distance field on a grid: a sample with clearance d
+  certifies the disc of radius d around it, so ``d ≥`` half the sample-cell diagonal at every cell
+  centre proves the whole box free, for any distance field that is a lower bound of the true
+  clearance (the only thing we ask of it);
+- the box data are constraint *bounds* and two parameters, so one NLP serves every map.
+
+Between samples (the NLP keeps the hull vertices at the start, middle and end of each interval in
+that interval's box) a vertex can bulge out of the chord by at most ``|P̈|·(dt/2)²/8``; the box is
+shrunk by :attr:`planner.optimizer.OptimizerParams.corridor_margin` for that, and the verifier checks
+the footprint densely against the distance field itself.
+
+The distance field is any callable ``f(xy: (M, 2) array) → (M,) array`` of metres of clearance in
+world coordinates (≤ 0 inside obstacles), e.g. a map's Euclidean distance transform;
+:class:`GridDistanceField` adapts a grid.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from bridge.errors import PlannerError
+from bridge.vehicle import Vehicle
+
+if TYPE_CHECKING:
+    from planner.optimizer import OptimizerParams, _Problem
+
+log = logging.getLogger(__name__)
+
+DistanceField = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class GridDistanceField:
+    """A distance field on a regular grid, bilinearly interpolated (world coordinates).
+
+    ``values[i, j]`` is the clearance in metres at the centre of cell (row i, column j), i.e. at
+    ``(origin_x + (j + ½)·res, origin_y + (i + ½)·res)`` (row 0 at the *bottom*; flip a ROS image
+    first). Bilinear interpolation of a 1-Lipschitz field can overestimate the clearance between
+    centres by up to ``res/√2``; that is subtracted (:attr:`conservative`) so the result is a lower
+    bound as the optimizer and verifier require. Points outside the grid get ``outside``.
+    """
+
+    values: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+    outside: float = -1.0
+    conservative: bool = True
+
+    @classmethod
+    def from_occupancy(
+        cls, occupied: np.ndarray, origin: tuple[float, float], resolution: float, outside: float = -1.0
+    ) -> GridDistanceField:
+        """Signed clearance of an occupancy grid (True = occupied): distance from each free cell's
+        centre to the nearest occupied cell's *square* (≥ centre distance − res/√2), negative inside."""
+        from scipy.ndimage import distance_transform_edt
+
+        occ = np.asarray(occupied, dtype=bool)
+        half = resolution / math.sqrt(2.0)
+        free_d = distance_transform_edt(~occ) * resolution - half if occ.any() else np.full(occ.shape, 1e3)
+        in_d = distance_transform_edt(occ) * resolution - half if (~occ).any() else np.full(occ.shape, 1e3)
+        vals = np.where(occ, -np.maximum(in_d, 0.0) - 1e-9, free_d)
+        return cls(vals.astype(float), (float(origin[0]), float(origin[1])), float(resolution), outside)
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+        res = self.resolution
+        gx = (pts[:, 0] - self.origin[0]) / res - 0.5
+        gy = (pts[:, 1] - self.origin[1]) / res - 0.5
+        ny, nx = self.values.shape
+        inside = (gx >= 0.0) & (gy >= 0.0) & (gx <= nx - 1) & (gy <= ny - 1)
+        j0 = np.clip(np.floor(gx).astype(int), 0, max(nx - 2, 0))
+        i0 = np.clip(np.floor(gy).astype(int), 0, max(ny - 2, 0))
+        fx = np.clip(gx - j0, 0.0, 1.0)
+        fy = np.clip(gy - i0, 0.0, 1.0)
+        v = self.values
+        j1 = np.minimum(j0 + 1, nx - 1)
+        i1 = np.minimum(i0 + 1, ny - 1)
+        d = (
+            v[i0, j0] * (1 - fx) * (1 - fy)
+            + v[i0, j1] * fx * (1 - fy)
+            + v[i1, j0] * (1 - fx) * fy
+            + v[i1, j1] * fx * fy
+        )
+        if self.conservative:
+            d = d - res / math.sqrt(2.0)
+        return np.where(inside, d, self.outside)
+
+
+@dataclass(frozen=True)
+class Corridor:
+    """One oriented box per interval: ``u = cos φ·x + sin φ·y ∈ [u_lo, u_hi]``,
+    ``v = −sin φ·x + cos φ·y ∈ [v_lo, v_hi]`` (all arrays (H,), metres / radians)."""
+
+    phi: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    v_lo: np.ndarray
+    v_hi: np.ndarray
+
+    def head(self, n: int) -> Corridor:
+        """The boxes of the first n intervals."""
+        return Corridor(self.phi[:n], self.u_lo[:n], self.u_hi[:n], self.v_lo[:n], self.v_hi[:n])
+
+    def corners(self, k: int) -> np.ndarray:
+        """The 4 world-frame corners of box k (for plots), (4, 2)."""
+        c, s = math.cos(self.phi[k]), math.sin(self.phi[k])
+        uv = np.array(
+            [[self.u_lo[k], self.v_lo[k]], [self.u_hi[k], self.v_lo[k]], [self.u_hi[k], self.v_hi[k]],
+             [self.u_lo[k], self.v_hi[k]]]
+        )
+        return np.column_stack([c * uv[:, 0] - s * uv[:, 1], s * uv[:, 0] + c * uv[:, 1]])
+
+
+def _hull_vertices(vehicle: Vehicle) -> np.ndarray:
+    from planner.ocp import _footprint_vertices
+
+    return _footprint_vertices(vehicle)
+
+
+def _to_uv(pts: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (H, P, 2) → box-frame coordinates (H, P) for per-box angles phi (H,)."""
+    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    return c * pts[..., 0] + s * pts[..., 1], -s * pts[..., 0] + c * pts[..., 1]
+
+
+def _grid_points(
+    u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, phi: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Cell centres covering each rectangle (padded with NaN), world frame (H, M, 2), validity mask
+    and the certification radius (half the largest cell diagonal)."""
+    nu = np.maximum(1, np.ceil((u1 - u0) / spacing - 1e-9)).astype(int)
+    nv = np.maximum(1, np.ceil((v1 - v0) / spacing - 1e-9)).astype(int)
+    mu, mv = int(nu.max()), int(nv.max())
+    iu = (np.arange(mu)[None, :] + 0.5) / nu[:, None]  # (H, mu) fractions
+    iv = (np.arange(mv)[None, :] + 0.5) / nv[:, None]
+    uu = u0[:, None] + iu * (u1 - u0)[:, None]
+    vv = v0[:, None] + iv * (v1 - v0)[:, None]
+    ok = (np.arange(mu)[None, :] < nu[:, None])[:, :, None] & (np.arange(mv)[None, :] < nv[:, None])[:, None, :]
+    U = np.broadcast_to(uu[:, :, None], ok.shape)
+    V = np.broadcast_to(vv[:, None, :], ok.shape)
+    c, s = np.cos(phi)[:, None, None], np.sin(phi)[:, None, None]
+    pts = np.stack([c * U - s * V, s * U + c * V], axis=-1).reshape(len(phi), -1, 2)
+    du = (u1 - u0) / nu
+    dv = (v1 - v0) / nv
+    radius = float(np.max(0.5 * np.hypot(du, dv)))
+    return pts, ok.reshape(len(phi), -1), radius
+
+
+def _free(
+    field: DistanceField, u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, phi: np.ndarray,
+    spacing: float, clearance: float,
+) -> np.ndarray:
+    """Per rectangle: certified obstacle-free (every covering disc inside the free space)."""
+    if len(phi) == 0:
+        return np.zeros(0, dtype=bool)
+    pts, ok, radius = _grid_points(u0, u1, v0, v1, phi, spacing)
+    d = np.asarray(field(pts.reshape(-1, 2)), dtype=float).reshape(ok.shape)
+    d = np.where(ok, d, np.inf)
+    return np.all(d >= radius + clearance, axis=1)
+
+
+def build_corridor(
+    prob: _Problem, vehicle: Vehicle, distance_field: DistanceField, prm: OptimizerParams
+) -> Corridor:
+    """Grow one certified-free oriented box per interval around the reference footprints.
+
+    1. Seed: the bounding box, in the frame of the interval's mid-pose heading, of the footprint
+       hull at the reference poses of knot k, the interval middle and knot k+1, inflated by the
+       NLP's corridor margin (so the shrunk box still contains the reference). If the seed is not
+       certified free, retry without inflation and then in the headings of both ends.
+    2. Grow each side outward by ``corridor_step`` while the new strip is certified free, up to
+       ``corridor_max_grow`` (all boxes at once, vectorised over intervals).
+
+    :raises PlannerError: if the reference footprint itself cannot be certified free somewhere.
+    """
+    from planner.optimizer import _arc_pose
+
+    H = prob.H
+    verts = _hull_vertices(vehicle)
+    poses = np.zeros((H, 3, 3))
+    for k in range(H):
+        poses[k, 0] = prob.ref_pose[k]
+        poses[k, 1] = _arc_pose(prob.ref_pose[k], prob.ref_twist[k], 0.5 * prob.ref_dt[k])
+        poses[k, 2] = prob.ref_pose[k + 1]
+    c, s = np.cos(poses[..., 2])[..., None], np.sin(poses[..., 2])[..., None]
+    wx = poses[..., 0:1] + c * verts[None, None, :, 0] - s * verts[None, None, :, 1]
+    wy = poses[..., 1:2] + s * verts[None, None, :, 0] + c * verts[None, None, :, 1]
+    world = np.stack([wx, wy], axis=-1).reshape(H, -1, 2)  # (H, 3·V, 2)
+    spacing = prm.corridor_sample
+    clear = prm.obstacle_margin
+    phi = poses[:, 1, 2].copy()
+    lo_u = np.zeros(H)
+    hi_u = np.zeros(H)
+    lo_v = np.zeros(H)
+    hi_v = np.zeros(H)
+    done = np.zeros(H, dtype=bool)
+    attempts = [
+        (poses[:, 1, 2], prm.corridor_margin), (poses[:, 1, 2], 0.0), (poses[:, 0, 2], 0.0), (poses[:, 2, 2], 0.0),
+    ]
+    for ang, infl in attempts:
+        todo = np.flatnonzero(~done)
+        if todo.size == 0:
+            break
+        u, v = _to_uv(world[todo], ang[todo])
+        u0, u1 = u.min(axis=1) - infl, u.max(axis=1) + infl
+        v0, v1 = v.min(axis=1) - infl, v.max(axis=1) + infl
+        ok = _free(distance_field, u0, u1, v0, v1, ang[todo], spacing, clear)
+        idx = todo[ok]
+        phi[idx], lo_u[idx], hi_u[idx], lo_v[idx], hi_v[idx] = ang[idx], u0[ok], u1[ok], v0[ok], v1[ok]
+        done[idx] = True
+    if not done.all():
+        bad = int(np.flatnonzero(~done)[0])
+        raise PlannerError(
+            f"the reference footprint is not certified collision-free near reference knot "
+            f"{int(prob.source_knot[bad])} (interval {bad}): no obstacle-free corridor can be grown"
+        )
+    step = prm.corridor_step
+    grown = np.zeros((H, 4))
+    active = np.ones((H, 4), dtype=bool)
+    while active.any():
+        for side in range(4):
+            idx = np.flatnonzero(active[:, side])
+            if idx.size == 0:
+                continue
+            if side == 0:  # +u
+                a0, a1, b0, b1 = hi_u[idx], hi_u[idx] + step, lo_v[idx], hi_v[idx]
+            elif side == 1:  # −u
+                a0, a1, b0, b1 = lo_u[idx] - step, lo_u[idx], lo_v[idx], hi_v[idx]
+            elif side == 2:  # +v
+                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], hi_v[idx], hi_v[idx] + step
+            else:  # −v
+                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], lo_v[idx] - step, lo_v[idx]
+            ok = _free(distance_field, a0, a1, b0, b1, phi[idx], min(spacing, step), clear)
+            g = idx[ok]
+            if side == 0:
+                hi_u[g] += step
+            elif side == 1:
+                lo_u[g] -= step
+            elif side == 2:
+                hi_v[g] += step
+            else:
+                lo_v[g] -= step
+            grown[g, side] += step
+            active[idx[~ok], side] = False
+            active[g, side] = grown[g, side] + step <= prm.corridor_max_grow + 1e-9
+    return Corridor(phi=phi, u_lo=lo_u, u_hi=hi_u, v_lo=lo_v, v_hi=hi_v)
