@@ -74,6 +74,7 @@ def plan_detailed(
     *,
     should_cancel: Callable[[], bool] | None = None,
     start_state: Any = None,
+    optimize: bool = True,
 ) -> PlanResult:
     """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
     variant = vehicle_for_method(vehicle, method)
@@ -82,15 +83,15 @@ def plan_detailed(
     search_s = time.perf_counter() - t0
     trajectory = found.trajectory
     optimize_s = headless_s = 0.0
-    if method != "search":
+    if method != "search" and optimize:
         # The paper's second stage: smooth the search path into a time-optimal trajectory that
         # keeps every constraint (and, beyond the paper, the footprint clear of obstacles). The
         # optimizer verifies its result independently and raises SolverError rather than
         # return a trajectory that fails the check.
-        from planner.optimizer import optimize
+        from planner.optimizer import optimize as run_optimizer
 
         field = grid.distance_field()
-        trajectory = optimize(
+        trajectory = run_optimizer(
             trajectory, variant, start_state=start_state,
             distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=method,
         )
@@ -114,6 +115,7 @@ def plan(
     *,
     should_cancel: Callable[[], bool] | None = None,
     start_state: Any = None,
+    optimize: bool = True,
 ) -> Trajectory:
     """Plan a trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) for ``vehicle`` by ``method``.
 
@@ -123,9 +125,12 @@ def plan(
     :raises planner.errors.PoseError, planner.errors.OutsideMap: unusable start or goal.
     :param start_state: the measured start state for the optimizer (x, y, yaw, vx, vy, wz with a
         body-frame twist; the robot may be moving). None: at rest at ``start``.
+    :param optimize: False: return the search path of the method's vehicle variant (the search
+        alone, e.g. for tests and search benchmarks).
     :raises planner.errors.SearchFailed: no trajectory (NoPathFound, PlannerTimedOut, PlannerCancelled).
     :raises bridge.errors.SolverError: the optimizer found no trajectory that passes verification.
     """
     return plan_detailed(
-        grid, start, goal, vehicle, method, params, should_cancel=should_cancel, start_state=start_state
+        grid, start, goal, vehicle, method, params, should_cancel=should_cancel, start_state=start_state,
+        optimize=optimize,
     ).trajectory

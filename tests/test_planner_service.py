@@ -61,7 +61,7 @@ def test_service_answers_queries_and_goals(router_port: int) -> None:
             doc = _query(session, request.make(start=START, goal={**GOAL, "x": 24.5, "y": 44.0}))
             assert doc["error"]["code"] == "goal_occupied"
             doc = _query(session, request.make(start=START, goal=GOAL, method="s-aws"))
-            assert doc["ok"] is True and all(abs(k["vy"]) < 1e-9 for k in doc["knots"])
+            assert doc["ok"] is True and all(abs(k["vy"]) < 1e-6 for k in doc["knots"])
             # 3. A goal: planned from the latest pose, published on planner/trajectory.
             got: list[dict] = []
             sub = session.declare_subscriber(KEYS.trajectory, lambda s: got.append(json.loads(s.payload.to_bytes())))

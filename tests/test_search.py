@@ -8,6 +8,7 @@ shapely polygons against the occupied cells' boxes at 5 cm of point travel.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -18,6 +19,7 @@ from shapely.ops import unary_union
 
 from bridge.maps import OccupancyMap, load_parking_lot
 from bridge.vehicle import Vehicle, load_vehicle
+from planner import methods
 from planner.errors import (
     GoalOccupied,
     InvalidPose,
@@ -27,9 +29,13 @@ from planner.errors import (
     PlannerTimedOut,
     StartOccupied,
 )
-from planner.methods import plan, plan_detailed, vehicle_for_method
+from planner.methods import vehicle_for_method
 from planner.path import Trajectory
 from planner.search import SearchParams, search
+
+# These tests are about the search: every method's raw search path (the optimizer has its own).
+plan = functools.partial(methods.plan, optimize=False)
+plan_detailed = functools.partial(methods.plan_detailed, optimize=False)
 
 RES = 0.25
 CARRIER = load_vehicle("baggage_carrier")
