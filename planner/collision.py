@@ -15,11 +15,22 @@ The test is conservative and rigorous (it never passes a pose that touches an oc
 
 The conservatism is about ``spacing·(√2−1)/2 + field_spacing/√2 + sweep_step/2`` (≈ 0.2 m with the
 defaults): an inflation, never a miss.
+
+Clearance (the cost-aware search): :meth:`FootprintChecker.clearance` estimates the distance (m) from
+the footprint at a pose to the nearest obstacle, up to a cap. The same two pre-checks settle most
+poses (their lower bounds already reach the cap); the rest take the smallest distance-field lower
+bound over points on the footprint's *outline* (vertices and every ``edge_spacing`` along the edges):
+for a free footprint that is its distance to the obstacles, under-estimated by at most
+``field_spacing·√2`` (the field's lower bound) and over-estimated by at most
+``√(d² + edge_spacing²/4) − d`` between two outline points (2 cm at d = 0.5 m with the 0.3 m
+default; 0.2 m spacing was 4 ms slower per car-park search for the same paths). :meth:`FootprintChecker.sweep_clearance`
+combines it with the rigorous swept test: one pass over the sweep samples decides both.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,11 +52,13 @@ class FootprintChecker:
     radii: np.ndarray  #: (K,) m, radius each sample point must clear
     coarse_points: np.ndarray  #: (C, 2) body-frame centres of the middle tier's tiles
     coarse_radii: np.ndarray  #: (C,) m
+    outline: np.ndarray  #: (B, 2) body-frame points on the polygon's boundary (clearance estimates)
 
     @classmethod
     def build(cls, field: DistanceField, polygon: np.ndarray | list[tuple[float, float]],
-              sample_spacing: float) -> FootprintChecker:
-        """Tile ``polygon`` (body frame) with squares of side ≤ ``sample_spacing`` (m)."""
+              sample_spacing: float, edge_spacing: float = 0.3) -> FootprintChecker:
+        """Tile ``polygon`` (body frame) with squares of side ≤ ``sample_spacing`` (m); sample its
+        outline every ≤ ``edge_spacing`` (m) for clearance estimates."""
         from shapely.geometry import Point, Polygon, box
 
         poly = np.asarray(polygon, dtype=float)
@@ -81,7 +94,11 @@ class FootprintChecker:
             c_pts, c_radii = tiles(max(1, math.ceil(1.5 * length / width - 1e-9)), 1)
         else:
             c_pts, c_radii = tiles(1, max(1, math.ceil(1.5 * width / length - 1e-9)))
-        return cls(field, poly, centre, r_circ, r_in, pts, radii, c_pts, c_radii)
+        outline = []
+        for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+            k = max(1, math.ceil(float(np.hypot(*(b - a))) / edge_spacing - 1e-9))
+            outline.append(a + (b - a) * (np.arange(k) / k)[:, None])
+        return cls(field, poly, centre, r_circ, r_in, pts, radii, c_pts, c_radii, np.concatenate(outline))
 
     # ------------------------------------------------------------------ geometry helpers
 
@@ -235,3 +252,74 @@ class FootprintChecker:
                 return True
             frac = frac[bad]
         return False
+
+    # ------------------------------------------------------------------ clearance
+
+    def _clearance(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray, off: np.ndarray,
+                   cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """Clearance estimates capped at ``cap`` and the indices the pre-checks did not settle."""
+        lb = val - off - self.r_circ
+        out = np.minimum(lb, cap)
+        todo = np.flatnonzero(lb < cap)
+        if todo.size == 0:
+            return out, todo
+        ct, st = c[todo, None], s[todo, None]
+        q = p[todo]
+        pts = self.coarse_points
+        wx = q[:, 0, None] + ct * pts[None, :, 0] - st * pts[None, :, 1]
+        wy = q[:, 1, None] + st * pts[None, :, 0] + ct * pts[None, :, 1]
+        lb2 = (self.field.clearance(wx, wy) - self.coarse_radii[None, :]).min(axis=1)
+        lb = np.maximum(out[todo], lb2)
+        out[todo] = np.minimum(lb, cap)
+        todo = todo[lb < cap]
+        if todo.size == 0:
+            return out, todo
+        ct, st = c[todo, None], s[todo, None]
+        q = p[todo]
+        pts = self.outline
+        wx = q[:, 0, None] + ct * pts[None, :, 0] - st * pts[None, :, 1]
+        wy = q[:, 1, None] + st * pts[None, :, 0] + ct * pts[None, :, 1]
+        est = self.field.clearance(wx, wy).min(axis=1)
+        out[todo] = np.minimum(np.maximum(out[todo], est), cap)
+        return out, todo
+
+    def clearance(self, poses: np.ndarray, cap: float = math.inf) -> np.ndarray:
+        """(M,) m, estimated distance from the footprint at each world pose (M, 3) to the nearest
+        obstacle, ``min(cap, ·)``. Meaningful for free poses (an obstacle entirely inside the
+        footprint is not seen: use the collision tests for that); ≤ 0 where the outline touches one."""
+        p = np.atleast_2d(np.asarray(poses, dtype=float))
+        return self._clearance(p, *self._centre(p), cap)[0]
+
+    def sweep_clearance(self, start: np.ndarray, zeta: np.ndarray, sweep_step: float, *,
+                        samples: tuple[np.ndarray, float] | None = None, cap: float = math.inf,
+                        floor: Callable[[np.ndarray], np.ndarray] | None = None,
+                        verified: bool = False) -> np.ndarray | None:
+        """Clearance along a manoeuvre, or None when it is not free or breaks the ``floor``.
+
+        :returns: (S,) capped clearance estimates at the sweep samples (both ends included).
+        :param floor: poses (S, 3) → (S,) m, the smallest clearance allowed at each sample (−inf:
+            none); a sample below it rejects the manoeuvre.
+        :param verified: the sweep is already known to be free: only estimate the clearance.
+
+        The rigorous swept test is that of :meth:`sweep_free`; samples whose pre-check lower bounds
+        reach ``cap`` ≥ the sweep margin are free with that margin already and are not tested again.
+        """
+        z = np.asarray(zeta, dtype=float).reshape(3)
+        start = np.asarray(start, dtype=float)
+        rel, margin = samples if samples is not None else self.sweep_samples(z, sweep_step)
+        poses = compose(start[None], rel)
+        c, s, val, off = self._centre(poses)
+        if not verified and ((val + off) < self.r_in).any():
+            return None
+        clr, todo = self._clearance(poses, c, s, val, off, cap)
+        if floor is not None and (clr < floor(poses)).any():
+            return None
+        if verified:
+            return clr
+        if cap < margin:  # the pre-checks proved less than the margin: the plain test
+            return clr if self.sweep_free(start, z, sweep_step, samples=(rel, margin)) else None
+        proven = todo.size == 0 or bool(self._points_clear(poses[todo], c[todo], s[todo], self.points,
+                                                          self.radii, np.full(todo.size, margin)).all())
+        if not proven and not self.sweep_free(start, z, sweep_step, samples=(rel, margin)):
+            return None  # (sweep_free refines the samples that failed only because of the margin)
+        return clr

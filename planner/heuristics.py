@@ -14,6 +14,20 @@
   the goal's Dijkstra never reaches is proof that no path exists, which turns dead ends into an
   immediate :class:`~planner.errors.NoPathFound`.
 
+  **Cost-aware** (Nav2 Smac's obstacle heuristic over a costmap, here in the search's time units):
+  with a clearance penalty (``clearance_weight`` w > 0, ``clearance_desired`` c_des) each grid
+  step of length ℓ costs ``ℓ·(1 + w·(φ(a) + φ(b))/2)``, φ(c) = (1 − c/c_des)₊² of the *footprint*
+  clearance estimated at its two cell centres as (centre clearance − inscribed radius): the
+  footprint contains that disc, so its clearance is never larger and the per-metre penalty never
+  smaller than the search's own ``w·φ`` at full speed. (A passage the footprint fits only
+  broadside is under-priced: the search then expands much more there. Footprint clearances at
+  the best of 16 headings per cell were tried: no faster on the car park, less clearance.)
+  The penalty part (weighted length minus the plain one) is added to the plain distance *after*
+  its octile scaling, which would otherwise absorb it in straight lanes. The plain distance stays
+  available (:meth:`ObstacleHeuristic.distance`: the search's line-of-sight test and
+  goal-connection time bound); the heuristic value and :meth:`ObstacleHeuristic.cost_distance`
+  include the penalty.
+
 Both are pure functions of their inputs; the weight ``k_h`` is applied by the search.
 """
 
@@ -57,6 +71,8 @@ class PaperHeuristic:
         """m, the distance term (Euclidean here)."""
         return np.hypot(np.asarray(x) - self.goal[0], np.asarray(y) - self.goal[1])
 
+    cost_distance = distance  #: no clearance term in the paper's heuristic
+
     def __call__(self, poses: np.ndarray) -> np.ndarray:
         p = np.atleast_2d(poses)
         t_xy = self.distance(p[:, 0], p[:, 1]) / self.v_max
@@ -73,10 +89,14 @@ class _GridGraph:
     resolution: float
     traversable: np.ndarray  #: (rows, cols) bool
     graph: object  #: scipy.sparse.csr_matrix, weights in m
+    cost_graph: object  #: the same with the clearance penalty (m of equivalent free driving); = graph if none
 
 
-def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spacing: float) -> _GridGraph:
-    key = ("heuristic-graph", resolution, round(radius, 9), field_spacing)
+def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spacing: float,
+                clearance_desired: float = 0.0, clearance_weight: float = 0.0) -> _GridGraph:
+    weighted = clearance_weight > 0.0 and clearance_desired > 0.0
+    key = ("heuristic-graph", resolution, round(radius, 9), field_spacing,
+           (clearance_desired, clearance_weight) if weighted else None)
     cache = grid.cache()
     if key in cache:
         return cache[key]  # type: ignore[no-any-return]
@@ -93,6 +113,12 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
     # within resolution/√2 of p, and clearance is 1-Lipschitz.
     trav = clear >= radius - resolution / math.sqrt(2.0)
     idx = np.arange(rows * cols).reshape(rows, cols)
+    if weighted:
+        # The footprint contains the inscribed disc about the control centre: its clearance is never
+        # larger than the disc's.
+        clear_fp = grid.distance_field(field_spacing).clearance(x, y) - radius
+        short = np.clip(1.0 - clear_fp / clearance_desired, 0.0, 1.0)
+        phi = (clearance_weight * short * short).ravel()
     src, dst, w = [], [], []
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         r0, r1 = max(0, -dr), rows - max(0, dr)
@@ -105,8 +131,12 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
         dst += [d, s]
         w += [np.full(s.size, length), np.full(s.size, length)]
     n = rows * cols
-    graph = csr_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(n, n))
-    out = _GridGraph(rows, cols, resolution, trav, graph)
+    src_a, dst_a, w_a = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+    graph = csr_matrix((w_a, (src_a, dst_a)), shape=(n, n))
+    cost_graph = graph
+    if weighted:
+        cost_graph = csr_matrix((w_a * (1.0 + 0.5 * (phi[src_a] + phi[dst_a])), (src_a, dst_a)), shape=(n, n))
+    out = _GridGraph(rows, cols, resolution, trav, graph, cost_graph)
     cache[key] = out
     return out
 
@@ -122,35 +152,65 @@ class ObstacleHeuristic:
     resolution: float
     dist: np.ndarray  #: (rows, cols) m from each cell centre to the goal's cell (inf: unreachable)
     build_time_s: float = 0.0
+    #: (rows, cols) m, the clearance penalty along the weighted Dijkstra's path from each cell (its
+    #: length minus ``dist``, both scaled as :meth:`distance` scales); None: no clearance term
+    penalty: np.ndarray | None = None
 
     @classmethod
     def build(cls, grid: OccupancyMap, vehicle: Vehicle, goal: np.ndarray, *, resolution: float,
-              field_spacing: float) -> ObstacleHeuristic:
-        """Dijkstra from the goal (cached per map, resolution, vehicle radius and goal cell)."""
+              field_spacing: float, clearance_desired: float = 0.0,
+              clearance_weight: float = 0.0) -> ObstacleHeuristic:
+        """Dijkstra from the goal (cached per map, resolution, vehicle radius, clearance terms and
+        goal cell)."""
         from scipy.sparse.csgraph import dijkstra
 
         t0 = time.perf_counter()
         radius = centre_inscribed_radius(vehicle)
-        gg = _grid_graph(grid, resolution, radius, field_spacing)
+        gg = _grid_graph(grid, resolution, radius, field_spacing, clearance_desired, clearance_weight)
         u, v = grid.world_to_map(goal[0], goal[1])
         gr = int(min(max(math.floor(float(v) / resolution), 0), gg.rows - 1))
         gc = int(min(max(math.floor(float(u) / resolution), 0), gg.cols - 1))
-        key = ("heuristic-dist", resolution, round(radius, 9), field_spacing, gr, gc)
         cache = grid.cache()
-        if key not in cache:
-            if gg.traversable[gr, gc]:
-                d = dijkstra(gg.graph, directed=False, indices=gr * gg.cols + gc)
-            else:  # cannot happen for a valid goal; keep the heuristic defined anyway
-                d = np.full(gg.rows * gg.cols, np.inf)
-                d[gr * gg.cols + gc] = 0.0
-            d = d.reshape(gg.rows, gg.cols)
-            d.setflags(write=False)
-            cache[key] = d
+
+        def run(graph: object, tag: object) -> np.ndarray:
+            key = ("heuristic-dist", resolution, round(radius, 9), field_spacing, tag, gr, gc)
+            if key not in cache:
+                if gg.traversable[gr, gc]:
+                    d = dijkstra(graph, directed=False, indices=gr * gg.cols + gc)
+                else:  # cannot happen for a valid goal; keep the heuristic defined anyway
+                    d = np.full(gg.rows * gg.cols, np.inf)
+                    d[gr * gg.cols + gc] = 0.0
+                d = d.reshape(gg.rows, gg.cols)
+                d.setflags(write=False)
+                cache[key] = d
+            return cache[key]  # type: ignore[no-any-return]
+
+        dist = run(gg.graph, None)
+        penalty = None
+        if gg.cost_graph is not gg.graph:
+            key = ("heuristic-penalty", resolution, round(radius, 9), field_spacing, clearance_desired,
+                   clearance_weight, gr, gc)
+            if key not in cache:
+                cost = run(gg.cost_graph, (clearance_desired, clearance_weight))
+                with np.errstate(invalid="ignore"):
+                    extra = np.where(np.isfinite(cost), np.maximum(cost - dist, 0.0) * _OCTILE_INV, 0.0)
+                extra.setflags(write=False)
+                cache[key] = extra
+            penalty = cache[key]
         return cls(np.asarray(goal, dtype=float), vehicle.max_wheel_speed, vehicle.max_yaw_rate, grid,
-                   resolution, cache[key], time.perf_counter() - t0)
+                   resolution, dist, time.perf_counter() - t0, penalty)
 
     def distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """m, obstacle-aware distance to the goal (never below the Euclidean one; inf: unreachable)."""
+        return self._distance(x, y, with_penalty=False)
+
+    def cost_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """m, :meth:`distance` plus the clearance penalty expected on the way, in metres at full
+        speed (= :meth:`distance` without a clearance term). The penalty is added after the octile
+        scaling, which would otherwise absorb it in straight lanes."""
+        return self._distance(x, y, with_penalty=self.penalty is not None)
+
+    def _distance(self, x: np.ndarray, y: np.ndarray, *, with_penalty: bool) -> np.ndarray:
         u, v = self.grid.world_to_map(x, y)
         r = np.floor(np.asarray(v) / self.resolution).astype(np.int64)
         c = np.floor(np.asarray(u) / self.resolution).astype(np.int64)
@@ -159,6 +219,10 @@ class ObstacleHeuristic:
         d = np.full(np.shape(r), np.inf)
         d[inside] = self.dist[r[inside], c[inside]]
         eu = np.hypot(np.asarray(x) - self.goal[0], np.asarray(y) - self.goal[1])
+        if with_penalty:
+            extra = np.zeros(np.shape(r))
+            extra[inside] = self.penalty[r[inside], c[inside]]  # type: ignore[index]
+            return np.maximum(d * _OCTILE_INV, eu) + extra
         # An 8-connected grid measures octile distances, up to √(4 − 2√2) ≈ 1.0824 times the
         # Euclidean one (at 22.5°). Scaled down by that factor the grid distance never exceeds the
         # true geodesic, and in open space it never exceeds the Euclidean distance either: the
@@ -168,7 +232,7 @@ class ObstacleHeuristic:
 
     def __call__(self, poses: np.ndarray) -> np.ndarray:
         p = np.atleast_2d(poses)
-        t_xy = self.distance(p[:, 0], p[:, 1]) / self.v_max
+        t_xy = self.cost_distance(p[:, 0], p[:, 1]) / self.v_max
         t_yaw = np.abs(wrap_angle(self.goal[2] - p[:, 2])) / self.yaw_rate
         return np.maximum(t_xy, t_yaw)
 
@@ -177,10 +241,12 @@ Heuristic = PaperHeuristic | ObstacleHeuristic
 
 
 def make_heuristic(kind: str, grid: OccupancyMap, vehicle: Vehicle, goal: np.ndarray, *,
-                   resolution: float, field_spacing: float) -> Heuristic:
-    """``"paper"`` or ``"obstacle"``."""
+                   resolution: float, field_spacing: float, clearance_desired: float = 0.0,
+                   clearance_weight: float = 0.0) -> Heuristic:
+    """``"paper"`` or ``"obstacle"`` (cost-aware with a clearance weight > 0)."""
     if kind == "paper":
         return PaperHeuristic(np.asarray(goal, dtype=float), vehicle.max_wheel_speed, vehicle.max_yaw_rate)
     if kind == "obstacle":
-        return ObstacleHeuristic.build(grid, vehicle, goal, resolution=resolution, field_spacing=field_spacing)
+        return ObstacleHeuristic.build(grid, vehicle, goal, resolution=resolution, field_spacing=field_spacing,
+                                       clearance_desired=clearance_desired, clearance_weight=clearance_weight)
     raise ValueError(f"unknown heuristic {kind!r}; use 'paper' or 'obstacle'")

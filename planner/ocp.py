@@ -14,9 +14,10 @@ variable, paper's G_t; it is the 4th control of the stage, as fatrop's stage str
 RK4 is exact (the motion is a quadratic in time), which the verifier exploits independently.
 
 *Samples.* Every interval is checked inside its own stage (stage-local for fatrop) at its start
-(knot k), middle, end (knot k+1 via RK4) and at ``λ·dt`` (λ = 1 where the interval ends at rest,
-else 0.75: an extra interior sample instead of a duplicate of the next knot's rows, which would
-make the constraint Jacobian rank deficient).
+(knot k), middle, end (knot k+1 via RK4) and a late sample at ``λ·dt`` (λ = 0.9 where the interval
+ends at rest — a wheel's heading can swing there while the body comes to a stop — else 0.75).
+Rows that would merely repeat the next knot's (limits at the end) use the late sample instead:
+duplicated rows make the constraint Jacobian rank deficient.
 
 *Wheels* use the body-frame contact velocity of :func:`bridge.kinematics.wheel_velocity` on
 ``R(−θ)·(ẋ, ẏ), θ̇`` — the one vehicle model shared with the VCU and the verifier. Three kinds:
@@ -39,7 +40,7 @@ through zero speed). Unlimited wheels take the nearer rolling direction, so for 
 angle between rolling *lines* counts: ``(a·b)² ≥ cos²(·)·|a|²|b|²`` (polynomial, flip-free).
 The vector angle bounds the change between samples but not its distribution — at low speed a
 small change of acceleration direction swings the heading fast — so the instantaneous rate
-``|h × ḣ| ≤ ω·|h|²`` is bounded at the start, middle and end too (polynomial, exact at the sample).
+``|h × ḣ| ≤ ω·|h|²`` is bounded at all four samples too (polynomial, exact at the sample).
 
 *Zero speed.* At a knot where the body is at rest (phase keyframe G_M, start from rest, goal) a
 wheel's heading is the direction of its acceleration (``v ≈ v̇·(t − t_k)``): the sample vectors
@@ -218,7 +219,7 @@ P_KS = 3  # κ at the start of the interval (knot k at rest), s
 P_KE = 4  # κ at the end of the interval (knot k+1 at rest), s
 P_Z = 5  # 1: interval k is a dwell (memory holds), 0: memory takes u_k
 P_BOX = slice(6, 8)  # corridor box orientation (cos φ, sin φ)
-P_LAM = 8  # λ: where in the interval the third limit sample lies (1: end at rest, else 0.75)
+P_LAM = 8  # λ: where in the interval the late sample lies (0.9 if it ends at rest, else 0.75)
 P_RESUME = 9  # 1: interval k resumes motion after a dwell (the dwell coupling row is active)
 P_FIXED = 10  # number of wheel-independent stage parameters; then per wheel: d_k, d_in, d_k·d_k+1
 
@@ -319,8 +320,12 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
             "s": (vel["s"] + kap_s * vd1["s"], vd1["s"] + kap_s * vd2["s"]),
             "m": (vel["m"], vd1["m"]),
             "e": (vel["e"] - kap_e * vd1["e"], vd1["e"] - kap_e * vd2["e"]),
-            "l": (vel["l"] - kap_e * vd1["l"], vd1["l"] - kap_e * vd2["l"]),
+            "l": (vel["l"], vd1["l"]),
         }
+        # The heading the wheel stops with (end of an interval ending at rest) or, elsewhere, the
+        # λ sample: a parametric choice, so the limit rows never duplicate the next knot's.
+        rho = kap_e / opts.keyframe_kappa
+        h["x"] = (rho * h["e"][0] + (1.0 - rho) * h["l"][0], rho * h["e"][1] + (1.0 - rho) * h["l"][1])
         rows["speed"] += [ca.sumsqr(vel["s"]), ca.sumsqr(vel["m"])]
         rows["accel"] += [ca.sumsqr(acw["s"]), ca.sumsqr(acw["m"]), ca.sumsqr(acw["e"])]
         hs, hm, he = h["s"][0], h["m"][0], h["e"][0]
@@ -342,11 +347,11 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
                 ca.dot(hs, hm) - c_rate * _smooth_prod(a2s, a2m, eps),
                 dd * ca.dot(hm, he) - c_rate * _smooth_prod(a2m, a2e, eps),
             ]
-        # Instantaneous heading rate, |h × ḣ| ≤ ω·|h|² (two rows per sample): polynomial, exact at
-        # the sample. The vector-angle rows bound the heading change between samples but not how
+        # Instantaneous heading rate, |h × ḣ| ≤ ω·|h|² (two rows per sample, also at the late
+        # sample): polynomial, exact at the sample. The vector-angle rows bound the heading change between samples but not how
         # it is distributed: at low speed a small change of acceleration direction swings the
         # heading fast. At a rest knot h = κ·v̇ and the row bounds the rate the wheel leaves with.
-        for key in ("s", "m", "e"):
+        for key in ("s", "m", "l", "e"):
             v, vd = h[key]
             cr = v[0] * vd[1] - v[1] * vd[0]
             q = omega * ca.sumsqr(v)
@@ -361,7 +366,7 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
             margin = pg[i]
             # Samples: start, mid and λ·dt (λ = 1 at an end at rest: the stop heading; else an
             # extra interior sample — the true end is the next interval's start).
-            for key in ("s", "m", "l"):
+            for key in ("s", "m", "x"):
                 hv = h[key][0]
                 rows["limit"].append(scale * limit_product(hv[0], hv[1], lo, hi) + margin * ca.sumsqr(hv))
         elif kind[i] == "fixed":
@@ -380,7 +385,7 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
                 # ... and a slip cone at the midpoint: |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|).
                 # ... and slip cones |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|) at the midpoint and at
                 # λ·dt (the heading the wheel stops with, where the interval ends at rest).
-                for key in ("m", "l"):
+                for key in ("m", "x"):
                     hv = h[key][0]
                     cr = hv[0] * um[1] - hv[1] * um[0]
                     along = ca.sqrt(ca.dot(hv, um) ** 2 + eps * eps)
@@ -389,7 +394,7 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
             # Half plane of the range middle, signed by the direction flag: makes D·h the in-range
             # heading (needed where the dwell coupling compares headings across a stop; elsewhere
             # strictly satisfied, since |heading − middle| ≤ half range < 90°).
-            rows["half"] += [d_k * ca.dot(hs, um), d_k * ca.dot(h["l"][0], um)]
+            rows["half"] += [d_k * ca.dot(hs, um), d_k * ca.dot(h["x"][0], um)]
         if opts.dwell:
             # Heading the wheel had when it stopped (−v̇ of the remembered control, body at rest)
             # against the heading it starts with now; budget ω·τ (τ = dwell time so far). Where no
@@ -412,10 +417,12 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
         # midpoint and at λ·dt the same slip cones as for fixed wheels.
         vx_s, vy_s, om_s, _, ay_s, _ = body["s"]
         rows["lateral"].append(vy_s + kap_s * (ay_s - om_s * vx_s))
-        vx_l, vy_l, om_l, ax_l, ay_l, _ = body["l"]
+        vx_e, vy_e, om_e, ax_e, ay_e, _ = body["e"]
+        stop = (vx_e - kap_e * (ax_e + om_e * vy_e), vy_e - kap_e * (ay_e - om_e * vx_e))
+        vx_l, vy_l = body["l"][0], body["l"][1]
         for lon, lat in (
             (body["m"][0], body["m"][1]),
-            (vx_l - kap_e * (ax_l + om_l * vy_l), vy_l - kap_e * (ay_l - om_l * vx_l)),
+            (rho * stop[0] + (1.0 - rho) * vx_l, rho * stop[1] + (1.0 - rho) * vy_l),
         ):
             along = ca.sqrt(lon * lon + eps * eps)
             rows["slip"] += [opts.slip * along - lat, opts.slip * along + lat]

@@ -639,7 +639,7 @@ class _Problem:
         ps[:, P_KS] = np.where(self.rest[:H], kap, 0.0)
         ps[:, P_KE] = np.where(self.rest[1:], kap, 0.0)
         ps[:, P_Z] = self.dwell.astype(float)
-        ps[:, P_LAM] = np.where(self.rest[1:], 1.0, 0.75)
+        ps[:, P_LAM] = np.where(self.rest[1:], 0.9, 0.75)
         ps[:, P_RESUME] = self.resume.astype(float)
         ps[:, P_FIXED : P_FIXED + n] = self.direction[:H]
         ps[:, P_FIXED + n : P_FIXED + 2 * n] = self.d_in

@@ -11,26 +11,53 @@ What an edge costs — time, in seconds (the paper's "Path Initialization", with
     steering rate — every wheel must reach its new angle within dt, and angle differences are
     *wrapped* only for servos that can turn all the way round — and (3) the wheel and yaw
     acceleration limits for the jump from the previous rates to the new ones
-    (:func:`planner.primitives.min_duration`). Δg = dt, so velocities are real velocities and the
-    trajectory's time stamps are the cost. The paper combines the wheel terms as
-    ``sqrt(k_v·t_v² + k_δ·t_δ²)``; here each actuator must fit its own limit within dt (they act
-    simultaneously), which keeps the cost equal to the emitted knot spacing.
+    (:func:`planner.primitives.min_duration`). Δg = dt (+ the clearance penalty, below), so
+    velocities are real velocities and the trajectory's time stamps are the time cost. The paper
+    combines the wheel terms as ``sqrt(k_v·t_v² + k_δ·t_δ²)``; here each actuator must fit its own
+    limit within dt (they act simultaneously), which keeps the time cost equal to the emitted knot
+    spacing.
 
     When a limited wheel must reverse its direction flag D_w (the 180° flip: the ICM jumps across
     a region no wheel setting reaches), or an unlimited one is cheaper to flip than to swing round,
     the body stops: a **phase change**. Its cost is the time to brake every wheel and the yaw
     (``|v|/a``), plus the time to re-steer at rest, plus the move from rest.
 
+Clearance — cost-aware, still in seconds (Nav2 Smac's costmap-aware search in the time framework)
+    A collision-free path may pass a parked car by centimetres; a follower tracking it within
+    0.1–0.2 m then clips it. Two terms keep the footprint's clearance c (its estimated distance to
+    the nearest obstacle, :meth:`planner.collision.FootprintChecker.clearance`):
+
+    * a soft **penalty**: an edge whose footprint points travel at most L metres costs
+      ``w · L / v_max · mean φ(c)`` seconds on top of its time, φ(c) = (1 − c/c_des)₊², i.e.
+      driving at zero clearance costs ``1 + w`` times as much as in the open at full speed, at
+      half the desired clearance ``1 + w/4`` (``clearance_weight`` w, ``clearance_desired`` c_des).
+      Search edges take the mean over their two end poses (computed for every successor at once,
+      which also drops those below the floor and lets the cell pruning prefer successors not
+      likely to collide); goal connections over their sweep samples. Per metre rather than per
+      second, so slow manoeuvres are not charged twice and the heuristic can predict it;
+    * a hard **floor** ``clearance_min`` at every sweep sample, checked with the lazy swept test,
+      except within ``clearance_zone`` metres of the start and the goal positions (their slots
+      may be tighter: those poses stay plannable).
+
+    The obstacle heuristic adds the penalty its Dijkstra expects (planner.heuristics); the
+    trajectory's time stamps stay pure time. ``clearance_weight = clearance_min = 0`` is the
+    plain time-cost search.
+
 Heuristics (planner.heuristics): the paper's ``max(d/v_max, |Δθ|/θ̇_max)`` or the obstacle-aware
-    version (Dijkstra over the map, cached per goal), weighted by ``k_h``.
+    version (Dijkstra over the map, cached per goal, cost-aware with a clearance penalty),
+    weighted by ``k_h``.
 
 Collision (planner.collision): the footprint swept along every manoeuvre, checked lazily when a
     node is popped (most generated nodes are never popped), or immediately when the parent's
-    clearance alone proves every successor free.
+    clearance alone proves every successor free (and above the floor).
 
 Goal: reached only through an analytic connection (single ICM arc, rotate-translate-rotate,
-    Dubins CSC forward/backward) that is feasible for every wheel, collision-free, and ends
-    **exactly** on the goal pose, at rest.
+    Dubins CSC forward/backward) that is feasible for every wheel, collision-free, above the
+    clearance floor, and ends **exactly** on the goal pose, at rest. Of the candidates tried, the
+    one with the least time + penalty is taken, if its time is within ``shot_cost_ratio`` × the
+    heuristic's time (+ ``shot_cost_slack``) and its penalty within ``shot_cost_ratio`` × the
+    penalty the heuristic expects (+ ``shot_penalty_slack``): otherwise a fast connection along a
+    wall would end the search before it has moved away from the wall.
 
 Budgets: ``max_iterations`` expansions, ``max_time_s`` wall time and a ``should_cancel`` callable,
     checked every ``check_every`` expansions; each raises its own error, never a partial path.
@@ -101,8 +128,10 @@ class SearchParams:
 
     Defaults: the authors' spherical ICM sampling (8 ε × 8 ψ × 8 yaw changes in ±π/4) but with a
     1.0 m arc cap instead of their 0.707 m (half the expansions for the same paths), a 0.5 m × 10°
-    lattice instead of their 1 m × 22.5°, the obstacle-aware heuristic with k_h = 2, all measured on
-    the car-park benchmark (benchmarks/search_bench.py). :meth:`authors` gives their settings.
+    lattice instead of their 1 m × 22.5°, the obstacle-aware heuristic with k_h = 2, and clearance
+    terms the paper does not have (c_des = 1 m, w = 4, a 0.2 m floor: in closed loop 1 of the 100
+    car-park paths clips a car instead of 38, for 4 % more path time), all measured on the car-park
+    benchmark (benchmarks/search_bench.py). :meth:`authors` gives their settings.
     """
 
     # 1. Primitive table: the paper's spherical ICM grid (authors' numbers, authors-code.md §2).
@@ -132,6 +161,7 @@ class SearchParams:
     shot_interval: float = 2.0  #: m, attempts every ceil(distance / shot_interval) expansions
     shot_cost_ratio: float = 2.0  #: accept a connection costing ≤ ratio · h(node) + slack
     shot_cost_slack: float = 3.0  #: s
+    shot_penalty_slack: float = 1.0  #: s, a connection's clearance penalty may exceed ratio · the expected one by this
     shot_candidates: int = 6  #: connections collision-checked per attempt, cheapest estimate first
     dubins_radius_factor: float = 1.25  #: Dubins radius = factor × the smallest feasible radius
 
@@ -140,6 +170,16 @@ class SearchParams:
     max_time_s: float = 10.0  #: s of wall time
     check_every: int = 64  #: expansions between time / cancellation checks
 
+    # 7. Clearance (cost-aware search; see the module docstring, "Clearance").
+    clearance_desired: float = 1.0  #: m, c_des: footprint clearance below which driving is penalised
+    #: w, s of extra cost per s of full-speed driving at zero clearance: an edge whose footprint
+    #: points travel ≤ L m costs ``wait + dt + w·L/v_max·mean((1 − c/c_des)₊²)``; 0: no penalty.
+    #: With c_des = 1 m and w = 4 driving at 0.5 m clearance costs twice the time, at 0.25 m 3.25×.
+    clearance_weight: float = 4.0
+    clearance_min: float = 0.2  #: m, hard floor on the clearance outside the start and goal zones (0: off)
+    clearance_zone: float = 4.0  #: m, around the start and goal positions only the collision test applies
+    clearance_heuristic: bool = True  #: the obstacle heuristic counts the penalty too (cost-aware)
+
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
@@ -147,10 +187,13 @@ class SearchParams:
                 raise ConfigError(f"SearchParams.{f.name} must be finite, got {value!r}")
         positive = ("yaw_max", "max_arc", "xy_resolution", "heuristic_resolution", "field_spacing",
                     "footprint_spacing", "sweep_step", "shot_interval", "max_time_s", "heuristic_weight",
-                    "dubins_radius_factor")
+                    "dubins_radius_factor", "clearance_desired")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"SearchParams.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("clearance_weight", "clearance_min", "clearance_zone", "shot_penalty_slack"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"SearchParams.{name} must be ≥ 0, got {getattr(self, name)!r}")
         for name in ("n_eps", "n_psi", "n_yaw", "n_headings", "max_iterations", "check_every", "shot_candidates"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"SearchParams.{name} must be ≥ 1, got {getattr(self, name)!r}")
@@ -160,9 +203,10 @@ class SearchParams:
     @classmethod
     def authors(cls, **changes: Any) -> SearchParams:
         """The authors' search settings where they have one (authors-code.md §2): 0.707 m arcs, 1 m
-        cells, 16 headings, k_h = 1.3, 15 000 iterations, the paper's heuristic."""
+        cells, 16 headings, k_h = 1.3, 15 000 iterations, the paper's heuristic, no clearance terms."""
         base = {"max_arc": math.sqrt(2.0) / 2.0, "xy_resolution": 1.0, "n_headings": 16,
-                "heuristic_weight": 1.3, "max_iterations": 15_000, "heuristic": "paper"}
+                "heuristic_weight": 1.3, "max_iterations": 15_000, "heuristic": "paper",
+                "clearance_weight": 0.0, "clearance_min": 0.0}
         base.update(changes)
         return cls(**base)
 
@@ -343,6 +387,7 @@ class _Context:
     sweep_rel: np.ndarray  #: (P, S, 3) relative sample poses (padded by repeating the end)
     sweep_count: np.ndarray  #: (P,)
     sweep_margin: np.ndarray  #: (P,) m
+    travel: np.ndarray  #: (P,) m, the longest path of any footprint point (the clearance penalty's length)
     rho: float  #: m, Dubins radius
 
 
@@ -372,6 +417,7 @@ def _context(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams) -> _Con
         sweep_rel=rel,
         sweep_count=np.array([len(s[0]) for s in samples]),
         sweep_margin=np.array([s[1] for s in samples]),
+        travel=checker.travel(table.zeta),
         rho=min_turn_radius(vehicle) * params.dubins_radius_factor,
     )
     cache[key] = ctx
@@ -543,15 +589,6 @@ def time_connection(model: EdgeModel, vehicle: Vehicle, state: WheelState, phase
     return total, edges
 
 
-def _connection_free(checker: FootprintChecker, start: np.ndarray, conn: Connection, step: float) -> bool:
-    pose = start
-    for z in conn.segments:
-        if not checker.sweep_free(pose, z, step):
-            return False
-        pose = compose(pose, se2_exp(z))
-    return True
-
-
 class _Nodes:
     """Struct-of-arrays node store, grown by doubling (the search appends whole batches)."""
 
@@ -570,9 +607,12 @@ class _Nodes:
         self.prim = np.empty(cap, np.int64)
         self.phase = np.empty(cap, np.int64)
         self.key = np.empty(cap, np.int64)
-        self.verified = np.empty(cap, bool)
+        self.verified = np.empty(cap, bool)  #: the sweep into the node is proven free
+        self.floored = np.empty(cap, bool)  #: ... and proven to keep the clearance floor
+        self.clear = np.empty(cap)  #: m, clearance estimate of the node's pose (capped)
 
-    _FIELDS = ("pose", "steer", "dflag", "rate", "g", "dt", "wait", "parent", "prim", "phase", "key", "verified")
+    _FIELDS = ("pose", "steer", "dflag", "rate", "g", "dt", "wait", "parent", "prim", "phase", "key", "verified",
+               "floored", "clear")
 
     def reserve(self, extra: int) -> None:
         cap = self.g.shape[0]
@@ -641,7 +681,8 @@ def search(
 
     # 2. Heuristic (cached per goal for the obstacle-aware one), tabulated on the lattice's cells.
     heur = make_heuristic(params.heuristic, grid, vehicle, goal, resolution=params.heuristic_resolution,
-                          field_spacing=params.field_spacing)
+                          field_spacing=params.field_spacing, clearance_desired=params.clearance_desired,
+                          clearance_weight=params.clearance_weight if params.clearance_heuristic else 0.0)
     k_h = params.heuristic_weight
     h_start = float(heur(start[None])[0])
     if not math.isfinite(h_start):
@@ -680,7 +721,7 @@ def search(
     nodes.parent[0] = nodes.prim[0] = -1
     nodes.phase[0] = 0
     nodes.key[0] = key0
-    nodes.verified[0] = True
+    nodes.verified[0] = nodes.floored[0] = True
     nodes.count = 1
     best_g[key0] = 0.0
     # Open list of "sibling batches": the successors of one expansion, sorted by f. Only the best
@@ -695,6 +736,53 @@ def search(
     field = checker.field
     is_obstacle = isinstance(heur, ObstacleHeuristic)
     cx_b, cy_b = float(checker.centre[0]), float(checker.centre[1])
+    # Clearance terms (module docstring, "Clearance").
+    c_des, w_clr, c_min = params.clearance_desired, params.clearance_weight, params.clearance_min
+    use_penalty = w_clr > 0.0
+    cap = max(c_des if use_penalty else 0.0, c_min)  # clearance at which neither term acts any more
+    zone2 = params.clearance_zone ** 2
+    sx0, sy0 = float(start[0]), float(start[1])
+
+    def exempt(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True where the clearance floor does not apply (the start and goal zones)."""
+        return ((x - sx0) ** 2 + (y - sy0) ** 2 <= zone2) | ((x - gx) ** 2 + (y - gy) ** 2 <= zone2)
+
+    def floor(poses: np.ndarray) -> np.ndarray:
+        return np.where(exempt(poses[:, 0], poses[:, 1]), -np.inf, c_min)
+
+    floor_fn = floor if c_min > 0.0 else None
+    nodes.clear[0] = float(checker.clearance(start[None], cap)[0]) if cap > 0.0 else 0.0
+
+    def shortfall(clr: np.ndarray | float) -> np.ndarray:
+        short = np.clip(1.0 - np.asarray(clr) * (1.0 / c_des), 0.0, 1.0)
+        return short * short  # type: ignore[no-any-return]
+
+    pen_per_m = w_clr / vehicle.max_wheel_speed  # s per metre of footprint travel at zero clearance
+
+    def swept_ok(i: int) -> bool:
+        """The edge into node i is free and keeps the clearance floor (the lazy check at its pop)."""
+        p = int(nodes.prim[i])
+        m = int(ctx.sweep_count[p])
+        parent = nodes.pose[int(nodes.parent[i])]
+        samples = (ctx.sweep_rel[p, :m], float(ctx.sweep_margin[p]))
+        if floor_fn is None:  # the plain swept test (the end pose first: most blocked ones fail there)
+            return bool(nodes.verified[i] or (checker.all_free(nodes.pose[i]) and checker.sweep_free(
+                parent, table.zeta[p], params.sweep_step, samples=samples)))
+        return checker.sweep_clearance(parent, table.zeta[p], params.sweep_step, samples=samples, cap=c_min,
+                                       floor=floor_fn, verified=bool(nodes.verified[i])) is not None
+
+    def connection_penalty(pose: np.ndarray, conn: Connection) -> float | None:
+        """Clearance penalty (s) of a goal connection, segment by segment over its sweep samples;
+        None: not free, or below the floor."""
+        total = 0.0
+        for z in conn.segments:
+            clr = checker.sweep_clearance(pose, z, params.sweep_step, cap=cap, floor=floor_fn)
+            if clr is None:
+                return None
+            if use_penalty:
+                total += pen_per_m * float(checker.travel(z)[0]) * float(np.mean(shortfall(clr)))
+            pose = compose(pose, se2_exp(z))
+        return total
 
     def state_of(i: int) -> WheelState:
         return WheelState(nodes.steer[i], nodes.dflag[i], nodes.rate[i], i != 0)
@@ -713,22 +801,31 @@ def search(
         cands = connections(vehicle, pose, goal, ctx.rho)
         if not cands:
             return None
+        # Time and clearance penalty are bounded separately: a connection may take ``ratio`` times
+        # the heuristic's time and its penalty ``ratio`` times the one the heuristic expects, each
+        # plus a slack (else a fast shot along a wall would beat moving away from it first).
         h_i = float(heur(pose[None])[0])
-        bound = params.shot_cost_ratio * h_i + params.shot_cost_slack
+        h_time = max(float(heur.distance(pose[:1], pose[1:2])[0]) / vehicle.max_wheel_speed,
+                     abs(math.remainder(gth - float(pose[2]), 2.0 * math.pi)) * inv_yaw_rate)
+        bound = params.shot_cost_ratio * h_time + params.shot_cost_slack
+        bound_pen = params.shot_cost_ratio * max(0.0, h_i - h_time) + params.shot_penalty_slack
         ranked = sorted(((estimate_time(vehicle, c), k, c) for k, c in enumerate(cands)), key=lambda t: t[:2])
+        best: tuple[float, list[_Edge], str] | None = None
         for est, _, conn in ranked[: params.shot_candidates]:
-            if est > bound:
-                return None  # the rest are no better: a poor connection, keep searching
-            if not _connection_free(checker, pose, conn, params.sweep_step):
-                continue
+            if est > bound or (best is not None and est >= best[0]):
+                break  # the rest are no better: a poor connection (keep searching), or the best one
             if not ends_at(pose, conn.segments, goal):  # pragma: no cover - a geometry bug, not input
                 log.warning("connection %s does not end on the goal; skipped", conn.kind)
+                continue
+            pen = connection_penalty(pose, conn)
+            if pen is None or pen > bound_pen:
                 continue
             timed = time_connection(model, vehicle, state_of(i), int(nodes.phase[i]), conn.segments, params)
             if timed is None or timed[0] > bound:
                 continue
-            return timed[1], conn.kind
-        return None
+            if best is None or timed[0] + pen < best[0]:
+                best = (timed[0] + pen, timed[1], conn.kind)
+        return None if best is None else (best[1], best[2])
 
     # 4. The A* loop.
     while heap:
@@ -748,17 +845,11 @@ def search(
         k = int(nodes.key[i])
         if closed[k]:
             continue
-        if not nodes.verified[i]:
-            # Lazy swept check: the end pose alone first (most blocked successors fail there), then
-            # the whole sweep with its margin.
-            p = int(nodes.prim[i])
-            m = int(ctx.sweep_count[p])
-            if not (checker.all_free(nodes.pose[i]) and checker.sweep_free(
-                    nodes.pose[int(nodes.parent[i])], table.zeta[p], params.sweep_step,
-                    samples=(ctx.sweep_rel[p, :m], float(ctx.sweep_margin[p])))):
-                if best_g[k] == nodes.g[i]:
-                    best_g[k] = np.inf
-                continue
+        if not nodes.floored[i] and not swept_ok(i):
+            # Lazy swept check (and clearance floor) of the edge into the node.
+            if best_g[k] == nodes.g[i]:
+                best_g[k] = np.inf
+            continue
         closed[k] = True
         expansions += 1
         if expansions > params.max_iterations:
@@ -809,27 +900,48 @@ def search(
         sel = np.flatnonzero(ok)
         if sel.size == 0:
             continue
+        g_sel = g_new[sel]
+        if cap > 0.0:
+            # Clearance of the successors' poses: the floor drops some at once (it holds at the
+            # sweep samples, the end included), the penalty is the trapezoid rule over the edge.
+            c_sel = checker.clearance(np.column_stack([sx[sel], sy[sel], sth[sel]]), cap)
+            keep = None
+            if c_min > 0.0:
+                keep = c_sel >= c_min
+                if not keep.all():
+                    keep |= exempt(sx[sel], sy[sel])
+            if use_penalty:
+                g_sel = g_sel + (0.5 * pen_per_m) * ctx.travel[sel] * (shortfall(nodes.clear[i]) + shortfall(c_sel))
+                better = g_sel < best_g[keys[sel]]
+                keep = better if keep is None else keep & better
+            if keep is not None and not keep.all():
+                sel, g_sel, c_sel = sel[keep], g_sel[keep], c_sel[keep]
+                if sel.size == 0:
+                    continue
+        else:
+            c_sel = np.zeros(sel.size)
 
         ks = keys[sel]
-        g_sel = g_new[sel]
         dyaw = np.abs((gth - sth[sel] + math.pi) % (2.0 * math.pi) - math.pi) * inv_yaw_rate
         f = g_sel + k_h * np.maximum(h2d[cell[sel]], dyaw)
         fin = np.isfinite(f)
         if not fin.all():
-            sel, ks, g_sel, f = sel[fin], ks[fin], g_sel[fin], f[fin]
+            sel, ks, g_sel, f, c_sel = sel[fin], ks[fin], g_sel[fin], f[fin], c_sel[fin]
             if sel.size == 0:
                 continue
-        # One successor per cell from this batch (the cheapest), then sort the batch by f.
+        # One successor per cell from this batch (the cheapest; with clearance estimates the cheapest
+        # of those not likely to collide: a blocked one would take the cell from a free sibling and
+        # only be found out when popped), then sort the batch by f.
         if ks.size > 1:
-            order = np.lexsort((g_sel, ks))
+            order = np.lexsort((g_sel, c_sel <= 0.0, ks)) if cap > 0.0 else np.lexsort((g_sel, ks))
             dup = np.zeros(order.size, bool)
             dup[1:] = ks[order[1:]] == ks[order[:-1]]
             if dup.any():
                 keep = order[~dup]
-                sel, ks, g_sel, f = sel[keep], ks[keep], g_sel[keep], f[keep]
+                sel, ks, g_sel, f, c_sel = sel[keep], ks[keep], g_sel[keep], f[keep], c_sel[keep]
         best_g[ks] = g_sel
         order = np.argsort(f, kind="stable")
-        sel, ks, g_sel, f = sel[order], ks[order], g_sel[order], f[order]
+        sel, ks, g_sel, f, c_sel = sel[order], ks[order], g_sel[order], f[order], c_sel[order]
         m = sel.size
         nodes.reserve(m)
         a0 = nodes.count
@@ -850,6 +962,8 @@ def search(
         # Eager proof of freedom: the parent's clearance covers the whole sweep of these successors.
         clear_i = float(field.clearance(px + c * cx_b - s_ * cy_b, py + s_ * cx_b + c * cy_b))
         nodes.verified[sl] = clear_i >= ctx.sweep_radius[sel]
+        nodes.floored[sl] = clear_i >= ctx.sweep_radius[sel] + c_min  # ... with the floor to spare
+        nodes.clear[sl] = c_sel
         nodes.count = a0 + m
         generated += m
         fl = f.tolist()
@@ -866,7 +980,8 @@ def _lattice_distance(grid: OccupancyMap, heur: Any, params: SearchParams, nx: i
     """(ny·nx,) m: the heuristic's distance term at the centre of every lattice cell (cached per goal
     for the obstacle-aware heuristic, whose Dijkstra field it resamples)."""
     key = ("lattice-h", params.heuristic, params.xy_resolution, params.heuristic_resolution,
-           params.field_spacing, tuple(np.round(heur.goal, 9)), nx, ny)
+           params.field_spacing, tuple(np.round(heur.goal, 9)), nx, ny,
+           (params.clearance_desired, params.clearance_weight, params.clearance_heuristic))
     cache = grid.cache()
     if key in cache:
         return cache[key]  # type: ignore[no-any-return]
@@ -874,7 +989,7 @@ def _lattice_distance(grid: OccupancyMap, heur: Any, params: SearchParams, nx: i
     v = (np.arange(ny) + 0.5) * params.xy_resolution
     uu, vv = np.meshgrid(u, v)
     x, y = grid.map_to_world(uu.ravel(), vv.ravel())
-    d = heur.distance(x, y)
+    d = heur.cost_distance(x, y)
     d.setflags(write=False)
     if isinstance(heur, ObstacleHeuristic):
         cache[key] = d

@@ -269,7 +269,9 @@ def test_wrap_near_pi_is_a_tiny_turn(open_field: OccupancyMap, yaw0: float, yaw1
 
 def test_omni_crabs_where_c_aws_cannot(tunnel: OccupancyMap) -> None:
     start, goal = (10.0, 3.5, 0.0), (10.0, 15.0, 0.0)
-    omni = plan(tunnel, start, goal, CARRIER, "omni")
+    # The tunnel (4 m on the 0.25 m grid) leaves 0.19 m either side: below the default clearance
+    # floor, and priced far above what the (heading-free) heuristic expects. The plain time cost.
+    omni = plan(tunnel, start, goal, CARRIER, "omni", SearchParams(clearance_weight=0.0, clearance_min=0.0))
     check(tunnel, vehicle_for_method(CARRIER, "omni"), omni, start, goal)
     moving = np.any(omni.twist != 0, axis=1)
     assert np.all(np.abs(omni.twist[moving, 0]) < 1e-9)  # pure sideways: 90° off the heading
@@ -311,6 +313,10 @@ def test_both_heuristics_find_the_same_kind_of_path(lot) -> None:
     paper = search(lot.map, CARRIER, start, goal, SearchParams(heuristic="paper"))
     for r in (obstacle, paper):
         check(lot.map, CARRIER, r.trajectory, start, goal)
+    # On the plain time cost (no clearance terms) the obstacle-aware heuristic is the better informed.
+    plain = SearchParams(clearance_weight=0.0, clearance_min=0.0)
+    obstacle = search(lot.map, CARRIER, start, goal, plain)
+    paper = search(lot.map, CARRIER, start, goal, plain.replace(heuristic="paper"))
     assert obstacle.expansions < paper.expansions
 
 
