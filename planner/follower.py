@@ -50,6 +50,9 @@ class FollowerParams:
     #: s, the commanded twist is the plan's at one period plus this ahead: it compensates the
     #: actuation delay (VCU cycle, servo and drive lags) the kinematic MPC model does not see
     command_lead_s: float = 0.1
+    #: True (the node): a solve slower than ``mpc.max_wall_s`` counts as a missed deadline. False
+    #: (lockstep runs): only solver failures count, so a run is deterministic whatever the load.
+    wall_clock_deadline: bool = True
     mpc: MpcParams = field(default_factory=MpcParams)
 
 
@@ -180,7 +183,7 @@ class FollowerCore:
         s0 = np.array([pose.x, pose.y, yaw, c * pose.vx - s * pose.vy, s * pose.vx + c * pose.vy, pose.wz])
         sol = self.mpc.solve(s0, self.reference(tau))
         self.solve_times.append(sol.solve_s)
-        late = (not sol.ok) or sol.solve_s > p.mpc.max_wall_s
+        late = (not sol.ok) or (p.wall_clock_deadline and sol.solve_s > p.mpc.max_wall_s)
         if late:
             self._failures += 1
             self.late_steps += 1

@@ -348,7 +348,8 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
                 dd * ca.dot(hm, he) - c_rate * _smooth_prod(a2m, a2e, eps),
             ]
         # Instantaneous heading rate, |h × ḣ| ≤ ω·|h|² (two rows per sample, also at the late
-        # sample): polynomial, exact at the sample. The vector-angle rows bound the heading change between samples but not how
+        # sample): polynomial, exact at the sample. The vector-angle rows bound the heading change between samples but
+        # not how
         # it is distributed: at low speed a small change of acceleration direction swings the
         # heading fast. At a rest knot h = κ·v̇ and the row bounds the rate the wheel leaves with.
         for key in ("s", "m", "l", "e"):

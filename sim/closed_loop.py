@@ -17,7 +17,7 @@ from __future__ import annotations
 import importlib
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from importlib.metadata import entry_points
 from types import ModuleType
@@ -108,6 +108,11 @@ def run_lockstep(
     pose0 = tuple(float(v) for v in (start_pose if start_pose is not None else trajectory.pose[0]))
     sim = SimCore(vehicle, p.sim, pose=pose0, grid=grid, codec=CanCodec())
     vcu = vcu_mod.VcuCore(vehicle, vcu_config, codec)
+    if follower_params is None:
+        # simulated time: no wall-clock deadline (IPOPT's own time limit is raised to match), so
+        # the run does not depend on how loaded the machine is
+        base = fol_mod.FollowerParams()
+        follower_params = replace(base, wall_clock_deadline=False, mpc=replace(base.mpc, max_wall_s=2.0))
     follower = fol_mod.FollowerCore(vehicle, follower_params)
     checker = LimitChecker(vehicle.source or vehicle.name)
     dt = p.sim.physics_period_s

@@ -22,10 +22,10 @@ from typing import Any
 
 import can
 import pytest
-from sim.bus_check import LimitChecker
 
 from bridge.can_codec import ESTOP, WHEEL_FB, WHEELS, CanCodec
 from bridge.messages import Inbox, Outbox
+from sim.bus_check import LimitChecker
 
 pytestmark = pytest.mark.integration
 

@@ -1,7 +1,8 @@
 """Child-process peer on the zenoh virtual CAN bus, for tests that need two real OS processes.
 
 Run as ``python tests/helpers/zenoh_can_peer.py send|recv ...`` with ``CAWS_ZENOH_PORT`` naming the
-test's router, or ``router --port P`` to host a router that a test can kill and restart. Protocol on stdout: ``READY`` once the bus is open (a sender additionally waits
+test's router, or ``router --port P`` to host a router that a test can kill and restart. Protocol on stdout:
+``READY`` once the bus is open (a sender additionally waits
 until a receiver is subscribed), then one ``RESULT {json}`` line at the end. Diagnostics go to
 stderr. Exit status 0 on success.
 
