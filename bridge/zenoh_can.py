@@ -15,7 +15,9 @@ Semantics (chosen to match SocketCAN as far as a software bus can):
 * Delivery is reliable and in order per sender (zenoh reliable channel, congestion control
   ``BLOCK``: a sender waits rather than drops when the transport is congested). Every frame carries
   the sender's random 64-bit id and a per-sender sequence number, so any loss anywhere on the path
-  is *observable*: receivers count gaps (:attr:`ZenohCanBus.stats`) and log them.
+  is *observable*: receivers count gaps (:attr:`ZenohCanBus.stats`) and log them. Closing a bus
+  first waits (``close_timeout``) until its sent frames have reached the router, so a sender that
+  exits right after a burst loses nothing (zenoh itself drops what is still queued at close).
 * Timestamps are the sender's ``time.time()`` at :meth:`~ZenohCanBus.send` (all processes share
   the host clock), which also makes one-way latency measurable.
 * The receive queue is bounded (``receive_queue_size``, default 65,536 frames, about a minute of
@@ -60,7 +62,7 @@ from can.typechecking import AutoDetectedConfig, CanFilters
 
 from bridge.errors import StackError
 from bridge.topics import Keys, resolve_robot
-from bridge.zenoh_session import LOOPBACK, open_session, resolve_port
+from bridge.zenoh_session import LOOPBACK, flush_to_router, open_session, resolve_port
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +88,11 @@ DEFAULT_QUEUE_SIZE = 65_536
 #: two processes: express on ~31k frames/s, p99 0.49-0.52 ms at 1 kHz; express off ~87k frames/s,
 #: p99 0.52-0.56 ms at 1 kHz.
 DEFAULT_EXPRESS = False
+
+#: seconds :meth:`ZenohCanBus.shutdown` waits for sent frames to reach the router. The router
+#: closes a link that stays blocked for 5 s (zenoh's ``wait_before_close``), so a longer wait only
+#: matters with a custom ``ZENOH_CONFIG``.
+DEFAULT_CLOSE_TIMEOUT = 10.0
 
 WIRE_VERSION = 1
 _HEADER = struct.Struct("<BBBxIQId")
@@ -281,6 +288,9 @@ class ZenohCanBus(can.BusABC):
         counted in ``stats.rx_overruns``. 0 means unbounded (memory grows with the backlog).
     :param express: zenoh ``express`` flag of the publisher (see :data:`DEFAULT_EXPRESS`; off by
         default, which measured as fast in latency and three times the throughput).
+    :param close_timeout: how long :meth:`shutdown` waits for frames already sent to leave this
+        process (see :meth:`flush_sent`), like a SocketCAN socket whose queued frames still go
+        out after ``close()``. 0 closes at once and may lose the tail of a burst.
     :param kwargs: other python-can settings (``bitrate``, ``single_handle``, ...) mean nothing on
         a software bus and are ignored.
     :raises ValueError: a bad channel, robot name or port.
@@ -297,6 +307,7 @@ class ZenohCanBus(can.BusABC):
         fd: bool = False,
         receive_queue_size: int = DEFAULT_QUEUE_SIZE,
         express: bool = DEFAULT_EXPRESS,
+        close_timeout: float = DEFAULT_CLOSE_TIMEOUT,
         **kwargs: Any,
     ) -> None:
         # State first: the zenoh callback may fire as soon as the subscriber exists.
@@ -308,6 +319,8 @@ class ZenohCanBus(can.BusABC):
         self._queue_limit = max(0, int(receive_queue_size))
         self._tx_lock = threading.Lock()
         self._seq = 0
+        self._flushed_seq = 0
+        self._close_timeout = max(0.0, float(close_timeout))
         self._sender_id = secrets.randbits(64)
         self._last_seq: dict[int, int] = {}
         self._stats = ZenohCanStats()
@@ -522,10 +535,39 @@ class ZenohCanBus(can.BusABC):
             time.sleep(0.005)
         return True
 
+    def flush_sent(self, timeout: float = DEFAULT_CLOSE_TIMEOUT) -> bool:
+        """Wait until every frame sent so far has left this process for the router.
+
+        :meth:`send` returns once zenoh has queued a frame; a process that exits right after a
+        burst could otherwise lose the frames still queued (measured: half of a 100,000-frame
+        burst to a slow reader). After this returns True the frames are the router's to
+        deliver, whatever this process does next. Cheap when nothing was sent since the last
+        call. :meth:`shutdown` calls it with ``close_timeout``.
+
+        :returns: False if the router did not take them within ``timeout`` (a receiver stalled
+            for seconds makes the router push back on every sender).
+        """
+        session = self._session
+        with self._tx_lock:
+            seq = self._seq
+        if session is None or seq == self._flushed_seq:
+            return True
+        ok = flush_to_router(session, timeout)
+        if ok:
+            self._flushed_seq = seq
+        return ok
+
     def shutdown(self) -> None:
-        """Close the zenoh session. Idempotent; wakes a reader blocked in :meth:`recv`."""
+        """Close the zenoh session. Idempotent; wakes a reader blocked in :meth:`recv`.
+
+        Frames already sent are flushed to the router first (up to ``close_timeout``), so a
+        short-lived sender (a ``cansend``-like tool, a test peer) never loses its last frames.
+        """
         if self._closed:
             return
+        if self._close_timeout > 0 and self._session is not None and not self.flush_sent(self._close_timeout):
+            log.warning("%s: frames sent in the last %.1f s may be lost: the router did not take them "
+                        "before close (a receiver is stalled)", self.key, self._close_timeout)
         self._closed = True
         super().shutdown()
         session, self._session = self._session, None

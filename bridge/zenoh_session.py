@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from typing import Any
 
 import zenoh
@@ -151,3 +152,40 @@ def host_router(port: int | None = None) -> zenoh.Session:
             f"cannot host the zenoh router on {endpoint(port)} ({exc}); is another stack running? "
             f"pick another port with {PORT_ENV} or --zenoh-port"
         ) from None
+
+
+def flush_to_router(session: zenoh.Session, timeout: float = 10.0) -> bool:
+    """Wait until the router has taken every message this session sent before the call.
+
+    Why: closing a session drops whatever is still queued on its link (measured: a sender that
+    put 100,000 CAN frames at a slow receiver and closed at once lost half of them, silently).
+    A query to the router travels behind those messages on the same reliable link and priority
+    lane, and the router answers only after routing everything in front of it; from then on
+    the messages sit in the router's queues towards their subscribers, which outlive this
+    session. The router's admin space need not be enabled: with no queryable the router still
+    sends the final response, in order.
+
+    :returns: True if the router answered within ``timeout`` (or there is no router to wait
+        for, e.g. a peer-mode ``ZENOH_CONFIG``), False on timeout.
+    """
+    try:
+        routers = list(session.info.routers_zid())
+    except Exception as exc:  # a closed or broken session: nothing can be flushed any more
+        log.debug("flush: no session info (%s)", exc)
+        return False
+    if not routers:
+        return True
+    deadline = time.monotonic() + timeout
+    try:
+        replies = session.get(
+            f"@/{routers[0]}/router",
+            timeout=timeout,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.DATA,
+        )
+        for _ in replies:  # the iterator ends at the router's final response or the timeout
+            pass
+    except Exception as exc:
+        log.debug("flush: query to the router failed (%s)", exc)
+        return False
+    return time.monotonic() < deadline

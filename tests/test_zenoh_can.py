@@ -520,9 +520,53 @@ def test_two_child_senders_keep_per_publisher_order(buses: Callable[..., ZenohCa
         assert peers.result(kid)["sent"] == n
     by_id = {0x101: [m for m in frames if m.arbitration_id == 0x101],
              0x102: [m for m in frames if m.arbitration_id == 0x102]}
+    assert rx.stats.seq_gaps == 0 and rx.stats.rx_overruns == 0, rx.stats.as_dict()
     _check_stream(by_id[0x101], 1, n, 0x101)
     _check_stream(by_id[0x102], 2, n, 0x102)
-    assert rx.stats.senders == 2 and rx.stats.seq_gaps == 0
+    assert rx.stats.senders == 2
+
+
+@pytest.mark.integration
+def test_a_sender_that_exits_after_a_burst_loses_nothing(peers: Peers, monkeypatch: pytest.MonkeyPatch,
+                                                         channel: str) -> None:
+    """Frames queued when a sender closes still arrive (regression: half a burst was lost).
+
+    The receiver is a plain zenoh subscriber whose callback is slow, so zenoh pushes back and
+    the sender's last frames are still queued in its own process when it closes the bus. The
+    router is a third process, as in the running stack.
+    """
+    import zenoh
+
+    from bridge.topics import Keys, resolve_robot
+    from bridge.zenoh_can import decode_frame
+    from bridge.zenoh_session import open_session
+
+    n = 60_000
+    seqs: list[int] = []
+
+    def slow(sample: zenoh.Sample) -> None:
+        time.sleep(0.0001)
+        seqs.append(decode_frame(sample.payload.to_bytes(), channel)[2])
+
+    port = free_port()
+    monkeypatch.setenv("CAWS_ZENOH_PORT", str(port))
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    router = peers.start("router", "--port", str(port))
+    peers.wait_ready(router)
+    with open_session(port) as session:
+        sub = session.declare_subscriber(Keys(resolve_robot(None)).can_frames(channel), slow)
+        kid = peers.start("send", "--channel", channel, "--count", str(n), "--tag", "4", "--id", "0x44")
+        peers.wait_ready(kid)
+        assert peers.result(kid)["sent"] == n  # the sender has exited: its session is gone
+        deadline = time.monotonic() + 120
+        while len(seqs) < n and time.monotonic() < deadline:
+            before = len(seqs)
+            time.sleep(2.0)
+            if len(seqs) == before:  # nothing more in flight
+                break
+        sub.undeclare()
+    assert len(seqs) == n, f"lost {n - len(seqs)} of {n} frames at the sender's close"
+    assert seqs == sorted(seqs)
 
 
 @pytest.mark.integration

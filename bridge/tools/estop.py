@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from bridge.messages import Inbox, Outbox
     from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import open_session
+    from bridge.zenoh_session import flush_to_router, open_session
 
     keys = Keys(resolve_robot(args.robot))
     engage = not args.clear
@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
                 break
             if time.monotonic() >= deadline:
                 break
+        flush_to_router(session, 2.0)  # the last request must leave before the session closes
         sub.undeclare()
     what = "engaged" if engage else "cleared"
     if args.wait <= 0:

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from bridge.messages import Outbox
     from bridge.node import stop_event
     from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import open_session
+    from bridge.zenoh_session import flush_to_router, open_session
 
     if args.duration < 0 or args.rate <= 0:
         raise ConfigError("--for must be >= 0 and --rate > 0")
@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         for _ in range(3):  # zero, a few times: one lost sample must not leave the robot moving
             pub.put(out.make(vx=0.0, vy=0.0, wz=0.0))
             time.sleep(period)
+        flush_to_router(session, 2.0)  # the final zeros must leave before the session closes
         pub.undeclare()
     print(f"caws twist: sent {sent} commands on {keys.body_twist}, then zero", file=sys.stderr)
     return 0

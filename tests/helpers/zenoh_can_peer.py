@@ -39,7 +39,8 @@ def frame(tag: int, index: int, arbitration_id: int, extended: bool = False) -> 
 
 
 def send(args: argparse.Namespace) -> dict[str, object]:
-    with ZenohCanBus(args.channel) as bus:
+    kwargs = {} if args.close_timeout is None else {"close_timeout": args.close_timeout}
+    with ZenohCanBus(args.channel, **kwargs) as bus:
         if not bus.wait_for_peers(args.wait):
             raise SystemExit("no receiver subscribed")
         print("READY", flush=True)
@@ -109,6 +110,7 @@ def main() -> int:
     p.add_argument("--id", type=lambda s: int(s, 0), default=0x123)
     p.add_argument("--extended", action="store_true")
     p.add_argument("--wait", type=float, default=60.0, help="seconds to wait for peers / frames")
+    p.add_argument("--close-timeout", type=float, default=None, help="send mode: the bus's close_timeout")
     args = p.parse_args()
     if args.mode == "router":
         return router(args)
