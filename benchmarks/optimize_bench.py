@@ -6,8 +6,9 @@ would stop to re-steer — of 20 to 150 knots, optionally with obstacle boxes pl
 the path's swept footprint. Every result must pass the verifier (the optimizer guarantees it or
 raises), so "converged" means "returned a verified trajectory".
 
-Car park (``--carpark``): the paper's 10 × 10 start/goal pairs in ``shared/data/parking_lot``,
-searched with ``planner.search`` (when importable) and optimized per method.
+Car park (``--carpark``): the paper's 10 × 10 start/goal pairs (``bridge.maps.parking_lot_pairs``),
+searched with ``planner.search`` for the method's vehicle variant (``planner.methods``) and optimized
+with the map's distance field as obstacles.
 
 Reported per method: convergence rate; optimize time per whole trajectory and per 20 reference
 steps (the paper's normalisation) as p50/p95, for the first call of each NLP shape (includes the
@@ -19,7 +20,7 @@ Usage::
 
     .venv/bin/python benchmarks/optimize_bench.py                    # synthetic, 3 methods
     .venv/bin/python benchmarks/optimize_bench.py --n 40 --obstacles --solver ipopt
-    .venv/bin/python benchmarks/optimize_bench.py --carpark          # needs planner.search
+    .venv/bin/python benchmarks/optimize_bench.py --carpark          # the paper's 100 pairs
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bridge.errors import PlannerError  # noqa: E402
+from bridge.errors import PlannerError, StackError  # noqa: E402
 from bridge.kinematics import twist_feasible, wheel_velocity  # noqa: E402
 from bridge.vehicle import Vehicle, load_vehicle  # noqa: E402
 from planner import ocp  # noqa: E402
@@ -57,6 +58,7 @@ class Case:
     name: str
     reference: Trajectory
     field: Any = None
+    vehicle: Vehicle | None = None  #: None: the method's preset (synthetic suite)
 
 
 @dataclass
@@ -189,38 +191,28 @@ def _obstacles_near(ref: Trajectory, vehicle: Vehicle, rng: np.random.Generator)
 # --------------------------------------------------------------------------- car park
 
 
-def carpark_cases(vehicle: Vehicle) -> list[Case]:
-    """The paper's 100 start/goal pairs, searched with planner.search (when it exists)."""
-    try:
-        import planner.search as search  # type: ignore[import-not-found]
-    except ImportError as exc:
-        raise SystemExit(f"--carpark needs planner.search ({exc}); run the synthetic suite meanwhile") from None
-    data = ROOT.parent / "shared" / "data" / "parking_lot"
-    if not data.exists():
-        data = Path("/work/shared/data/parking_lot")
-    rows = [line.split(",") for line in (data / "poses.csv").read_text().splitlines()[1:] if line.strip()]
-    starts = [tuple(map(float, r[2:5])) for r in rows if r[0] == "start"]
-    goals = [tuple(map(float, r[2:5])) for r in rows if r[0] == "end"]
-    plan = getattr(search, "search", None) or getattr(search, "plan", None)
-    if plan is None:
-        raise SystemExit("planner.search has no search()/plan() entry point: adapt carpark_cases()")
-    grid = None
-    try:
-        from bridge.maps import load_map  # type: ignore[import-not-found]
+def carpark_cases(method: str) -> list[Case]:
+    """The paper's 100 start/goal pairs in the car park, searched by ``planner.search`` with the
+    method's vehicle variant (as ``planner.methods.plan`` does), obstacles from the map's field."""
+    from bridge.maps import load_parking_lot, parking_lot_pairs
+    from planner.methods import vehicle_for_method
+    from planner.search import search
 
-        grid = load_map(data / "map.yaml")
-    except ImportError:
-        log.warning("bridge.maps not importable: car-park runs without obstacles")
-    field_fn = getattr(grid, "distance", None) if grid is not None else None
+    lot = load_parking_lot()
+    vehicle = vehicle_for_method(load_vehicle("baggage_carrier"), method)
+    dfield = lot.map.distance_field()
+
+    def clearance(pts: np.ndarray) -> np.ndarray:
+        return dfield.clearance(pts[:, 0], pts[:, 1])
+
     cases = []
-    for i, s in enumerate(starts):
-        for j, g in enumerate(goals):
-            try:
-                ref = plan(s, g, vehicle, grid)
-            except PlannerError as exc:
-                log.info("search %d→%d failed: %s", i, j, exc)
-                continue
-            cases.append(Case(f"carpark-{i}-{j}", ref, field_fn))
+    for i, j, s, e in parking_lot_pairs(lot):
+        try:
+            found = search(lot.map, vehicle, s, e, method=method)
+        except StackError as exc:  # search failures and unusable poses
+            log.warning("search %d→%d failed (%s): not counted", i, j, exc)
+            continue
+        cases.append(Case(f"carpark-{i}-{j}-K{found.trajectory.n_knots}", found.trajectory, clearance, vehicle))
     return cases
 
 
@@ -228,9 +220,9 @@ def carpark_cases(vehicle: Vehicle) -> list[Case]:
 
 
 def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
-    vehicle = load_vehicle(METHODS[method])
     st = Stats(method)
     for case in cases:
+        vehicle = case.vehicle or load_vehicle(METHODS[method])
         st.n += 1
         try:
             first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=params)
@@ -266,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--assembly", default=None, help="stage (default) or sx (one expanded SX NLP)")
     ap.add_argument("--exact-horizons", action="store_true", help="no horizon buckets")
     ap.add_argument("--cold", action="store_true", help="clear the in-memory NLP caches before each method")
-    ap.add_argument("--carpark", action="store_true", help="the paper's 100 car-park pairs (needs planner.search)")
+    ap.add_argument("--carpark", action="store_true", help="the paper's 100 car-park pairs (search + optimize)")
     ap.add_argument("--json", type=Path, default=None, help="write the summary here")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
@@ -290,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cold:
             ocp.clear_cache(stages=True)
         t0 = time.perf_counter()
-        cases = carpark_cases(vehicle) if args.carpark else synthetic_cases(vehicle, args.n, args.seed, args.obstacles)
+        cases = carpark_cases(method) if args.carpark else synthetic_cases(vehicle, args.n, args.seed, args.obstacles)
         st = run(method, cases, params)
         summ = st.summary()
         summ["wall_s"] = time.perf_counter() - t0

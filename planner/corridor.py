@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -47,6 +47,14 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DistanceField = Callable[[np.ndarray], np.ndarray]
+
+
+class CorridorError(PlannerError):
+    """No certified obstacle-free box contains the reference sweep of some intervals."""
+
+    def __init__(self, message: str, intervals: np.ndarray) -> None:
+        super().__init__(message)
+        self.intervals = np.asarray(intervals, dtype=int)  #: the grid intervals without a box
 
 
 @dataclass(frozen=True)
@@ -116,10 +124,13 @@ class Corridor:
     u_hi: np.ndarray
     v_lo: np.ndarray
     v_hi: np.ndarray
+    #: intervals whose reference sweep does not fit the box shrunk by the NLP's corridor margin
+    tight: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def head(self, n: int) -> Corridor:
         """The boxes of the first n intervals."""
-        return Corridor(self.phi[:n], self.u_lo[:n], self.u_hi[:n], self.v_lo[:n], self.v_hi[:n])
+        return Corridor(self.phi[:n], self.u_lo[:n], self.u_hi[:n], self.v_lo[:n], self.v_hi[:n],
+                        self.tight[self.tight < n])
 
     def corners(self, k: int) -> np.ndarray:
         """The 4 world-frame corners of box k (for plots), (4, 2)."""
@@ -187,7 +198,8 @@ def build_corridor(
     1. Seed: the bounding box, in the frame of the interval's mid-pose heading, of the footprint
        hull at the reference poses of knot k, the interval middle and knot k+1, inflated by the
        NLP's corridor margin (so the shrunk box still contains the reference). If the seed is not
-       certified free, retry without inflation and then in the headings of both ends.
+       certified free, retry without inflation, with 4× finer certification samples, and then in
+       the headings of both ends.
     2. Grow each side outward by ``corridor_step`` while the new strip is certified free, up to
        ``corridor_max_grow`` (all boxes at once, vectorised over intervals).
 
@@ -214,27 +226,40 @@ def build_corridor(
     lo_v = np.zeros(H)
     hi_v = np.zeros(H)
     done = np.zeros(H, dtype=bool)
+    # Seeds, most room first: inflated by the NLP's corridor margin, then tight, then in the end
+    # headings; each certified with finer sampling before giving up (the certification radius is
+    # half a sample cell's diagonal, so close passes need fine samples).
     attempts = [
-        (poses[:, 1, 2], prm.corridor_margin), (poses[:, 1, 2], 0.0), (poses[:, 0, 2], 0.0), (poses[:, 2, 2], 0.0),
+        (poses[:, 1, 2], prm.corridor_margin, spacing),
+        (poses[:, 1, 2], 0.0, spacing),
+        (poses[:, 1, 2], 0.0, spacing / 4),
+        (poses[:, 0, 2], 0.0, spacing / 4),
+        (poses[:, 2, 2], 0.0, spacing / 4),
     ]
-    for ang, infl in attempts:
+    for ang, infl, samp in attempts:
         todo = np.flatnonzero(~done)
         if todo.size == 0:
             break
         u, v = _to_uv(world[todo], ang[todo])
         u0, u1 = u.min(axis=1) - infl, u.max(axis=1) + infl
         v0, v1 = v.min(axis=1) - infl, v.max(axis=1) + infl
-        ok = _free(distance_field, u0, u1, v0, v1, ang[todo], spacing, clear)
+        ok = _free(distance_field, u0, u1, v0, v1, ang[todo], samp, clear)
         idx = todo[ok]
         phi[idx], lo_u[idx], hi_u[idx], lo_v[idx], hi_v[idx] = ang[idx], u0[ok], u1[ok], v0[ok], v1[ok]
         done[idx] = True
     if not done.all():
-        bad = int(np.flatnonzero(~done)[0])
-        raise PlannerError(
+        failed = np.flatnonzero(~done)
+        bad = int(failed[0])
+        raise CorridorError(
             f"the reference footprint is not certified collision-free near reference knot "
-            f"{int(prob.source_knot[bad])} (interval {bad}): no obstacle-free corridor can be grown"
+            f"{int(prob.source_knot[bad])} (interval {bad}): no obstacle-free corridor can be grown",
+            intervals=failed,
         )
-    step = prm.corridor_step
+    # Grow every side by corridor_step while the new strip is certified free; where a step is
+    # refused, try half and a quarter of it before stopping (a coarse step alone leaves up to
+    # 0.25 m of free aisle unused, and the NLP shrinks every box by its corridor margin).
+    full = prm.corridor_step
+    step = np.full((H, 4), full)
     grown = np.zeros((H, 4))
     active = np.ones((H, 4), dtype=bool)
     while active.any():
@@ -242,25 +267,37 @@ def build_corridor(
             idx = np.flatnonzero(active[:, side])
             if idx.size == 0:
                 continue
+            st = step[idx, side]
             if side == 0:  # +u
-                a0, a1, b0, b1 = hi_u[idx], hi_u[idx] + step, lo_v[idx], hi_v[idx]
+                a0, a1, b0, b1 = hi_u[idx], hi_u[idx] + st, lo_v[idx], hi_v[idx]
             elif side == 1:  # −u
-                a0, a1, b0, b1 = lo_u[idx] - step, lo_u[idx], lo_v[idx], hi_v[idx]
+                a0, a1, b0, b1 = lo_u[idx] - st, lo_u[idx], lo_v[idx], hi_v[idx]
             elif side == 2:  # +v
-                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], hi_v[idx], hi_v[idx] + step
+                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], hi_v[idx], hi_v[idx] + st
             else:  # −v
-                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], lo_v[idx] - step, lo_v[idx]
-            ok = _free(distance_field, a0, a1, b0, b1, phi[idx], min(spacing, step), clear)
-            g = idx[ok]
+                a0, a1, b0, b1 = lo_u[idx], hi_u[idx], lo_v[idx] - st, lo_v[idx]
+            ok = _free(distance_field, a0, a1, b0, b1, phi[idx], min(spacing, full) / 2, clear)
+            g, gs = idx[ok], st[ok]
             if side == 0:
-                hi_u[g] += step
+                hi_u[g] += gs
             elif side == 1:
-                lo_u[g] -= step
+                lo_u[g] -= gs
             elif side == 2:
-                hi_v[g] += step
+                hi_v[g] += gs
             else:
-                lo_v[g] -= step
-            grown[g, side] += step
-            active[idx[~ok], side] = False
-            active[g, side] = grown[g, side] + step <= prm.corridor_max_grow + 1e-9
-    return Corridor(phi=phi, u_lo=lo_u, u_hi=hi_u, v_lo=lo_v, v_hi=hi_v)
+                lo_v[g] -= gs
+            grown[g, side] += gs
+            refused = idx[~ok]
+            step[refused, side] *= 0.5
+            active[refused, side] = step[refused, side] >= full / 4 - 1e-12
+            active[g, side] = grown[g, side] + step[g, side] <= prm.corridor_max_grow + 1e-9
+    # Intervals whose reference sweep does not fit the box once the NLP shrinks it by its
+    # corridor margin: feasible only if the optimizer moves off the reference there (it may not
+    # be able to: an aisle exactly as wide as a turning footprint). The caller can split them.
+    u, v = _to_uv(world, phi)
+    cm = prm.corridor_margin
+    slack = np.minimum.reduce([
+        u.min(axis=1) - lo_u, hi_u - u.max(axis=1), v.min(axis=1) - lo_v, hi_v - v.max(axis=1),
+    ]) - cm
+    tight = np.flatnonzero(slack < -1e-9)
+    return Corridor(phi=phi, u_lo=lo_u, u_hi=hi_u, v_lo=lo_v, v_hi=hi_v, tight=tight)

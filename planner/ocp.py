@@ -126,7 +126,7 @@ class SolverOptions:
     acceptable_tol: float = 1e-4  #: "solved to acceptable level" tolerance
     acceptable_iter: int = 10  #: consecutive acceptable iterations before stopping there
     max_iter: int = 500
-    max_wall_time: float = 5.0  #: s, per solver call (IPOPT ≥ 3.14)
+    max_wall_time: float = 3.0  #: s, per IPOPT call (a fallback beyond this is not worth waiting for)
     linear_solver: str = "mumps"  #: ma27/ma57 are not shipped with the casadi wheel
     hessian_approximation: str = "exact"  #: or "limited-memory"
     mu_strategy: str = "adaptive"

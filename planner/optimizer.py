@@ -76,6 +76,8 @@ class OptimizerParams:
     corridor_sample: float = 0.2  #: m, spacing of the distance-field samples certifying a box free
     corridor_step: float = 0.25  #: m, growth step of each box side
     corridor_max_grow: float = 2.0  #: m, how far each box side may grow beyond the reference
+    #: times the reference intervals whose box cannot be certified free are halved (and retried)
+    corridor_refine: int = 3
     obstacle_margin: float = 0.0  #: m, extra clearance every box (hence the footprint) keeps
     retries: int = 2  #: re-solves with margins × ``margin_growth`` after a failed verification
     margin_growth: float = 3.0
@@ -224,15 +226,13 @@ def optimize_detailed(
     goal_pose = np.asarray(goal if goal is not None else reference.pose[-1], dtype=float)
     _check_start(vehicle, start, prm)
     prob = _Problem.prepare(reference, vehicle, start, goal_pose, prm)
+    boxes = None
+    if distance_field is not None:
+        prob, boxes = _corridor_with_refinement(prob, reference, vehicle, start, goal_pose, distance_field, prm)
     model = replace(prm.model, obstacles=distance_field is not None, dwell=bool(prob.resume.any()))
     ocp, built = _ocp.get_ocp(vehicle, prob.H, model, prm.solver)
     build_s = ocp.build_s if built else 0.0
-    boxes = None
     status = ""
-    if distance_field is not None:
-        from planner.corridor import build_corridor
-
-        boxes = build_corridor(prob, vehicle, distance_field, prm)
     solve_s = 0.0
     iters = 0
     failures: list[str] = []
@@ -365,6 +365,44 @@ def _se2_twist(p0: np.ndarray, p1: np.ndarray, dt: float) -> np.ndarray:
     return np.array([vx / dt, vy / dt, dth / dt])
 
 
+def _corridor_with_refinement(
+    prob: _Problem,
+    reference: Trajectory,
+    vehicle: Vehicle,
+    start: StartState,
+    goal: np.ndarray,
+    distance_field: DistanceField,
+    prm: OptimizerParams,
+) -> tuple[_Problem, Any]:
+    """The safe corridor, splitting the reference intervals whose sweep no box can hold.
+
+    A box must contain the footprint at the start, middle and end of its interval; on a long
+    diagonal (crab) or turning sweep past an obstacle that bounding box reaches into it although
+    the sweep itself is clear (measured: 6 of the 100 car-park pairs). Halving those intervals
+    (up to ``corridor_refine`` times) shrinks their boxes; the rest of the grid is unchanged.
+    """
+    from planner.corridor import CorridorError, build_corridor
+
+    refine: dict[int, int] = {}
+    for round_ in range(prm.corridor_refine + 1):
+        last = round_ == prm.corridor_refine
+        try:
+            boxes = build_corridor(prob, vehicle, distance_field, prm)
+        except CorridorError as exc:
+            if last:
+                raise
+            split, why = exc.intervals, str(exc)
+        else:
+            if last or boxes.tight.size == 0:
+                return prob, boxes
+            split, why = boxes.tight, "reference sweep wider than its shrunk box"
+        for k in {int(prob.source_knot[i]) for i in split}:
+            refine[k] = refine.get(k, 1) * 2
+        log.info("corridor: splitting reference interval(s) %s (%s)", sorted(refine), why)
+        prob = _Problem.prepare(reference, vehicle, start, goal, prm, refine)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def _arc_pose(p0: np.ndarray, twist: np.ndarray, tau: float) -> np.ndarray:
     """Pose after driving the constant body twist for tau seconds from p0."""
     vx, vy, wz = twist * tau
@@ -467,8 +505,13 @@ class _Problem:
         start: StartState,
         goal: np.ndarray,
         prm: OptimizerParams,
+        refine: dict[int, int] | None = None,
     ) -> _Problem:
         """Flags, warm start and the knot grid (the path's knots, long steps split).
+
+        ``refine`` maps an interval of the (dwell-inserted) reference to a factor its piece count
+        is multiplied by: where no certified-free corridor box contains a long sweep, shorter
+        pieces get smaller boxes (see :func:`optimize_detailed`).
 
         Rules for the search's flags: knot k's twist drives interval k; a zero twist marks a
         dwell (both ends at rest); a phase change between knots k and k+1 makes both keyframes
@@ -523,7 +566,15 @@ class _Problem:
         # ---- knot grid: the path's knots, moving intervals longer than max_step split evenly
         turn = np.abs(np.diff(pose[:, 2]))
         need = np.maximum(np.ceil(dt_r / prm.max_step - 1e-9), np.ceil(turn / prm.max_turn_step - 1e-9))
+        # A move from rest to rest needs two intervals at least: with one constant acceleration
+        # per interval, zero velocity at both ends of a single interval means no motion at all.
+        from_rest = np.concatenate([[not start_moving], dwell_r[:-1]])
+        to_rest = np.concatenate([dwell_r[1:], [True]])
+        need = np.where(from_rest & to_rest, np.maximum(need, 2), need)
         counts = np.where(dwell_r, 1, np.maximum(1, need)).astype(int)
+        for k, factor in (refine or {}).items():
+            if 0 <= k < Hr and not dwell_r[k]:
+                counts[k] *= int(factor)
         H_out = int(counts.sum())
         # ... padded up to the horizon bucket with dwells at the goal (not by splitting steps
         # further: that made the NLPs measurably harder — iteration outliers of 100-600)

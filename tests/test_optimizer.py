@@ -352,6 +352,38 @@ def test_collision_free_next_to_obstacles(carrier, opt):
     assert res2.report["clearance"].value >= 0.0
 
 
+def test_diagonal_sweep_past_a_corner_is_refined_not_refused(carrier, opt):
+    """A crab past an obstacle corner 0.24 m from the swept footprint: the bounding box of a
+    long diagonal step reaches into the obstacle, so the corridor splits that step (refusing the
+    path, as before the refinement, is shown by switching the refinement off)."""
+    from dataclasses import replace
+
+    from planner.corridor import CorridorError
+
+    field = edt_field([(3.0, 4.0, -1.25, -0.25)])
+    ref = search_like(carrier, [(1.2, 1.2, 0.0, 4.0)], step=1.0)
+    with pytest.raises(CorridorError):
+        opt.optimize(ref, carrier, distance_field=field, params=replace(opt.OptimizerParams(), corridor_refine=0))
+    res = opt.optimize_detailed(ref, carrier, distance_field=field)
+    assert_feasible(res.trajectory, carrier, res.report)
+    assert res.report["clearance"].value >= 0.0
+    assert res.trajectory.n_knots > ref.n_knots  # the step was split
+
+
+@pytest.mark.parametrize("segments", [
+    [(1.0, 0.0, 0.0, 0.5)],  # start at rest, one step, goal at rest
+    [(2.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0), (0.6, -0.7, 0.2, 0.5)],  # a last short move after a stop
+])
+def test_a_single_step_between_two_stops_still_moves(carrier, opt, segments):
+    """With one constant acceleration per interval, a lone interval from rest to rest cannot move:
+    such a step is split in two (it was made a dwell, i.e. infeasible, before)."""
+    ref = search_like(carrier, segments)
+    res = opt.optimize_detailed(ref, carrier)
+    assert_feasible(res.trajectory, carrier, res.report)
+    assert np.allclose(res.trajectory.pose[-1], ref.pose[-1], atol=1e-6)
+    assert np.allclose(res.trajectory.twist[-1], 0.0, atol=1e-9)
+
+
 def test_reference_in_collision_is_rejected(carrier, opt):
     field = edt_field([(3.0, 5.0, -0.5, 0.5)])
     ref = search_like(carrier, [(2.0, 0.0, 0.0, 6.0)])
