@@ -45,6 +45,9 @@ class MpcParams:
     w_slack: float = 1.0e3  #: L1 weight of wheel-constraint slack
     max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
     max_iter: int = 200  #: bounded in time by max_wall_s anyway
+    tol: float = 1e-6  #: IPOPT tol
+    acceptable_tol: float = 1e-4  #: IPOPT acceptable_tol (after acceptable_iter such iterations)
+    acceptable_iter: int = 1  #: measured: p99 solve 16.5 → 8.3 ms in lockstep, tracking unchanged
     margin: float = 0.98  #: fraction of each limit the MPC plans with (room for tracking)
 
 
@@ -149,9 +152,9 @@ class Mpc:
             "ipopt.sb": "yes",
             "ipopt.max_iter": p.max_iter,
             "ipopt.max_wall_time": p.max_wall_s,
-            "ipopt.tol": 1e-6,
-            "ipopt.acceptable_tol": 1e-4,
-            "ipopt.acceptable_iter": 3,
+            "ipopt.tol": p.tol,
+            "ipopt.acceptable_tol": p.acceptable_tol,
+            "ipopt.acceptable_iter": p.acceptable_iter,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": 1e-3,
             "ipopt.linear_solver": "mumps",

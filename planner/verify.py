@@ -26,6 +26,7 @@ wheel), in a :class:`VerifyReport`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -185,9 +186,16 @@ def _contact_world(vehicle: Vehicle, pose: np.ndarray, vel: np.ndarray) -> tuple
 
 def _footprint_points(vehicle: Vehicle, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """(boundary points, interior grid points) of the footprint polygon, body frame."""
+    fp = np.asarray(vehicle.footprint, dtype=float)
+    return _footprint_points_cached(tuple(map(tuple, fp.tolist())), float(spacing))
+
+
+@functools.lru_cache(maxsize=32)
+def _footprint_points_cached(footprint: tuple[tuple[float, ...], ...], spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    # cached: the shapely point-in-polygon loop took ~7 ms of every verification
     from shapely.geometry import Point, Polygon
 
-    poly = Polygon(vehicle.footprint)
+    poly = Polygon(footprint)
     ring = poly.exterior
     n_b = max(8, math.ceil(ring.length / spacing))
     boundary = np.array([ring.interpolate(i / n_b, normalized=True).coords[0] for i in range(n_b)])
@@ -195,6 +203,8 @@ def _footprint_points(vehicle: Vehicle, spacing: float) -> tuple[np.ndarray, np.
     gx = np.arange(x0 + spacing / 2, x1, spacing)
     gy = np.arange(y0 + spacing / 2, y1, spacing)
     grid = np.array([(x, y) for x in gx for y in gy if poly.contains(Point(x, y))]).reshape(-1, 2)
+    boundary.setflags(write=False)
+    grid.setflags(write=False)
     return boundary, grid
 
 
