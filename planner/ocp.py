@@ -125,7 +125,7 @@ class SolverOptions:
     constr_viol_tol: float = 1e-6  #: IPOPT: absolute constraint violation at convergence
     acceptable_tol: float = 1e-4  #: "solved to acceptable level" tolerance
     acceptable_iter: int = 10  #: consecutive acceptable iterations before stopping there
-    max_iter: int = 500
+    max_iter: int = 300  #: C-AWS car park: p95 152 iterations; beyond ~300 a solve rarely converges (retries do)
     max_wall_time: float = 3.0  #: s, per IPOPT call (a fallback beyond this is not worth waiting for)
     linear_solver: str = "mumps"  #: ma27/ma57 are not shipped with the casadi wheel
     hessian_approximation: str = "exact"  #: or "limited-memory"
