@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import re
 import sys
 from importlib.metadata import entry_points
 from types import ModuleType
@@ -73,9 +74,28 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+_NEGATIVE_VALUES = re.compile(r"^-(\d|\.\d)[\d.,eE+-]*$")
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--start -5,2,0`` → ``--start=-5,2,0``.
+
+    argparse takes a value that starts with ``-`` and is not a plain number for an option, so
+    a pose with a negative first coordinate would need the ``=`` form; this accepts both.
+    """
+    out: list[str] = []
+    for arg in argv:
+        prev = out[-1] if out else ""
+        if _NEGATIVE_VALUES.match(arg) and prev.startswith("--") and "=" not in prev:
+            out[-1] = f"{prev}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``caws`` console script."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = join_negative_values(list(sys.argv[1:] if argv is None else argv))
     commands = _commands()
     first = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(first if first in commands else None)

@@ -20,6 +20,13 @@ How the search path is read
 - The knot grid is the path's, with steps longer than ``max_step`` or turning more than
   ``max_turn_step`` split: between knots the paper's model (constant world-frame acceleration)
   deviates from a rolling motion by about ``|v|·Δθ²/8``.
+- A move from rest to rest gets two intervals at least: with one constant acceleration per
+  interval, a single interval at rest at both ends cannot move at all.
+- Obstacles: one certified-free box per interval (:mod:`planner.corridor`) holds the footprint at
+  the interval's start, middle and end. Where no certified box holds a reference sweep (a long
+  diagonal or turning step past a parked car), or the box shrunk by the NLP's margin does not,
+  that reference interval is halved and the grid rebuilt (up to ``corridor_refine`` times):
+  before this, 10 of the 100 car-park pairs failed here although their paths were clear.
 - Horizons are bucketed (:attr:`OptimizerParams.buckets`) by padding with dwells at the goal, which
   are dropped from the output; a long-running planner builds each NLP once.
 

@@ -3,7 +3,7 @@
 Exit codes: 0 with a trajectory; 2 for bad input (unreadable map or vehicle, malformed or non-finite
 pose, pose outside the map or in collision); 3 when no trajectory was found within the budget.
 Failures print one line on stderr and, with ``--json``, write the ``caws.trajectory/1`` error
-document. Poses are ``X,Y,YAW`` in metres and radians (write ``--start=-1,2,0`` for a negative x).
+document. Poses are ``X,Y,YAW`` in metres and radians (``--start -1,2,0`` and ``--start=-1,2,0`` both work).
 """
 
 from __future__ import annotations

@@ -84,3 +84,16 @@ def test_no_path_exits_3_with_the_error_document(tmp_path: Path) -> None:
 def test_budget_exhausted_exits_3(tmp_path: Path) -> None:
     r = caws_plan("--start", START, "--goal", GOAL, "--max-iterations", "2", cwd=tmp_path)
     assert r.returncode == 3 and "2 expansions" in r.stderr
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["plan", "--start", "-5,2,0", "--goal", "1,-2,0.5"], ["plan", "--start=-5,2,0", "--goal", "1,-2,0.5"]),
+    (["plan", "--start=-5,2,0"], ["plan", "--start=-5,2,0"]),
+    (["twist", "--wz", "-0.3", "--vx", "1"], ["twist", "--wz=-0.3", "--vx", "1"]),
+    (["plan", "--start", "-.5,1e-3,-1"], ["plan", "--start=-.5,1e-3,-1"]),
+    (["bench", "-v", "--jobs", "2"], ["bench", "-v", "--jobs", "2"]),  # a short flag is left alone
+])
+def test_negative_pose_values_need_no_equals_sign(argv: list[str], expected: list[str]) -> None:
+    from bridge.cli import join_negative_values
+
+    assert join_negative_values(argv) == expected
