@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bridge.errors import ConfigError
-from bridge.kinematics import wrap_angle
+from bridge.kinematics import wheel_states, wheel_velocity, wrap_angle
 from bridge.vehicle import Vehicle, load_vehicle
 from planner.mpc import Mpc, MpcParams, world_to_body
 from planner.path import Trajectory
@@ -53,6 +53,9 @@ class FollowerParams:
     #: True (the node): a solve slower than ``mpc.max_wall_s`` counts as a missed deadline. False
     #: (lockstep runs): only solver failures count, so a run is deterministic whatever the load.
     wall_clock_deadline: bool = True
+    #: m/s, largest wheel speed of the creep twist that re-steers the wheels while the plan is
+    #: at rest before a move (a body twist of zero makes the VCU hold its angles)
+    presteer_speed: float = 0.02
     mpc: MpcParams = field(default_factory=MpcParams)
 
 
@@ -99,15 +102,43 @@ class FollowerCore:
         self._failures = 0
         self._steps_since_ok = 0
         self._world_vel = np.zeros((0, 2))
+        self._rest_spans: list[tuple[float, float, tuple[float, float, float]]] = []
+        self._start_creep: tuple[float, float, float] | None = None
+        #: rad, where the follower believes the wheels point: the angles its last moving command
+        #: asked for (the VCU holds them at rest); the middle of each range before any command
+        self.wheel_angles = np.mean(vehicle.steer_limits, axis=1)
         self.solve_times: list[float] = []
         self.late_steps = 0
 
     # ------------------------------------------------------------------ reference
 
     def start(self, trajectory: Trajectory, now: float) -> None:
-        """Follow ``trajectory`` with its time 0 at ``now``."""
+        """Follow ``trajectory`` with its time 0 at ``now`` (later by the time the wheels need to
+        turn to the plan's first angles, if it starts from rest).
+
+        Why: a plan starts and resumes from rest with its wheels already at the angles of the
+        coming motion (the optimizer budgets the re-steering time at a stop), but a follower
+        commands body twists only, and at zero twist the VCU holds its angles. So while the plan
+        is at rest before a move the follower sends a creep twist in the direction of that move
+        (wheel speeds of at most ``presteer_speed``), and the VCU turns the wheels at its rate limit.
+        """
         self.trajectory = trajectory
-        self.t_start = now
+        self._rest_spans = []
+        for t0, t1, move in _rest_spans(trajectory):
+            self._rest_spans.append((t0, t1, self._creep(move)))
+        moving = np.flatnonzero(np.any(np.abs(np.asarray(trajectory.twist, dtype=float)) > 1e-9, axis=1))
+        self._start_creep = self._creep(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
+        align = 0.0
+        target = np.asarray(trajectory.steer[0], dtype=float)
+        turn = float(np.max(np.abs(wrap_angle(target - self.wheel_angles)))) if target.size else 0.0
+        if self._start_creep is not None and turn > 1e-3:
+            first = self._rest_spans[0] if self._rest_spans else None
+            already = first[1] - first[0] if first is not None and first[0] <= trajectory.t[0] else 0.0
+            align = max(0.0, 1.1 * turn / self.vehicle.max_steer_rate + self.params.period_s - already)
+            if align > 0.0:
+                log.info("turning the wheels by up to %.0f° for %.2f s before the trajectory starts",
+                         math.degrees(turn), align)
+        self.t_start = now + align
         self.state = "tracking"
         self.reason = ""
         self._failures = 0
@@ -179,6 +210,10 @@ class FollowerCore:
                 f"not at the goal {p.settle_timeout_s:.0f} s after the trajectory's end "
                 f"({gerr:.3f} m, {gyaw:.3f} rad off)", progress, err, yerr,
             )
+        creep = self._presteer(tau)
+        if creep is not None:
+            self.mpc.reset()  # the plan holds still here; the next solve starts afresh
+            return self._out(self._commanded(creep), progress, err, yerr)
         c, s = math.cos(yaw), math.sin(yaw)
         s0 = np.array([pose.x, pose.y, yaw, c * pose.vx - s * pose.vy, s * pose.vx + c * pose.vy, pose.wz])
         sol = self.mpc.solve(s0, self.reference(tau))
@@ -197,8 +232,29 @@ class FollowerCore:
         else:
             self._failures = 0
             self._steps_since_ok = 0
-        twist = world_to_body(self._command_state(sol.states))
+        twist = self._commanded(world_to_body(self._command_state(sol.states)))
         return self._out(twist, progress, err, yerr, solve_s=sol.solve_s, late=late)
+
+    def _presteer(self, tau: float) -> tuple[float, float, float] | None:
+        """The creep twist while the plan rests before a move (τ may be < 0: before the start)."""
+        if tau < 0.0:  # before the start: turning the wheels to the plan's first angles
+            return self._start_creep
+        for t0, t1, creep in self._rest_spans:
+            if t0 <= tau < t1 - self.params.command_lead_s:
+                return creep
+        return None
+
+    def _creep(self, move: np.ndarray) -> tuple[float, float, float]:
+        """``move`` scaled so its fastest wheel rolls at ``presteer_speed``."""
+        wx, wy = wheel_velocity(*move, self.vehicle.positions[:, 0], self.vehicle.positions[:, 1])
+        creep = move * (self.params.presteer_speed / float(np.max(np.hypot(wx, wy))))
+        return float(creep[0]), float(creep[1]), float(creep[2])
+
+    def _commanded(self, twist: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Record where this command points the wheels (held by the VCU at rest)."""
+        ws = wheel_states(self.vehicle, *twist, prev_steer=self.wheel_angles)
+        self.wheel_angles = np.asarray(ws.steer, dtype=float)
+        return twist
 
 
     def _command_state(self, states: np.ndarray) -> np.ndarray:
@@ -208,6 +264,32 @@ class FollowerCore:
         i = min(int(pos), states.shape[0] - 2)
         f = min(pos - i, 1.0)
         return (1.0 - f) * states[i] + f * states[i + 1]
+
+
+def _rest_spans(traj: Trajectory, still: float = 1e-9) -> list[tuple[float, float, np.ndarray]]:
+    """(t_begin, t_end, twist of the coming move) of every stretch at rest followed by a move.
+
+    Knots k..j-1 at rest and knot j moving. An optimized trajectory's twist is the state
+    velocity, so the robot leaves at t_{j-1}; a raw search path's twist is piecewise constant
+    (knot k's twist drives the interval after it), so it leaves at t_j. It leaves along knot j's
+    twist, whose wheel directions are the angles the plan pre-steers to.
+    """
+    piecewise = traj.method == "search"
+    moving = np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1)
+    out = []
+    k, n = 0, traj.n_knots
+    while k < n:
+        if moving[k]:
+            k += 1
+            continue
+        j = k
+        while j < n and not moving[j]:
+            j += 1
+        if j < n:
+            end = traj.t[j] if piecewise else traj.t[j - 1]
+            out.append((float(traj.t[k]), float(end), np.asarray(traj.twist[j], dtype=float)))
+        k = j
+    return out
 
 
 # ---------------------------------------------------------------------- shell

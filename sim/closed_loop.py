@@ -184,10 +184,14 @@ def run_lockstep(
             break
         k += 1
     report = checker.report()
+    # On the trajectory's clock, as the real-time runner records: the follower may start the
+    # trajectory later than 0 (it first turns the wheels to the plan's first angles).
+    keep = np.array(rec["t"]) >= follower.t_start - 0.05
     record = RunRecord(
-        t=np.array(rec["t"]), pose=np.array(rec["pose"]), twist=np.array(rec["twist"]),
-        steer=np.array(rec["steer"]), speed=np.array(rec["speed"]), lateral_slip=np.array(rec["slip"]),
-        collision=np.array(rec["collision"], dtype=bool),
+        t=np.array(rec["t"])[keep] - follower.t_start, pose=np.array(rec["pose"])[keep],
+        twist=np.array(rec["twist"])[keep], steer=np.array(rec["steer"])[keep],
+        speed=np.array(rec["speed"])[keep], lateral_slip=np.array(rec["slip"])[keep],
+        collision=np.array(rec["collision"], dtype=bool)[keep],
     )
     return ClosedLoopResult(
         record=record, follower_state=out_state, follower_reason=out_reason,

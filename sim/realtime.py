@@ -272,7 +272,13 @@ def _record_from(poses: list[dict[str, Any]], statuses: list[dict[str, Any]], tr
     """Pose messages → a RunRecord on the trajectory's clock (t = 0 when the follower started it)."""
     duration = float(traj["knots"][-1]["t"]) if traj and traj.get("ok") else 0.0
     t_start = None
+    # the first status inside the trajectory (progress is clamped to 0 while the follower still
+    # turns the wheels before the start), else the first tracking one
     for s in statuses:
+        if s["state"] == "tracking" and 0.0 < s["progress"] < 1.0:
+            t_start = s["stamp"] - s["progress"] * duration
+            break
+    for s in statuses if t_start is None else ():
         if s["state"] == "tracking":
             t_start = s["stamp"] - s["progress"] * duration
             break

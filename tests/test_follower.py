@@ -150,3 +150,48 @@ def test_idle_without_trajectory() -> None:
     core = FollowerCore(V)
     out = core.step(0.0, PoseSample(0, 0, 0, 0, 0, 0, 0.0))
     assert out.state == "idle" and out.twist is None
+
+
+def test_wheels_are_turned_before_a_move_from_rest() -> None:
+    """Before leaving a rest (the start, or a stop inside the plan) the follower sends a creep
+    twist along the coming move, so the VCU turns the wheels (a zero twist makes it hold them)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_optimizer import search_like
+
+    from planner.optimizer import optimize
+
+    ref = search_like(V, [(1.5, 0.0, 0.0, 2.0), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.5, 2.0)])
+    traj = optimize(ref, V)
+    params = FollowerParams()
+    core = FollowerCore(V, params)
+    core.start(traj, 0.0)
+    first_turn = np.max(np.abs(traj.steer[0] - np.mean(V.steer_limits, axis=1))) / V.max_steer_rate
+    assert first_turn <= core.t_start < first_turn + 0.5  # knot 0 points nearly straight ahead
+    rest = np.flatnonzero(np.all(np.abs(traj.twist) < 1e-9, axis=1))
+    inner = [k for k in rest if 0 < k < traj.n_knots - 1 and np.any(np.abs(traj.twist[k + 1]) > 1e-9)]
+    assert inner, "the plan has a stop before the turn in place"
+    k = inner[-1]
+    t_rest = float(traj.t[k]) - 0.05
+    pose = traj.pose[k]
+    out = core.step(t_rest, PoseSample(pose[0], pose[1], pose[2], 0.0, 0.0, 0.0, t_rest))
+    assert out.state == "tracking" and out.solve_s is None  # no MPC solve: the creep command
+    twist = np.array(out.twist)
+    wx, wy = wheel_velocity(*twist, V.positions[:, 0], V.positions[:, 1])
+    assert np.max(np.hypot(wx, wy)) == pytest.approx(params.presteer_speed)
+    # the creep points every wheel where the plan leaves the stop (a turn in place: tangential)
+    ws = wheel_states(V, *twist)
+    diff = np.abs(np.mod(ws.steer - traj.steer[k] + math.pi / 2, math.pi) - math.pi / 2)
+    assert np.max(diff) < math.radians(2.0)
+    # a new plan whose first angles differ from where the wheels point starts later, by the
+    # time the VCU's rate limit needs to turn them
+    turn = search_like(V, [(0.0, 0.0, 0.5, 2.0)])
+    core2 = FollowerCore(V, params)
+    t2 = optimize(turn, V)
+    core2.start(t2, 0.0)
+    need = np.max(np.abs(t2.steer[0] - np.mean(V.steer_limits, axis=1))) / V.max_steer_rate
+    assert core2.t_start >= need
+    first = core2.step(0.0, PoseSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert first.twist is not None and abs(first.twist[2]) > 0.0 and first.solve_s is None
