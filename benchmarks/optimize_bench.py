@@ -224,6 +224,10 @@ def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
     for case in cases:
         vehicle = case.vehicle or load_vehicle(METHODS[method])
         st.n += 1
+        if case.vehicle is not None:  # car park: the method's own settings, as planner.methods.plan uses
+            from planner.methods import optimizer_params
+
+            params = replace(optimizer_params(method), solver=params.solver, buckets=params.buckets)
         try:
             first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=params)
             again = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=params)

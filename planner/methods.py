@@ -54,6 +54,24 @@ def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
     raise ConfigError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
 
 
+def optimizer_params(method: str) -> Any:
+    """The optimizer settings of a method.
+
+    OMNI is the paper's mass-point baseline ("the steering constraint is ignored"; in the
+    authors' code ``wheel_constrain=False``): its variant has no steering-angle limits, and here
+    the steering-rate rows (and the re-steer time at stops) are off too, in the NLP and in the
+    verifier. Its trajectories then ask for steering the VCU will rate-limit — the effect the
+    comparison is about. (With the rate rows on, 14 of 100 car-park OMNI trajectories failed
+    verification: an unlimited wheel's velocity swinging past zero between samples.)
+    """
+    from planner.optimizer import OptimizerParams
+    from planner.verify import VerifyParams
+
+    if method == "omni":
+        return OptimizerParams(disable=("rate", "rate_i", "dwell"), verify=VerifyParams(skip=("steer_rate",)))
+    return OptimizerParams()
+
+
 @dataclass(frozen=True)
 class PlanResult:
     """A planned trajectory plus the search statistics behind it."""
@@ -94,6 +112,7 @@ def plan_detailed(
         trajectory = run_optimizer(
             trajectory, variant, start_state=start_state,
             distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=method,
+            params=optimizer_params(method),
         )
         optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
     timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s)

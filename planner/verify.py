@@ -72,6 +72,9 @@ class VerifyParams:
     lateral_tol: float = 1e-6  #: m/s, S-AWS: body lateral velocity at the knots (+ slip between)
     footprint_spacing: float = 0.1  #: m, spacing of footprint sample points
     min_clearance: float = 0.0  #: m, required distance-field value at every footprint point
+    #: checks not made (e.g. ``("steer_rate",)`` for the paper's OMNI baseline, which plans as a
+    #: mass point and leaves the steering to the VCU)
+    skip: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -399,4 +402,4 @@ def verify(
             j = int(np.argmin(md))
             worst, tt, kk = float(md[j]), float(smp.t[j]), int(smp.interval[j])
         checks["clearance"] = Check("clearance", worst, prm.min_clearance, prm.min_clearance - worst, tt, kk)
-    return VerifyReport(checks)
+    return VerifyReport({k: c for k, c in checks.items() if k not in prm.skip})

@@ -463,3 +463,21 @@ def test_warmup_prebuilds_the_nlps(carrier, opt):
     h = ocp.bucket_horizon(30, opt.OptimizerParams().buckets)
     _, built = ocp.get_ocp(carrier, h, opt.OptimizerParams().model, opt.OptimizerParams().solver)
     assert not built
+
+
+def test_omni_plans_as_a_mass_point_without_steering_rate(carrier, opt):
+    """The paper's OMNI ignores the steering constraints: with its method settings the NLP has
+    no steering-rate rows, so after a stop it sets off sideways at once, while the same path
+    with the rate rows waits for the wheels to turn 90°."""
+    from planner.methods import optimizer_params
+    from planner.verify import verify
+
+    omni = load_vehicle("omni")
+    ref = search_like(omni, [(1.5, 0.0, 0.0, 2.0), (0.0, 0.0, 0.0, 0.2), (0.0, 1.5, 0.0, 2.0)])
+    res = opt.optimize_detailed(ref, omni, params=optimizer_params("omni"))
+    assert "steer_rate" not in res.report.checks
+    constrained = opt.optimize_detailed(ref, omni)
+    assert constrained.report["steer_rate"].ok
+    assert not verify(res.trajectory, omni)["steer_rate"].ok  # judged with the rate limit after all
+    # the 90° re-steer at the stop alone takes 1.5 s at 60°/s
+    assert res.trajectory.duration < constrained.trajectory.duration - 1.0

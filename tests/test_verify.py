@@ -177,3 +177,14 @@ def test_dense_samples_cover_every_interval(carrier):
     assert smp.t[0] == 0.0 and smp.t[-1] == pytest.approx(traj.t[-1])
     assert np.max(np.diff(smp.t)) <= 0.01 + 1e-12
     np.testing.assert_allclose(smp.pose[-1], traj.pose[-1], atol=1e-9)
+
+
+def test_skipped_checks_are_not_reported(carrier):
+    accs = [(0.0, 0.0, 0.0), (0.0, 7.0, 0.0), (0.0, 0.0, 0.0)]
+    traj = from_accels(carrier, accs, [1.0, 0.1, 1.0], vel0=(1.5, 0.0, 0.0))
+    full = verify(traj, carrier)
+    assert not full["steer_rate"].ok
+    part = verify(traj, carrier, params=VerifyParams(skip=("steer_rate",)))
+    assert "steer_rate" not in part.checks
+    assert set(part.checks) == set(full.checks) - {"steer_rate"}
+    assert {c.name for c in part.failed()} == {c.name for c in full.failed()} - {"steer_rate"}
