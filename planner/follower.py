@@ -55,7 +55,7 @@ class FollowerParams:
     wall_clock_deadline: bool = True
     #: m/s, largest wheel speed of the creep twist that re-steers the wheels while the plan is
     #: at rest before a move (a body twist of zero makes the VCU hold its angles)
-    presteer_speed: float = 0.02
+    presteer_speed: float = 0.005  #: measured: λ of 8 car-park runs 0.00053 at 0.02, 0.00018 at 0.005
     mpc: MpcParams = field(default_factory=MpcParams)
 
 
