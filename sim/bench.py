@@ -218,6 +218,11 @@ def _f(x: float, nd: int = 3) -> str:
     return "–" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"
 
 
+def _g(x: float) -> str:
+    """Three significant digits: slide ratios span 1e-5 (C-AWS, S-AWS) to 1e-2 (OMNI)."""
+    return "–" if x is None or not math.isfinite(x) else f"{x:.3g}"
+
+
 def report_markdown(table: dict[str, Any], meta: dict[str, Any]) -> str:
     """Both tables, ours beside the paper's."""
     lines = [f"# C-AWS benchmark ({meta['trials']} trials × {len(table)} methods, lockstep)", ""]
@@ -238,7 +243,7 @@ def report_markdown(table: dict[str, Any], meta: dict[str, Any]) -> str:
             LABELS[method],
             _f(row["tracking_error_m"]["mean"]) + pv(0),
             _f(row["heading_error_rad"]["mean"]) + pv(1),
-            f"{_f(row['slide_ratio']['mean'], 4)}±{_f(row['slide_ratio_std']['mean'], 3)}"
+            f"{_g(row['slide_ratio']['mean'])}±{_g(row['slide_ratio_std']['mean'])}"
             + (f" ({p[2]}±{p[3]})" if p else ""),
             _f(row["slip_speed_max"]["mean"]),
         ]
