@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hessian", default=None, help="IPOPT: exact or limited-memory")
     ap.add_argument("--no-compile", action="store_true", help="stage functions in the CasADi VM")
     ap.add_argument("--assembly", default=None, help="stage (default) or sx (one expanded SX NLP)")
-    ap.add_argument("--exact-horizons", action="store_true", help="no horizon buckets")
+    ap.add_argument("--buckets", action="store_true", help="pad horizons to ocp.DEFAULT_BUCKETS (default: exact)")
     ap.add_argument("--cold", action="store_true", help="clear the in-memory NLP caches before each method")
     ap.add_argument("--carpark", action="store_true", help="the paper's 100 car-park pairs (search + optimize)")
     ap.add_argument("--json", type=Path, default=None, help="write the summary here")
@@ -278,8 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.assembly:
         sopts = replace(sopts, assembly=args.assembly)
     params = replace(params, solver=sopts)
-    if args.exact_horizons:
-        params = replace(params, buckets=None)
+    if args.buckets:
+        params = replace(params, buckets=ocp.DEFAULT_BUCKETS)
     out = []
     for method in args.methods.split(","):
         vehicle = load_vehicle(METHODS[method])

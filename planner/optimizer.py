@@ -27,8 +27,9 @@ How the search path is read
   diagonal or turning step past a parked car), or the box shrunk by the NLP's margin does not,
   that reference interval is halved and the grid rebuilt (up to ``corridor_refine`` times):
   before this, 10 of the 100 car-park pairs failed here although their paths were clear.
-- Horizons are bucketed (:attr:`OptimizerParams.buckets`) by padding with dwells at the goal, which
-  are dropped from the output; a long-running planner builds each NLP once.
+- Each problem is solved on its exact horizon (one NLP per horizon, built once and cached).
+  Optionally (:attr:`OptimizerParams.buckets`) horizons are bucketed by padding with dwells at the
+  goal, which are dropped from the output — fewer NLPs, but measured much slower to solve.
 
 Warm start: poses from the path; velocities from its twists, retimed by a forward/backward pass so
 that starting and stopping respect half the wheel acceleration limit (the search jumps from cruise
@@ -82,7 +83,9 @@ class OptimizerParams:
     corridor_margin: float = 0.05  #: m, box shrink for the vertex bulge between samples
     corridor_sample: float = 0.2  #: m, spacing of the distance-field samples certifying a box free
     corridor_step: float = 0.25  #: m, growth step of each box side
-    corridor_max_grow: float = 2.0  #: m, how far each box side may grow beyond the reference
+    #: m, how far each box side may grow beyond the reference (2.0 → 1.0: −20 ms per car-park
+    #: plan; the task term keeps the optimum near the reference anyway)
+    corridor_max_grow: float = 1.0
     #: times the reference intervals whose box cannot be certified free are halved (and retried)
     corridor_refine: int = 3
     obstacle_margin: float = 0.0  #: m, extra clearance every box (hence the footprint) keeps
@@ -97,10 +100,12 @@ class OptimizerParams:
     #: rad, reference intervals turning more than this are split too: between knots the paper's
     #: world-frame double integrator deviates from a rolling (nonholonomic) motion by ~|v|·Δθ²/8
     max_turn_step: float = 0.25
-    #: NLP horizons: a problem of H intervals is solved on the smallest bucket ≥ H (padded with
-    #: dwells at the goal), so a long-running planner builds each NLP once — fatrop's set-up grows
-    #: ~H² (25 ms at H = 40, 110 ms at 100, 240 ms at 150). None: exact horizons.
-    buckets: tuple[int, ...] | None = _ocp.DEFAULT_BUCKETS
+    #: NLP horizons: None (default) solves each problem on its exact horizon (an NLP is built per
+    #: horizon, 25 ms at H = 40 to 240 ms at H = 150, then cached); a tuple of buckets pads a
+    #: problem of H intervals with dwells at the goal up to the smallest bucket ≥ H, so fewer NLPs
+    #: are built — but measured on 20 car-park pairs, padded NLPs take fatrop far longer: total
+    #: p50 221 → 132 ms per plan with exact horizons (with corridor_max_grow 1.0).
+    buckets: tuple[int, ...] | None = None
     zero_twist: float = 1e-9  #: a reference twist with every |component| below this is a dwell
     #: constraint groups to switch off (experiments only: the verifier still checks everything)
     disable: tuple[str, ...] = ()
