@@ -78,7 +78,10 @@ class OptimizerParams:
     #: Relative margin on the wheel-speed, wheel-acceleration, steering-rate and yaw limits of the
     #: NLP (the samples are exact; between them the motion may bulge by second-order terms).
     margin: float = 0.01
-    steer_margin: float = 2e-3  #: rad, shrinks each steering range (at most ``steer_margin_frac``·range/2)
+    #: rad, shrinks each steering range (at most ``steer_margin_frac``·range/2): the angle bulges
+    #: between the NLP's samples by up to ~0.3°. 2e-3 → 6e-3: S-AWS car-park failures of that kind 5 of
+    #: 6 fixed, C-AWS unchanged (20/20, p50 132 → 130 ms)
+    steer_margin: float = 6e-3
     steer_margin_frac: float = 0.05
     corridor_margin: float = 0.05  #: m, box shrink for the vertex bulge between samples
     corridor_sample: float = 0.2  #: m, spacing of the distance-field samples certifying a box free
