@@ -157,6 +157,23 @@ def run_trial(trial: Trial, method: str, map_path: str | None, vehicle_name: str
 # ---------------------------------------------------------------------- aggregation and report
 
 
+def failure_reason(r: dict[str, Any]) -> str:
+    """Why a trial is not a success, in words (the first that applies)."""
+    if r.get("error"):
+        return str(r["error"])
+    m = r.get("metrics") or {}
+    viol = {k: v for k, v in (r.get("bus_violations") or {}).items() if v}
+    if viol:
+        return f"limit violations on the bus {viol}"
+    if m.get("collided"):
+        return f"collision (follower {r.get('follower', '?')})"
+    if r.get("reason"):
+        return str(r["reason"])
+    dp = m.get("final_position_error_m", float("nan"))
+    dh = m.get("final_heading_error_rad", float("nan"))
+    return f"not at the goal at rest (follower {r.get('follower', '?')}, {dp:.3f} m, {dh:.3f} rad off)"
+
+
 def _stats(values: Iterable[float]) -> dict[str, float]:
     from sim.metrics import summarize
 
@@ -208,8 +225,7 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "headless_s_per20": _stats(r["timing"]["headless_s"] * k for r, k in zip(planned, per20, strict=True)),
             "solve_ms": _stats(s for r in followed for s in r.get("solve_ms", [])),
             "solve_ms_p99": _p99([s for r in followed for s in r.get("solve_ms", [])]),
-            "failures": [f"{r['trial']}: {r.get('error') or r.get('reason') or r.get('bus_violations')}"
-                         for r in rs if not r.get("ok")][:20],
+            "failures": [f"{r['trial']}: {failure_reason(r)}" for r in rs if not r.get("ok")][:20],
         }
     return table
 

@@ -54,3 +54,14 @@ def test_aggregate_counts_success_only_for_reached_runs() -> None:
     assert table["c-aws"]["optimize_s_per20"]["mean"] == pytest.approx(0.2)  # 20 intervals
     md = report_markdown(table, {"trials": 2, "machine": "m", "wall_s": 1.0, "jobs": 1, "vehicle": "v", "map": "m"})
     assert "50.0 %" in md
+
+
+def test_failure_reasons_say_what_went_wrong() -> None:
+    from sim.bench import failure_reason
+
+    assert failure_reason({"error": "SolverError: x"}) == "SolverError: x"
+    assert "limit violations" in failure_reason({"bus_violations": {"angle": 2, "rate": 0}, "metrics": {}})
+    assert failure_reason({"bus_violations": {}, "metrics": {"collided": True}, "follower": "arrived"}) == (
+        "collision (follower arrived)")
+    assert failure_reason({"reason": "left the tolerance tube", "metrics": {}}) == "left the tolerance tube"
+    assert "0.200 m" in failure_reason({"metrics": {"final_position_error_m": 0.2, "final_heading_error_rad": 0.0}})
