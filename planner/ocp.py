@@ -157,7 +157,8 @@ class ModelOptions:
     #: rad: between knots a fixed wheel (and an S-AWS centre) may slip sideways by at most this
     #: angle at the interval midpoint — the paper's world-frame double integrator cannot roll
     #: exactly between knots, and an equality there would over-constrain each interval's control
-    slip: float = 5e-3
+    #: 5e-3 → 8e-3 (verifier: 1e-2): 4 of the 7 S-AWS car-park failures (LocalInfeasibility) solved
+    slip: float = 8e-3
     obstacles: bool = False  #: build the corridor rows
     dwell: bool = False  #: build the dwell memory coupling (only needed with phase keyframes)
 
