@@ -104,6 +104,7 @@ class FollowerCore:
         self._world_vel = np.zeros((0, 2))
         self._rest_spans: list[tuple[float, float, tuple[float, float, float]]] = []
         self._start_creep: tuple[float, float, float] | None = None
+        self._started_at = 0.0  #: follower clock when the current trajectory arrived
         #: rad, where the follower believes the wheels point: the angles its last moving command
         #: asked for (the VCU holds them at rest); the middle of each range before any command
         self.wheel_angles = np.mean(vehicle.steer_limits, axis=1)
@@ -139,6 +140,7 @@ class FollowerCore:
                 log.info("turning the wheels by up to %.0f° for %.2f s before the trajectory starts",
                          math.degrees(turn), align)
         self.t_start = now + align
+        self._started_at = now
         self.state = "tracking"
         self.reason = ""
         self._failures = 0
@@ -188,8 +190,14 @@ class FollowerCore:
         progress = float(min(max(tau / traj.duration, 0.0), 1.0)) if traj.duration > 0 else 1.0
         if self.state in ("failed", "arrived", "stopped"):
             return self._out((0.0, 0.0, 0.0), progress, None, None)
-        if pose is None or now - pose.t > p.pose_timeout_s:
-            return self._stop("pose stream lost" if pose is not None else "no pose received", progress, None, None)
+        if pose is None:
+            # A trajectory may arrive a moment before the first pose does: wait for one as long
+            # as a pose may be late, publishing nothing meanwhile (the VCU holds, then times out).
+            if now - self._started_at <= p.pose_timeout_s:
+                return self._out(None, progress, None, None)
+            return self._stop("no pose received", progress, None, None)
+        if now - pose.t > p.pose_timeout_s:
+            return self._stop("pose stream lost", progress, None, None)
         ref0 = self.reference(tau)[:, 0]
         err = math.hypot(pose.x - ref0[0], pose.y - ref0[1])
         yaw = float(ref0[2] + wrap_angle(pose.yaw - ref0[2]))  # measured yaw, unwrapped near the ref

@@ -146,6 +146,23 @@ def test_leaving_the_tube_stops() -> None:
     assert out.state == "failed" and "tube" in out.reason and out.twist == (0.0, 0.0, 0.0)
 
 
+def test_waits_briefly_for_the_first_pose_then_stops() -> None:
+    """A trajectory that arrives just before the first pose is not a failure (the real-time test
+    once failed that way); no pose within the pose timeout is."""
+    traj = crab_arc_trajectory()
+    p = FollowerParams()
+    core = FollowerCore(V, p)
+    core.start(traj, 10.0)
+    early = core.step(10.0 + 0.5 * p.pose_timeout_s, None)
+    assert early.state == "tracking" and early.twist is None
+    moving = core.step(10.0 + 0.6 * p.pose_timeout_s, PoseSample(0, 0, 0, 0, 0, 0, 10.0 + 0.6 * p.pose_timeout_s))
+    assert moving.state == "tracking" and moving.twist is not None
+    late = FollowerCore(V, p)
+    late.start(traj, 10.0)
+    out = late.step(10.0 + 1.5 * p.pose_timeout_s, None)
+    assert out.state == "failed" and out.reason == "no pose received" and out.twist == (0.0, 0.0, 0.0)
+
+
 def test_idle_without_trajectory() -> None:
     core = FollowerCore(V)
     out = core.step(0.0, PoseSample(0, 0, 0, 0, 0, 0, 0.0))
