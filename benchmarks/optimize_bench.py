@@ -224,13 +224,14 @@ def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
     for case in cases:
         vehicle = case.vehicle or load_vehicle(METHODS[method])
         st.n += 1
+        prm = params
         if case.vehicle is not None:  # car park: the method's own settings, as planner.methods.plan uses
             from planner.methods import optimizer_params
 
-            params = replace(optimizer_params(method), solver=params.solver, buckets=params.buckets)
+            prm = replace(optimizer_params(method), solver=params.solver, buckets=params.buckets)
         try:
-            first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=params)
-            again = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=params)
+            first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm)
+            again = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm)
         except PlannerError as exc:
             st.failures.append(f"{case.name}: {str(exc)[:240]}")
             log.info("%s %s failed: %s", method, case.name, exc)

@@ -200,8 +200,11 @@ def build_corridor(
        NLP's corridor margin (so the shrunk box still contains the reference). If the seed is not
        certified free, retry without inflation, with 4× finer certification samples, and then in
        the headings of both ends.
-    2. Grow each side outward by ``corridor_step`` while the new strip is certified free, up to
-       ``corridor_max_grow`` (all boxes at once, vectorised over intervals).
+    2. Grow each side outward by ``corridor_step`` while the new strip is certified free (where a
+       step is refused, by half and a quarter of it), up to ``corridor_max_grow`` (all boxes at
+       once, vectorised over intervals).
+    3. Mark as ``tight`` the intervals whose reference sweep does not fit its box once the NLP
+       shrinks it by ``corridor_margin`` (the optimizer splits those).
 
     :raises PlannerError: if the reference footprint itself cannot be certified free somewhere.
     """

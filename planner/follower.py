@@ -127,7 +127,7 @@ class FollowerCore:
         self._rest_spans = []
         for t0, t1, move in _rest_spans(trajectory):
             self._rest_spans.append((t0, t1, self._creep(move)))
-        moving = np.flatnonzero(np.any(np.abs(np.asarray(trajectory.twist, dtype=float)) > 1e-9, axis=1))
+        moving = np.flatnonzero(_moving_knots(trajectory))
         self._start_creep = self._creep(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
         align = 0.0
         target = np.asarray(trajectory.steer[0], dtype=float)
@@ -274,7 +274,12 @@ class FollowerCore:
         return (1.0 - f) * states[i] + f * states[i + 1]
 
 
-def _rest_spans(traj: Trajectory, still: float = 1e-9) -> list[tuple[float, float, np.ndarray]]:
+def _moving_knots(traj: Trajectory, still: float = 1e-9) -> np.ndarray:
+    """(K,) bool: the knots whose twist is not zero."""
+    return np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1)
+
+
+def _rest_spans(traj: Trajectory) -> list[tuple[float, float, np.ndarray]]:
     """(t_begin, t_end, twist of the coming move) of every stretch at rest followed by a move.
 
     Knots k..j-1 at rest and knot j moving. An optimized trajectory's twist is the state
@@ -283,7 +288,7 @@ def _rest_spans(traj: Trajectory, still: float = 1e-9) -> list[tuple[float, floa
     twist, whose wheel directions are the angles the plan pre-steers to.
     """
     piecewise = traj.method == "search"
-    moving = np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1)
+    moving = _moving_knots(traj)
     out = []
     k, n = 0, traj.n_knots
     while k < n:

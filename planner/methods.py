@@ -24,13 +24,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridge.errors import ConfigError
 from bridge.maps import OccupancyMap
 from bridge.vehicle import Vehicle
 from planner.path import Timing, Trajectory
 from planner.search import SearchParams, SearchResult, search
+
+if TYPE_CHECKING:
+    from planner.optimizer import OptimizerParams
 
 METHODS = ("c-aws", "omni", "s-aws", "search")
 DEFAULT_METHOD = "c-aws"
@@ -54,7 +57,7 @@ def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
     raise ConfigError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
 
 
-def optimizer_params(method: str) -> Any:
+def optimizer_params(method: str) -> OptimizerParams:
     """The optimizer settings of a method.
 
     OMNI is the paper's mass-point baseline ("the steering constraint is ignored"; in the

@@ -26,7 +26,8 @@ How the search path is read
   the interval's start, middle and end. Where no certified box holds a reference sweep (a long
   diagonal or turning step past a parked car), or the box shrunk by the NLP's margin does not,
   that reference interval is halved and the grid rebuilt (up to ``corridor_refine`` times):
-  before this, 10 of the 100 car-park pairs failed here although their paths were clear.
+  before this, 9 of the 100 car-park pairs failed here (6 refused seeds, 3 boxes too tight for
+  the shrunk sweep) although their paths were clear.
 - Each problem is solved on its exact horizon (one NLP per horizon, built once and cached).
   Optionally (:attr:`OptimizerParams.buckets`) horizons are bucketed by padding with dwells at the
   goal, which are dropped from the output — fewer NLPs, but measured much slower to solve.
@@ -110,7 +111,8 @@ class OptimizerParams:
     #: p50 221 → 132 ms per plan with exact horizons (with corridor_max_grow 1.0).
     buckets: tuple[int, ...] | None = None
     zero_twist: float = 1e-9  #: a reference twist with every |component| below this is a dwell
-    #: constraint groups to switch off (experiments only: the verifier still checks everything)
+    #: constraint groups to switch off (the verifier still checks everything unless told to skip
+    #: the matching check: ``verify.skip``, as the OMNI method does for the steering rate)
     disable: tuple[str, ...] = ()
 
 
@@ -393,7 +395,7 @@ def _corridor_with_refinement(
 
     A box must contain the footprint at the start, middle and end of its interval; on a long
     diagonal (crab) or turning sweep past an obstacle that bounding box reaches into it although
-    the sweep itself is clear (measured: 6 of the 100 car-park pairs). Halving those intervals
+    the sweep itself is clear (measured: 9 of the 100 car-park pairs). Halving those intervals
     (up to ``corridor_refine`` times) shrinks their boxes; the rest of the grid is unchanged.
     """
     from planner.corridor import CorridorError, build_corridor
@@ -526,7 +528,7 @@ class _Problem:
 
         ``refine`` maps an interval of the (dwell-inserted) reference to a factor its piece count
         is multiplied by: where no certified-free corridor box contains a long sweep, shorter
-        pieces get smaller boxes (see :func:`optimize_detailed`).
+        pieces get smaller boxes (see :func:`_corridor_with_refinement`).
 
         Rules for the search's flags: knot k's twist drives interval k; a zero twist marks a
         dwell (both ends at rest); a phase change between knots k and k+1 makes both keyframes

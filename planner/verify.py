@@ -72,8 +72,8 @@ class VerifyParams:
     lateral_tol: float = 1e-6  #: m/s, S-AWS: body lateral velocity at the knots (+ slip between)
     footprint_spacing: float = 0.1  #: m, spacing of footprint sample points
     min_clearance: float = 0.0  #: m, required distance-field value at every footprint point
-    #: checks not made (e.g. ``("steer_rate",)`` for the paper's OMNI baseline, which plans as a
-    #: mass point and leaves the steering to the VCU)
+    #: checks left out of the report (e.g. ``("steer_rate",)`` for the paper's OMNI baseline,
+    #: which plans as a mass point and leaves the steering to the VCU)
     skip: tuple[str, ...] = ()
 
 
