@@ -14,3 +14,28 @@ def test_ci_runs_the_readme_test_command() -> None:
     m = re.search(r'^TEST_CMD="(.+)"$', ci, re.M)
     assert m, "no TEST_CMD in .ci/run"
     assert f"```sh\n{m.group(1)}\n```" in readme
+
+
+def _ci_script_with(tmp_path: Path, test_cmd: str) -> Path:
+    """A copy of `.ci/run` in a scratch tree whose TEST_CMD is `test_cmd` (it `cd`s to its own tree)."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    script = re.sub(r'^TEST_CMD=".+"$', f'TEST_CMD="{test_cmd}"', ci, flags=re.M)
+    path = tmp_path / ".ci" / "run"
+    path.parent.mkdir(parents=True)
+    path.write_text(script)
+    return path
+
+
+def test_ci_exit_status_is_the_test_commands(tmp_path: Path) -> None:
+    """A green run exits 0 and a red one keeps its code: the cleanup trap must not replace it.
+
+    (Regression: under `set -e` a `kill` of the already-gone process group inside the EXIT trap
+    turned every green CI run into exit 1.)
+    """
+    import subprocess
+
+    for code in (0, 3):
+        script = _ci_script_with(tmp_path / str(code), f"exit {code}")
+        done = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == code, done.stdout + done.stderr
+        assert f"== exit code {code}" in done.stdout
