@@ -164,6 +164,21 @@ def twist_feasible(vehicle: Vehicle, vx: float, vy: float, wz: float) -> bool:
     return bool(np.all(wheel_states(vehicle, vx, vy, wz, guard=False).feasible))
 
 
+def direction_twist(vehicle: Vehicle, vx: float, vy: float, wz: float) -> tuple[float, float, float]:
+    """The twist scaled so its fastest wheel rolls at 1 m/s (zero stays zero).
+
+    Why: an *align* command (``caws.body_twist/1`` with ``align: true``) asks for the wheel angles
+    of a motion, not the motion. Its direction is all that counts, so the VCU and the follower
+    normalise it the same way before :func:`wheel_states`, which holds the heading of a wheel
+    below :data:`ZERO_SPEED` — relative to the fastest wheel, not to how small the twist was.
+    """
+    wx, wy = wheel_velocity(vx, vy, wz, vehicle.positions[:, 0], vehicle.positions[:, 1])
+    fastest = float(np.max(np.hypot(wx, wy)))
+    if fastest <= 0.0 or not math.isfinite(fastest):
+        return 0.0, 0.0, 0.0
+    return vx / fastest, vy / fastest, wz / fastest
+
+
 @lru_cache(maxsize=32)
 def _pinv(vehicle: Vehicle) -> np.ndarray:
     return np.linalg.pinv(_ik_matrix(vehicle.positions))

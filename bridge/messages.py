@@ -129,7 +129,8 @@ def _check_trajectory(doc: Any, where: str) -> None:
 
 #: schema name → field specification (besides "schema" itself).
 SCHEMAS: dict[str, dict[str, Field]] = {
-    "caws.body_twist/1": {**_COMMON, **_TWIST},
+    # optional "align": point the wheels as this twist needs, at zero wheel speed (pre-steer at rest)
+    "caws.body_twist/1": {**_COMMON, **_TWIST, "align": Field("bool", required=False)},
     "caws.pose/1": {
         **_COMMON, **_POSE, **_TWIST,
         # optional, from the simulator: footprint hits an occupied cell; largest wheel slip (m/s)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bridge.errors import ConfigError
-from bridge.kinematics import wheel_states, wheel_velocity, wrap_angle
+from bridge.kinematics import direction_twist, wheel_states, wrap_angle
 from bridge.vehicle import Vehicle, load_vehicle
 from planner.mpc import Mpc, MpcParams, world_to_body
 from planner.path import Trajectory
@@ -53,9 +53,6 @@ class FollowerParams:
     #: True (the node): a solve slower than ``mpc.max_wall_s`` counts as a missed deadline. False
     #: (lockstep runs): only solver failures count, so a run is deterministic whatever the load.
     wall_clock_deadline: bool = True
-    #: m/s, largest wheel speed of the creep twist that re-steers the wheels while the plan is
-    #: at rest before a move (a body twist of zero makes the VCU hold its angles)
-    presteer_speed: float = 0.005  #: measured: λ of 8 car-park runs 0.00053 at 0.02, 0.00018 at 0.005
     mpc: MpcParams = field(default_factory=MpcParams)
 
 
@@ -84,6 +81,8 @@ class FollowerOutput:
     reason: str = ""
     solve_s: float | None = None
     late: bool = False  #: the solve failed or missed its deadline; the shifted plan was used
+    #: ``twist`` is an align command: the VCU turns the wheels to its angles at zero wheel speed
+    align: bool = False
 
 
 class FollowerCore:
@@ -103,7 +102,7 @@ class FollowerCore:
         self._steps_since_ok = 0
         self._world_vel = np.zeros((0, 2))
         self._rest_spans: list[tuple[float, float, tuple[float, float, float]]] = []
-        self._start_creep: tuple[float, float, float] | None = None
+        self._start_align: tuple[float, float, float] | None = None
         self._started_at = 0.0  #: follower clock when the current trajectory arrived
         #: rad, where the follower believes the wheels point: the angles its last moving command
         #: asked for (the VCU holds them at rest); the middle of each range before any command
@@ -120,19 +119,21 @@ class FollowerCore:
         Why: a plan starts and resumes from rest with its wheels already at the angles of the
         coming motion (the optimizer budgets the re-steering time at a stop), but a follower
         commands body twists only, and at zero twist the VCU holds its angles. So while the plan
-        is at rest before a move the follower sends a creep twist in the direction of that move
-        (wheel speeds of at most ``presteer_speed``), and the VCU turns the wheels at its rate limit.
+        is at rest before a move the follower sends an *align* command: the twist of that move
+        with ``align`` set, and the VCU turns the wheels at its rate limit with the wheel speeds at
+        zero. (A slow creep along the move's direction did the same before the VCU had the align
+        command, but scrubbed the tyres while the wheels turned: 71 % of C-AWS's car-park slide ratio.)
         """
         self.trajectory = trajectory
         self._rest_spans = []
         for t0, t1, move in _rest_spans(trajectory):
-            self._rest_spans.append((t0, t1, self._creep(move)))
+            self._rest_spans.append((t0, t1, self._align_twist(move)))
         moving = np.flatnonzero(_moving_knots(trajectory))
-        self._start_creep = self._creep(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
+        self._start_align = self._align_twist(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
         align = 0.0
         target = np.asarray(trajectory.steer[0], dtype=float)
         turn = float(np.max(np.abs(wrap_angle(target - self.wheel_angles)))) if target.size else 0.0
-        if self._start_creep is not None and turn > 1e-3:
+        if self._start_align is not None and turn > 1e-3:
             first = self._rest_spans[0] if self._rest_spans else None
             already = first[1] - first[0] if first is not None and first[0] <= trajectory.t[0] else 0.0
             align = max(0.0, 1.1 * turn / self.vehicle.max_steer_rate + self.params.period_s - already)
@@ -218,10 +219,10 @@ class FollowerCore:
                 f"not at the goal {p.settle_timeout_s:.0f} s after the trajectory's end "
                 f"({gerr:.3f} m, {gyaw:.3f} rad off)", progress, err, yerr,
             )
-        creep = self._presteer(tau)
-        if creep is not None:
+        align = self._presteer(tau)
+        if align is not None:
             self.mpc.reset()  # the plan holds still here; the next solve starts afresh
-            return self._out(self._commanded(creep), progress, err, yerr)
+            return self._out(self._commanded(align), progress, err, yerr, align=True)
         c, s = math.cos(yaw), math.sin(yaw)
         s0 = np.array([pose.x, pose.y, yaw, c * pose.vx - s * pose.vy, s * pose.vx + c * pose.vy, pose.wz])
         sol = self.mpc.solve(s0, self.reference(tau))
@@ -244,19 +245,17 @@ class FollowerCore:
         return self._out(twist, progress, err, yerr, solve_s=sol.solve_s, late=late)
 
     def _presteer(self, tau: float) -> tuple[float, float, float] | None:
-        """The creep twist while the plan rests before a move (τ may be < 0: before the start)."""
+        """The align twist while the plan rests before a move (τ may be < 0: before the start)."""
         if tau < 0.0:  # before the start: turning the wheels to the plan's first angles
-            return self._start_creep
-        for t0, t1, creep in self._rest_spans:
+            return self._start_align
+        for t0, t1, align in self._rest_spans:
             if t0 <= tau < t1 - self.params.command_lead_s:
-                return creep
+                return align
         return None
 
-    def _creep(self, move: np.ndarray) -> tuple[float, float, float]:
-        """``move`` scaled so its fastest wheel rolls at ``presteer_speed``."""
-        wx, wy = wheel_velocity(*move, self.vehicle.positions[:, 0], self.vehicle.positions[:, 1])
-        creep = move * (self.params.presteer_speed / float(np.max(np.hypot(wx, wy))))
-        return float(creep[0]), float(creep[1]), float(creep[2])
+    def _align_twist(self, move: np.ndarray) -> tuple[float, float, float]:
+        """The align command for ``move``: its direction, fastest wheel at 1 m/s (as the VCU reads it)."""
+        return direction_twist(self.vehicle, float(move[0]), float(move[1]), float(move[2]))
 
     def _commanded(self, twist: tuple[float, float, float]) -> tuple[float, float, float]:
         """Record where this command points the wheels (held by the VCU at rest)."""
@@ -388,7 +387,8 @@ def run(args: argparse.Namespace) -> int:
                     zero_left = int(1.0 / period)
                 if out.state == "tracking" or zero_left > 0:
                     vx, vy, wz = out.twist
-                    pub_twist.put(twist_out.make(vx=vx, vy=vy, wz=wz))
+                    extra = {"align": True} if out.align else {}
+                    pub_twist.put(twist_out.make(vx=vx, vy=vy, wz=wz, **extra))
                     if out.state != "tracking":
                         zero_left -= 1
             if out.state != "idle" or core.trajectory is not None:

@@ -77,7 +77,7 @@ class ClosedLoopResult:
     frames: list[can.Message]
     sim_time_s: float
     wall_time_s: float
-    commands: np.ndarray  #: (F, 4) t, vx, vy, wz published by the follower
+    commands: np.ndarray  #: (F, 5) t, vx, vy, wz, align (1: steer-only) published by the follower
 
     @property
     def limit_violations(self) -> int:
@@ -123,7 +123,7 @@ def run_lockstep(
     pending_frames: list[Any] = []
     frames: list[can.Message] = []
     rec: dict[str, list[Any]] = {k: [] for k in ("t", "pose", "twist", "steer", "speed", "slip", "collision")}
-    commands: list[tuple[float, float, float, float]] = []
+    commands: list[tuple[float, float, float, float, float]] = []
     pose_sample = None
     done_at: float | None = None
     out_state, out_reason = "tracking", ""
@@ -158,8 +158,8 @@ def run_lockstep(
             out_state, out_reason = out.state, out.reason
             if out.twist is not None:
                 vx, vy, wz = out.twist
-                pending_twists.append(vcu_mod.TwistCommand(vx, vy, wz, t))
-                commands.append((t, vx, vy, wz))
+                pending_twists.append(vcu_mod.TwistCommand(vx, vy, wz, t, out.align))
+                commands.append((t, vx, vy, wz, float(out.align)))
             if out.state != "tracking" and done_at is None:
                 done_at = t
         # 3. the VCU, every 20 ms: its frames reach the wheel modules
@@ -198,5 +198,5 @@ def run_lockstep(
         solve_times=list(follower.solve_times), late_steps=follower.late_steps,
         bus_violations=violation_counts(report), peak_steer_fraction=float(report.peak["angle"]), frames=frames,
         sim_time_s=t, wall_time_s=time.perf_counter() - wall0,
-        commands=np.array(commands) if commands else np.zeros((0, 4)),
+        commands=np.array(commands) if commands else np.zeros((0, 5)),
     )

@@ -170,8 +170,9 @@ def test_idle_without_trajectory() -> None:
 
 
 def test_wheels_are_turned_before_a_move_from_rest() -> None:
-    """Before leaving a rest (the start, or a stop inside the plan) the follower sends a creep
-    twist along the coming move, so the VCU turns the wheels (a zero twist makes it hold them)."""
+    """Before leaving a rest (the start, or a stop inside the plan) the follower sends an align
+    command along the coming move, so the VCU turns the wheels without driving them (a zero
+    twist makes it hold them)."""
     import sys
     from pathlib import Path
 
@@ -194,11 +195,11 @@ def test_wheels_are_turned_before_a_move_from_rest() -> None:
     t_rest = float(traj.t[k]) - 0.05
     pose = traj.pose[k]
     out = core.step(t_rest, PoseSample(pose[0], pose[1], pose[2], 0.0, 0.0, 0.0, t_rest))
-    assert out.state == "tracking" and out.solve_s is None  # no MPC solve: the creep command
+    assert out.state == "tracking" and out.solve_s is None and out.align  # no MPC solve: align
     twist = np.array(out.twist)
     wx, wy = wheel_velocity(*twist, V.positions[:, 0], V.positions[:, 1])
-    assert np.max(np.hypot(wx, wy)) == pytest.approx(params.presteer_speed)
-    # the creep points every wheel where the plan leaves the stop (a turn in place: tangential)
+    assert np.max(np.hypot(wx, wy)) == pytest.approx(1.0)  # a direction: fastest wheel at 1 m/s
+    # the align twist points every wheel where the plan leaves the stop (a turn in place: tangential)
     ws = wheel_states(V, *twist)
     diff = np.abs(np.mod(ws.steer - traj.steer[k] + math.pi / 2, math.pi) - math.pi / 2)
     assert np.max(diff) < math.radians(2.0)
@@ -211,4 +212,7 @@ def test_wheels_are_turned_before_a_move_from_rest() -> None:
     need = np.max(np.abs(t2.steer[0] - np.mean(V.steer_limits, axis=1))) / V.max_steer_rate
     assert core2.t_start >= need
     first = core2.step(0.0, PoseSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-    assert first.twist is not None and abs(first.twist[2]) > 0.0 and first.solve_s is None
+    assert first.twist is not None and abs(first.twist[2]) > 0.0 and first.solve_s is None and first.align
+    # once moving, the commands drive (no align flag)
+    moving = core2.step(core2.t_start + 0.5, PoseSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, core2.t_start + 0.5))
+    assert moving.solve_s is not None and not moving.align

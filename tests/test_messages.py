@@ -19,7 +19,7 @@ def _twist(**over: object) -> dict[str, object]:
 
 def test_round_trip_every_simple_schema() -> None:
     cases = {
-        "caws.body_twist/1": {"vx": 1.0, "vy": -0.5, "wz": 0.2},
+        "caws.body_twist/1": {"vx": 1.0, "vy": -0.5, "wz": 0.2, "align": True},
         "caws.pose/1": {"x": 1.0, "y": 2.0, "yaw": -3.0, "vx": 0.0, "vy": 0.0, "wz": 0.0},
         "caws.goal/1": {"x": 1.0, "y": 2.0, "yaw": 0.5, "method": "c-aws"},
         "caws.estop/1": {"engage": True},
@@ -55,6 +55,7 @@ def test_round_trip_every_simple_schema() -> None:
         (json.dumps({k: v for k, v in _twist().items() if k != "vy"}).encode(), "vy: missing"),
         (json.dumps(_twist(seq=-1)).encode(), "seq"),
         (json.dumps(_twist(seq=1.5)).encode(), "seq: must be an integer"),
+        (json.dumps(_twist(align=1)).encode(), "align"),
     ],
 )
 def test_bad_twist_rejected_with_reason(payload: bytes, reason: str) -> None:

@@ -69,6 +69,35 @@ def test_twist_drives_the_sim_along_the_hand_integrated_arc(caws_stack) -> None:
         sub.undeclare()
 
 
+def test_twist_align_points_the_wheels_without_moving_the_robot(caws_stack) -> None:  # type: ignore[no-untyped-def]
+    """``--align``: the wheel frames on the bus turn to the twist's angle (60°, closed form) at a
+    wheel speed of zero, and the simulated robot does not move."""
+    stack = caws_stack(nodes=("vcu", "sim"))
+    poses = _Latest()
+    sub = stack.session.declare_subscriber(stack.keys.pose, poses)
+    bus = stack.bus()
+    env = dict(os.environ, CAWS_ZENOH_PORT=str(stack.port))
+    a = math.radians(60)
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "twist", f"{0.01 * math.cos(a):.6f}",
+                             f"{0.01 * math.sin(a):.6f}", "0", "--align", "--for", "6"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert _poll(lambda: poses.msgs, 30)
+        start = poses.msgs[-1]
+        frame = stack.wait_frame("WHEEL_CMD_FL", lambda s: abs(s["STEER_ANGLE"] - 60.0) < 0.02, timeout=30, bus=bus)
+        assert frame["WHEEL_SPEED"] == 0.0
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0 and "align commands" in err, err
+        end = poses.msgs[-1]
+        assert math.hypot(end["x"] - start["x"], end["y"] - start["y"]) < 1e-3
+        assert abs(end["yaw"] - start["yaw"]) < 1e-3
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sub.undeclare()
+
+
 def test_estop_and_clear_confirmed_and_status(caws_stack) -> None:  # type: ignore[no-untyped-def]
     stack = caws_stack(nodes=("vcu", "sim"))
     out = _caws(stack.port, "estop", "--wait", "20")

@@ -343,6 +343,40 @@ def test_steering_rate_limit_per_cycle() -> None:
     rig.assert_clean()
 
 
+def test_align_command_turns_the_wheels_at_zero_speed() -> None:
+    """An align twist gets the angles of its direction (closed form), at the rate limit, and wheel
+    speeds of zero throughout; its magnitude does not matter (a tiny one aligns just the same)."""
+    rig = Rig()
+    a = math.radians(60)
+    tiny = 1e-4  # below the VCU's zero wheel speed: a plain twist this small would hold the angles
+    outs = [rig.step(CommandInput(twists=(TwistCommand(tiny * math.cos(a), tiny * math.sin(a), 0.0,
+                                                        rig.t + DT, align=True),)))
+            for _ in range(60)]
+    angles = [raw(o)[0][0] for o in outs]
+    assert angles[:50] == [STEP_A * (k + 1) for k in range(50)] and angles[50:] == [6000] * 10
+    assert all(speed == 0 for o in outs for _, speed in raw(o))
+    assert all(o.status.mode is Mode.ACTIVE for o in outs)
+    want = closed_form(math.cos(a), math.sin(a), 0.0)
+    assert close([(st, 0) for st, _ in want], raw(outs[-1]))
+    rig.assert_clean()
+
+
+def test_align_command_while_moving_ramps_the_speed_down_then_a_twist_drives_again() -> None:
+    rig = Rig()
+    rig.drive(1.0, 0.0, 0.0, 40)
+    v0 = raw(rig.drive(1.0, 0.0, 0.0, 1)[0])[0][1]
+    assert v0 == 1000
+    outs = [rig.step(CommandInput(twists=(TwistCommand(0.0, 0.0, 0.3, rig.t + DT, align=True),)))
+            for _ in range(80)]
+    speeds = [abs(raw(o)[0][1]) for o in outs]
+    assert speeds[0] == v0 - STEP_V and speeds[-1] == 0  # ramped at the acceleration limit
+    want = closed_form(0.0, 0.0, 0.3)  # a turn in place: every wheel tangential
+    assert close([(st, 0) for st, _ in want], [(st, 0) for st, _ in raw(outs[-1])])
+    driven = rig.drive(0.0, 0.0, 0.3, 60)[-1]
+    assert close(raw(driven), want)
+    rig.assert_clean()
+
+
 def test_align_speed_closed_form() -> None:
     lim = stages.RawLimits.from_vehicle(CARRIER, CanCodec())
     (v,) = stages.align_speed([2.0], [6000], [3000], lim)

@@ -17,7 +17,8 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
    the acceleration limit.
 3. **Body limits**: S-AWS drops vy (flag); the yaw-rate limit scales the whole twist.
 4. **Kinematics** with the 180° flip and hold-heading at zero speed, and the **steering-limit
-   guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``).
+   guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``). An *align*
+   twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0.
 5. **Steering-rate limit** per wheel, then speed × cos(remaining angle error) (0 beyond 90°).
 6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
 7. **Acceleration limit**: one common fraction of the way for all wheels (see
@@ -55,6 +56,7 @@ from bridge.can_codec import (
     FrameReceiver,
 )
 from bridge.errors import ConfigError
+from bridge.kinematics import direction_twist
 from bridge.vehicle import Vehicle
 from vcu import stages
 from vcu.stages import CommandBounds, RawLimits
@@ -137,6 +139,9 @@ class TwistCommand:
     vy: float  #: m/s, body frame, left +
     wz: float  #: rad/s, counter-clockwise +
     t: float  #: s, receive time (core time base)
+    #: steer only: turn the wheels to this twist's angles (its direction; the magnitude does not
+    #: matter) and hold them there at zero wheel speed — pre-steering at rest without scrubbing
+    align: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -424,9 +429,10 @@ class VcuCore:
         if mode is Mode.ACTIVE:
             assert self._last_twist is not None
             tw = self._last_twist
-            body = stages.body_limits(self.vehicle, tw.vx, tw.vy, tw.wz)
+            vx, vy, wz = direction_twist(self.vehicle, tw.vx, tw.vy, tw.wz) if tw.align else (tw.vx, tw.vy, tw.wz)
+            body = stages.body_limits(self.vehicle, vx, vy, wz)
             limits["vy_dropped"] = body.vy_dropped
-            limits["yaw_rate"] = body.yaw_limited
+            limits["yaw_rate"] = body.yaw_limited and not tw.align
             key = (body.vx, body.vy, body.wz, tuple(last_steer))
             if self._targets_memo is not None and self._targets_memo[0] == key:
                 tg = self._targets_memo[1]  # steady state: same twist, same angles (saves ~1/4 step)
@@ -436,7 +442,7 @@ class VcuCore:
                 self._targets_memo = (key, tg)
             limits["steer_angle"] = any(tg.infeasible)
             steer_target = stages.quantise_steer(tg.steer, self.limits)
-            speed_wanted = tg.speed
+            speed_wanted = (0.0,) * len(tg.speed) if tw.align else tg.speed
         else:
             steer_target = tuple(last_steer)
             if mode is Mode.INIT:

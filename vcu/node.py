@@ -173,7 +173,7 @@ class VcuNode:
         self._frames: deque[RxFrame] = deque()
         self._wake = threading.Condition()
         self._fresh = False
-        self._last_values: tuple[float, float, float] | None = None
+        self._last_values: tuple[float, float, float, bool] | None = None
         self._tx_failed: frozenset[str] = frozenset()
         self._closing = threading.Event()
         self._reader: threading.Thread | None = None
@@ -203,9 +203,9 @@ class VcuNode:
         msg = self._twist_inbox.decode(sample.payload.to_bytes())
         if msg is None:
             return
-        twist = TwistCommand(msg["vx"], msg["vy"], msg["wz"], t)
+        twist = TwistCommand(msg["vx"], msg["vy"], msg["wz"], t, bool(msg.get("align", False)))
         self._push(self._twists, twist)
-        values = (twist.vx, twist.vy, twist.wz)
+        values = (twist.vx, twist.vy, twist.wz, twist.align)
         if self.event_frames and values != self._last_values:  # a follower republishing: no event
             self._last_values = values
             with self._wake:

@@ -1,4 +1,5 @@
-"""``caws twist VX VY WZ [--for SECONDS]``: drive the robot by hand through the VCU."""
+"""``caws twist VX VY WZ [--for SECONDS] [--align]``: drive the robot by hand through the VCU
+(or, with ``--align``, only point its wheels as that twist needs)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("wz", type=_finite, help="yaw rate, rad/s (counter-clockwise +)")
     parser.add_argument("--for", dest="duration", type=_finite, default=2.0, metavar="SECONDS",
                         help="how long to drive before sending zero (default 2 s)")
+    parser.add_argument("--align", action="store_true",
+                        help="steer only: turn the wheels to this twist's angles at zero wheel speed")
     parser.add_argument("--rate", type=_finite, default=10.0, help="publish rate in Hz (default 10)")
     parser.add_argument("--robot", default=None, help="robot name (default $CAWS_ROBOT or robot0)")
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port (default 7447)")
@@ -48,20 +51,22 @@ def run(args: argparse.Namespace) -> int:
     with open_session(args.zenoh_port) as session:
         pub = session.declare_publisher(keys.body_twist)
         # Validate once before driving: an out-of-range twist is refused here, not by the VCU.
-        out.make(vx=args.vx, vy=args.vy, wz=args.wz)
+        extra = {"align": True} if args.align else {}
+        out.make(vx=args.vx, vy=args.vy, wz=args.wz, **extra)
         out.seq = 0
         end = time.monotonic() + args.duration
         next_t = time.monotonic()
         sent = 0
         while not stop.is_set() and time.monotonic() < end:
-            pub.put(out.make(vx=args.vx, vy=args.vy, wz=args.wz))
+            pub.put(out.make(vx=args.vx, vy=args.vy, wz=args.wz, **extra))
             sent += 1
             next_t += period
             stop.wait(max(0.0, next_t - time.monotonic()))
         for _ in range(3):  # zero, a few times: one lost sample must not leave the robot moving
-            pub.put(out.make(vx=0.0, vy=0.0, wz=0.0))
+            pub.put(out.make(vx=0.0, vy=0.0, wz=0.0))  # (after --align: the VCU holds the angles)
             time.sleep(period)
         flush_to_router(session, 2.0)  # the final zeros must leave before the session closes
         pub.undeclare()
-    print(f"caws twist: sent {sent} commands on {keys.body_twist}, then zero", file=sys.stderr)
+    what = "align commands" if args.align else "commands"
+    print(f"caws twist: sent {sent} {what} on {keys.body_twist}, then zero", file=sys.stderr)
     return 0
