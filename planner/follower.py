@@ -219,6 +219,12 @@ class FollowerCore:
                 f"not at the goal {p.settle_timeout_s:.0f} s after the trajectory's end "
                 f"({gerr:.3f} m, {gyaw:.3f} rad off)", progress, err, yerr,
             )
+        if tau >= traj.duration and gerr <= p.goal_tol_m and gyaw <= p.goal_tol_rad:
+            # At the goal and only still rolling to a stop: command zero (the VCU holds the wheel
+            # angles) rather than tiny corrections, whose directions swing the rolling wheels
+            # (measured: most of the slide ratio of an S-AWS run that ends turning, s9-e1).
+            self.mpc.reset()
+            return self._out(self._commanded((0.0, 0.0, 0.0)), progress, err, yerr)
         align = self._presteer(tau)
         if align is not None:
             self.mpc.reset()  # the plan holds still here; the next solve starts afresh

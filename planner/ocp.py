@@ -48,7 +48,9 @@ there are ``h = v ± κ·v̇`` (``ḣ = v̇ ± κ·v̈``) with κ = 1 s at such 
 limit and rate rows act on the heading the wheel really leaves or stops with. Re-steering *while
 stopped* takes time too: a dwell interval (both ends at rest) carries the last moving control and
 the time spent at rest in the memory ``m``, and the interval that moves again requires
-``angle(D_in·h_stop, D_out·h_go) ≤ ω·τ`` — stage-local, so fatrop keeps its structure.
+``angle(D_in·h_stop, D_out·h_go) ≤ ω·max(τ − τ_settle, 0)`` — stage-local, so fatrop keeps its
+structure. τ_settle (:attr:`ModelOptions.dwell_settle_s`) is the time real drives take to stop
+rolling before a wheel may turn without scrubbing.
 
 *Limits.* Wheel speed ``|v_w|² ≤ v_max²`` (start, middle); contact acceleration, paper eq. 7 with
 the centripetal term, ``|a + θ̈·K(θ)w − θ̇²·R(θ)w|² ≤ a_max²`` at start, middle and end (all with
@@ -161,6 +163,10 @@ class ModelOptions:
     slip: float = 8e-3
     obstacles: bool = False  #: build the corridor rows
     dwell: bool = False  #: build the dwell memory coupling (only needed with phase keyframes)
+    #: s: at a stop the wheels start re-steering only this long after the body reached rest — the
+    #: drives lag their commands and the VCU turns a wheel only once every wheel has stopped
+    #: rolling (turning a rolling wheel scrubs it). The dwell budget is ω·max(τ − this, 0).
+    dwell_settle_s: float = 0.5
 
 
 @dataclass
@@ -405,7 +411,7 @@ def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, 
             axm = c * mem[0] + sn * mem[1]
             aym = -sn * mem[0] + c * mem[1]
             h_stop = -opts.keyframe_kappa * ca.vertcat(*wheel_velocity(axm, aym, mem[2], wx, wy))
-            c_dw = ca.cos(omega * mem[3])
+            c_dw = ca.cos(omega * ca.fmax(mem[3] - opts.dwell_settle_s, 0.0))
             if kind[i] == "unlimited":  # lines: a quarter turn at most; fmax keeps it C¹
                 c_dw = ca.fmax(c_dw, 0.0)
                 coupling = ca.dot(h_stop, hs) ** 2 - c_dw**2 * ca.sumsqr(h_stop) * a2s

@@ -79,6 +79,10 @@ class OptimizerParams:
     #: Relative margin on the wheel-speed, wheel-acceleration, steering-rate and yaw limits of the
     #: NLP (the samples are exact; between them the motion may bulge by second-order terms).
     margin: float = 0.01
+    #: Extra relative headroom on the steering rate only: the plan turns its wheels at most at
+    #: (1 − margin − this)·max_steer_rate, so the follower has rate left to catch up with servo lag
+    #: (turning at the limit is where the car-park slide ratio accrued: see README)
+    steer_rate_headroom: float = 0.0
     #: rad, shrinks each steering range (at most ``steer_margin_frac``·range/2): the angle bulges
     #: between the NLP's samples by up to ~0.3°. 2e-3 → 6e-3: S-AWS car-park failures of that kind 5 of
     #: 6 fixed, C-AWS unchanged (20/20, p50 132 → 130 ms)
@@ -682,7 +686,8 @@ class _Problem:
         lbx[ix[H, :3]] = ubx[ix[H, :3]] = self.goal
         # --- controls: yaw acceleration, dwell (no motion), dt bounds
         lbx[iu[:, 2]], ubx[iu[:, 2]] = -yaw_acc, yaw_acc
-        dwell_max = math.pi / (vehicle.max_steer_rate * (1.0 - margin))
+        omega = vehicle.max_steer_rate * (1.0 - min(margin + prm.steer_rate_headroom, 0.9))
+        dwell_max = math.pi / omega
         lbx[iu[:, 3]], ubx[iu[:, 3]] = prm.dt_min, prm.dt_max
         dw = np.flatnonzero(self.dwell)
         # A dwell's control is *not* fixed by bounds: the rest velocities at both ends already
@@ -726,7 +731,7 @@ class _Problem:
         for i in range(n):
             half = 0.5 * (lim[i, 1] - lim[i, 0])
             pg[i] = min(prm.steer_margin * scale, prm.steer_margin_frac * scale * half, 0.5 * half)
-        pg[n] = vehicle.max_steer_rate * (1.0 - margin)
+        pg[n] = omega
         p[lay.ip_global] = pg
         # --- constraint bounds
         lbg = np.full(lay.ng, -np.inf)

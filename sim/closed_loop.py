@@ -77,7 +77,8 @@ class ClosedLoopResult:
     frames: list[can.Message]
     sim_time_s: float
     wall_time_s: float
-    commands: np.ndarray  #: (F, 5) t, vx, vy, wz, align (1: steer-only) published by the follower
+    #: (F, 5) t (trajectory clock, as ``record``), vx, vy, wz, align (1: steer-only) the follower sent
+    commands: np.ndarray
 
     @property
     def limit_violations(self) -> int:
@@ -198,5 +199,5 @@ def run_lockstep(
         solve_times=list(follower.solve_times), late_steps=follower.late_steps,
         bus_violations=violation_counts(report), peak_steer_fraction=float(report.peak["angle"]), frames=frames,
         sim_time_s=t, wall_time_s=time.perf_counter() - wall0,
-        commands=np.array(commands) if commands else np.zeros((0, 5)),
+        commands=np.array(commands) - [follower.t_start, 0, 0, 0, 0] if commands else np.zeros((0, 5)),
     )

@@ -479,5 +479,6 @@ def test_omni_plans_as_a_mass_point_without_steering_rate(carrier, opt):
     constrained = opt.optimize_detailed(ref, omni)
     assert constrained.report["steer_rate"].ok
     assert not verify(res.trajectory, omni)["steer_rate"].ok  # judged with the rate limit after all
-    # the 90° re-steer at the stop alone takes 1.5 s at 60°/s
-    assert res.trajectory.duration < constrained.trajectory.duration - 1.0
+    # with the rate rows the plan either waits at the stop for the 90° re-steer (1.5 s at 60°/s,
+    # plus the settle time) or rounds the corner turning the wheels while it rolls: slower both ways
+    assert res.trajectory.duration < constrained.trajectory.duration - 0.5

@@ -370,11 +370,37 @@ def test_align_command_while_moving_ramps_the_speed_down_then_a_twist_drives_aga
             for _ in range(80)]
     speeds = [abs(raw(o)[0][1]) for o in outs]
     assert speeds[0] == v0 - STEP_V and speeds[-1] == 0  # ramped at the acceleration limit
+    # the wheels keep their angles while any of them still rolls (turning a rolling wheel scrubs)
+    rolling = [o for o in outs if any(sp != 0 for _, sp in raw(o))]
+    assert rolling and all(raw(o)[i][0] == 0 for o in rolling for i in range(4))
     want = closed_form(0.0, 0.0, 0.3)  # a turn in place: every wheel tangential
     assert close([(st, 0) for st, _ in want], [(st, 0) for st, _ in raw(outs[-1])])
     driven = rig.drive(0.0, 0.0, 0.3, 60)[-1]
     assert close(raw(driven), want)
     rig.assert_clean()
+
+
+def test_align_command_waits_for_the_measured_wheels_to_stop() -> None:
+    """The drives lag their commands: with feedback, the VCU turns only once every measured wheel
+    speed is below ALIGN_STILL_SPEED (the commanded speeds are already zero)."""
+    from vcu.core import ALIGN_STILL_SPEED
+
+    rig = Rig()
+    codec = CanCodec()
+
+    def fb(speed: float) -> list[can.Message]:
+        return [codec.encode(WHEEL_FB[w], {"STEER_ANGLE": 0.0, "WHEEL_SPEED": speed, "FAULT": "NONE"})
+                for w in WHEELS]
+
+    rolling = 2.0 * ALIGN_STILL_SPEED
+    for _ in range(10):
+        align = CommandInput(twists=(TwistCommand(0.0, 0.0, 0.3, rig.t + DT, align=True),))
+        out = rig.step(align, frames=fb(rolling))
+        assert all(r == (0, 0) for r in raw(out))  # measured rolling: hold
+    turned = [rig.step(CommandInput(twists=(TwistCommand(0.0, 0.0, 0.3, rig.t + DT, align=True),)),
+                       frames=fb(0.5 * ALIGN_STILL_SPEED)) for _ in range(5)]
+    assert all(abs(raw(o)[0][0]) == STEP_A * (k + 1) for k, o in enumerate(turned))
+    assert all(sp == 0 for o in turned for _, sp in raw(o))
 
 
 def test_align_speed_closed_form() -> None:

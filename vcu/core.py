@@ -18,7 +18,8 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
 3. **Body limits**: S-AWS drops vy (flag); the yaw-rate limit scales the whole twist.
 4. **Kinematics** with the 180° flip and hold-heading at zero speed, and the **steering-limit
    guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``). An *align*
-   twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0.
+   twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0; the
+   steering holds until every wheel has stopped rolling (:data:`ALIGN_STILL_SPEED`).
 5. **Steering-rate limit** per wheel, then speed × cos(remaining angle error) (0 beyond 90°).
 6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
 7. **Acceleration limit**: one common fraction of the way for all wheels (see
@@ -89,6 +90,9 @@ CMD_AGE_MAX_MS = 10_000
 #: WHEEL_FB FAULT values that stop the vehicle (the module itself says it cannot steer or drive).
 #: CMD_TIMEOUT / CMD_INVALID are about our frames (expected at start-up) and are only counted.
 WHEEL_FAULTS_STOPPING = frozenset({"STEER_FAULT", "DRIVE_FAULT"})
+#: m/s: an align command turns the wheels only once every wheel's measured speed is below this
+#: (and every commanded speed is zero): turning a rolling wheel scrubs it sideways.
+ALIGN_STILL_SPEED = 0.01
 #: Repeated warnings of one kind are logged at most once per this many seconds (core time).
 LOG_BURST_S = 5.0
 
@@ -442,7 +446,11 @@ class VcuCore:
                 self._targets_memo = (key, tg)
             limits["steer_angle"] = any(tg.infeasible)
             steer_target = stages.quantise_steer(tg.steer, self.limits)
-            speed_wanted = (0.0,) * len(tg.speed) if tw.align else tg.speed
+            speed_wanted = tg.speed
+            if tw.align:
+                speed_wanted = (0.0,) * len(tg.speed)
+                if self._rolling(t, last_speed):
+                    steer_target = tuple(last_steer)  # turning a rolling wheel scrubs: stop first
         else:
             steer_target = tuple(last_steer)
             if mode is Mode.INIT:
@@ -587,6 +595,19 @@ class VcuCore:
         if not self.config.expect_feedback:
             stale = False
         return stale, invalid, wheel_fault
+
+    def _rolling(self, t: float, last_speed: Sequence[int]) -> bool:
+        """Whether any wheel still rolls: a speed in the last frames sent, or (where feedback is
+        valid) a measured speed above :data:`ALIGN_STILL_SPEED` — a drive lags its command."""
+        if any(v != 0 for v in last_speed):
+            return True
+        for name in self._fb_names:
+            if self.receiver.valid(name, t):
+                latest = self.receiver.latest(name)
+                assert latest is not None
+                if abs(float(latest["WHEEL_SPEED"])) > ALIGN_STILL_SPEED:
+                    return True
+        return False
 
     def _measured_steer(self, t: float, held: tuple[int, ...]) -> tuple[int, ...]:
         """INIT: steer toward the measured angles (rate-limited later), so the first ACTIVE frame
