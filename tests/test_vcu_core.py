@@ -343,6 +343,27 @@ def test_steering_rate_limit_per_cycle() -> None:
     rig.assert_clean()
 
 
+def test_steering_rate_limit_moves_the_wheels_together() -> None:
+    """One common fraction of the way (closed form): the wheel with the largest jump takes its
+    full step, the others the same fraction of theirs, so all arrive in the same cycle."""
+    new, limited = stages.limit_steer_rate([3000, 1000, -600, 0], [0, 0, 0, 0], [120, 120, 120, 120])
+    assert limited and new == (120, 40, -24, 0)
+    assert stages.limit_steer_rate([100, -50], [0, 0], [120, 120]) == ((100, -50), False)
+    # a wheel whose step is smaller (a frame that failed: a shorter dt) sets the pace
+    assert stages.limit_steer_rate([1000, 1000], [0, 0], [120, 60]) == ((60, 60), True)
+    # from straight ahead to a crab-and-turn: each wheel its own angle, all arrive together
+    rig = Rig()
+    outs = rig.drive(0.6, 0.3, 0.3, 60)
+    want = closed_form(0.6, 0.3, 0.3)
+    assert len({abs(a) for a, _ in want}) == 4  # four different jumps
+    ramps = [[raw(o)[i][0] for o in outs] for i in range(4)]
+    far = max(range(4), key=lambda i: abs(want[i][0]))
+    n_cycles = -(-abs(want[far][0]) // STEP_A)
+    for i in range(4):  # every wheel reaches its angle in the same cycle
+        assert abs(ramps[i][n_cycles - 1] - want[i][0]) <= 1 and abs(ramps[i][n_cycles - 2] - want[i][0]) > 1
+    rig.assert_clean()
+
+
 def test_align_command_turns_the_wheels_at_zero_speed() -> None:
     """An align twist gets the angles of its direction (closed form), at the rate limit, and wheel
     speeds of zero throughout; its magnitude does not matter (a tiny one aligns just the same)."""

@@ -20,7 +20,8 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
    guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``). An *align*
    twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0; the
    steering holds until every wheel has stopped rolling (:data:`ALIGN_STILL_SPEED`).
-5. **Steering-rate limit** per wheel, then speed × cos(remaining angle error) (0 beyond 90°).
+5. **Steering-rate limit**: one common fraction of the way for all wheels (they turn together,
+   see :func:`vcu.stages.limit_steer_rate`), then speed × cos(remaining angle error) (0 beyond 90°).
 6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
 7. **Acceleration limit**: one common fraction of the way for all wheels (see
    :func:`vcu.stages.limit_accel` for why common).

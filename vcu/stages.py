@@ -279,20 +279,20 @@ def quantise_speed(speed: Sequence[float], limits: RawLimits) -> tuple[int, ...]
 def limit_steer_rate(
     target: Sequence[int], last: Sequence[int], steps: Sequence[int]
 ) -> tuple[tuple[int, ...], bool]:
-    """Move each raw angle from ``last`` toward ``target`` by at most ``steps`` raw units.
+    """Move all raw angles from ``last`` toward ``target`` by one common fraction of the way, the
+    wheel with the largest change (relative to its step) at exactly ``steps`` raw units.
+
+    Why common, like :func:`limit_accel`: the follower's twist changes every 100 ms, so each
+    wheel's target jumps by a different amount. Limited one by one, the wheels with small jumps
+    arrive at once while the others are still turning, and the wheel set passes through
+    inconsistent configurations (no common centre of rotation): the tyres scrub. Moving together,
+    it passes between two consistent sets of angles. Measured in lockstep on 15 car-park pairs
+    (every 7th): slide ratio 8.96e-6 → 5.72e-6 (C-AWS), 8.67e-6 → 3.87e-6 (S-AWS) against
+    clamping each wheel on its own.
 
     :returns: the new raw angles and whether any wheel was held back.
     """
-    out = []
-    limited = False
-    for tgt, prev, step in zip(target, last, steps, strict=True):
-        delta = tgt - prev
-        if delta > step:
-            delta, limited = step, True
-        elif delta < -step:
-            delta, limited = -step, True
-        out.append(prev + delta)
-    return tuple(out), limited
+    return _move_together(target, last, steps)
 
 
 def align_speed(
@@ -350,6 +350,14 @@ def limit_accel(
 
     :returns: the new raw speeds and whether the limit acted.
     """
+    return _move_together(target, last, steps)
+
+
+def _move_together(
+    target: Sequence[int], last: Sequence[int], steps: Sequence[int]
+) -> tuple[tuple[int, ...], bool]:
+    """``last`` toward ``target`` by ``k = min(1, min_i step_i / |Δ_i|)`` of the way, rounded
+    (never past ``step_i`` nor the target); and whether ``k < 1``."""
     k = 1.0
     for tgt, prev, step in zip(target, last, steps, strict=True):
         delta = abs(tgt - prev)
