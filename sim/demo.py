@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  tracking error      mean {m.tracking_error_m:.3f} m, max {m.max_tracking_error_m:.3f} m; "
               f"heading mean {m.heading_error_rad:.3f} rad")
         print(f"  final error         {m.final_position_error_m:.3f} m, {m.final_heading_error_rad:.3f} rad")
-        print(f"  slide ratio         {m.slide_ratio:.4f} ± {m.slide_ratio_std:.4f} (paper's λ); "
+        print(f"  slide ratio         {m.slide_ratio:.3g} ± {m.slide_ratio_std:.3g} (paper's λ); "
               f"max lateral slip {m.slip_speed_max:.3f} m/s")
     print(f"  peak steering (bus) {result.peak_steer_fraction * limit_deg:.2f}° of ±{limit_deg:.0f}° limit; "
           f"{result.frames} frames, limit violations {result.limit_violations}")
