@@ -288,7 +288,10 @@ def limit_steer_rate(
     inconsistent configurations (no common centre of rotation): the tyres scrub. Moving together,
     it passes between two consistent sets of angles. Measured in lockstep on 15 car-park pairs
     (every 7th): slide ratio 8.96e-6 → 5.72e-6 (C-AWS), 8.67e-6 → 3.87e-6 (S-AWS) against
-    clamping each wheel on its own.
+    clamping each wheel on its own. The price: the wheel with the largest turn sets the pace, so a
+    command that jumps far (the raw search path, W/O Smooth, jumps at every knot) is realised
+    later — on the 100 car-park pairs W/O Smooth collided 6 more times (success 98 → 92 %) while
+    its slide ratio fell 2.4e-3 → 7.3e-4; C-AWS stayed at 100 %.
 
     :returns: the new raw angles and whether any wheel was held back.
     """
