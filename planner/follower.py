@@ -269,7 +269,6 @@ class FollowerCore:
         self.wheel_angles = np.asarray(ws.steer, dtype=float)
         return twist
 
-
     def _command_state(self, states: np.ndarray) -> np.ndarray:
         """The planned state one period plus the command lead ahead (linear interpolation)."""
         p = self.params

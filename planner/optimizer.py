@@ -80,8 +80,8 @@ class OptimizerParams:
     #: NLP (the samples are exact; between them the motion may bulge by second-order terms).
     margin: float = 0.01
     #: Extra relative headroom on the steering rate only: the plan turns its wheels at most at
-    #: (1 − margin − this)·max_steer_rate, so the follower has rate left to catch up with servo lag
-    #: (turning at the limit is where the car-park slide ratio accrued: see README)
+    #: (1 − min(margin + this, 0.9))·max_steer_rate, leaving the follower rate to catch up with
+    #: servo lag. Off: on 15 car-park pairs 0.25 lowered the slide ratio of S-AWS more than C-AWS's.
     steer_rate_headroom: float = 0.0
     #: rad, shrinks each steering range (at most ``steer_margin_frac``·range/2): the angle bulges
     #: between the NLP's samples by up to ~0.3°. 2e-3 → 6e-3: S-AWS car-park failures of that kind 5 of
@@ -687,7 +687,7 @@ class _Problem:
         # --- controls: yaw acceleration, dwell (no motion), dt bounds
         lbx[iu[:, 2]], ubx[iu[:, 2]] = -yaw_acc, yaw_acc
         omega = vehicle.max_steer_rate * (1.0 - min(margin + prm.steer_rate_headroom, 0.9))
-        dwell_max = math.pi / omega
+        dwell_max = math.pi / omega + prm.model.dwell_settle_s  # a half turn after the settle time
         lbx[iu[:, 3]], ubx[iu[:, 3]] = prm.dt_min, prm.dt_max
         dw = np.flatnonzero(self.dwell)
         # A dwell's control is *not* fixed by bounds: the rest velocities at both ends already

@@ -216,3 +216,22 @@ def test_wheels_are_turned_before_a_move_from_rest() -> None:
     # once moving, the commands drive (no align flag)
     moving = core2.step(core2.t_start + 0.5, PoseSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, core2.t_start + 0.5))
     assert moving.solve_s is not None and not moving.align
+
+
+def test_at_the_goal_while_still_rolling_it_commands_zero_not_corrections() -> None:
+    """After the plan's end, inside the goal tolerance but still moving: exactly zero, no MPC
+    solve (small corrections would swing the rolling wheels); at rest there: arrived. Outside the
+    tolerance the MPC corrects as before."""
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V, FollowerParams())
+    core.start(traj, 0.0)
+    gx, gy, gyaw = traj.pose[-1]
+    now = traj.duration + 0.1
+    rolling = core.step(now, PoseSample(gx + 0.02, gy, gyaw, 0.2, 0.0, 0.0, now))
+    assert rolling.state == "tracking" and rolling.twist == (0.0, 0.0, 0.0) and rolling.solve_s is None
+    now += 0.1
+    off = core.step(now, PoseSample(gx + 0.2, gy, gyaw, 0.0, 0.0, 0.0, now))  # outside 0.05 m
+    assert off.state == "tracking" and off.solve_s is not None and off.twist != (0.0, 0.0, 0.0)
+    now += 0.1
+    done = core.step(now, PoseSample(gx + 0.02, gy, gyaw, 0.0, 0.0, 0.0, now))
+    assert done.state == "arrived"

@@ -20,6 +20,7 @@ import pytest
 from bridge.errors import PlannerError, SolverError
 from bridge.kinematics import wheel_states
 from bridge.vehicle import Vehicle, load_vehicle
+from planner.optimizer import OptimizerParams
 from planner.path import Trajectory
 
 # --------------------------------------------------------------------------- helpers (shared)
@@ -230,6 +231,10 @@ def test_phase_keyframes_are_at_rest_and_resteer_takes_time(solved, carrier):
         # while still rolling: C-AWS blends the phases where the limits allow it)
         turn = np.abs(np.mod(traj.steer[k + 1] - traj.steer[k] + math.pi, 2 * math.pi) - math.pi)
         assert np.all(turn <= carrier.max_steer_rate * traj.dt[k] * (1 + 1e-3) + 1e-6)
+        # ... after the settle time: the wheels start turning only once the drives have stopped
+        settle = OptimizerParams().model.dwell_settle_s
+        if np.max(turn) > 1e-3:
+            assert traj.dt[k] >= settle + np.max(turn) / carrier.max_steer_rate - 1e-6
     assert res.report["keyframe_rest"].ok
     assert res.report["steer_rate"].ok
 

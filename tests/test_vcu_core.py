@@ -349,7 +349,7 @@ def test_steering_rate_limit_moves_the_wheels_together() -> None:
     new, limited = stages.limit_steer_rate([3000, 1000, -600, 0], [0, 0, 0, 0], [120, 120, 120, 120])
     assert limited and new == (120, 40, -24, 0)
     assert stages.limit_steer_rate([100, -50], [0, 0], [120, 120]) == ((100, -50), False)
-    # a wheel whose step is smaller (a frame that failed: a shorter dt) sets the pace
+    # a wheel whose step is smaller (an event step: its last frame was sent more recently) sets the pace
     assert stages.limit_steer_rate([1000, 1000], [0, 0], [120, 60]) == ((60, 60), True)
     # from straight ahead to a crab-and-turn: each wheel its own angle, all arrive together
     rig = Rig()
@@ -422,6 +422,48 @@ def test_align_command_waits_for_the_measured_wheels_to_stop() -> None:
                        frames=fb(0.5 * ALIGN_STILL_SPEED)) for _ in range(5)]
     assert all(abs(raw(o)[0][0]) == STEP_A * (k + 1) for k, o in enumerate(turned))
     assert all(sp == 0 for o in turned for _, sp in raw(o))
+
+
+def test_align_command_magnitude_is_free_and_s_aws_drops_vy_first() -> None:
+    """An align twist is only a direction: far beyond twice the limits it is accepted (a plain one
+    is rejected); on S-AWS vy is dropped before normalising, so a tiny vx still points the
+    wheels straight ahead."""
+    rig = Rig()
+    big = rig.step(CommandInput(twists=(TwistCommand(10.0, 0.0, 0.0, rig.t + DT, align=True),)))
+    assert not big.status.faults["cmd_invalid"] and big.status.mode is Mode.ACTIVE
+    plain = rig.step(CommandInput(twists=(TwistCommand(10.0, 0.0, 0.0, rig.t + DT),)))
+    assert plain.status.faults["cmd_invalid"]
+    nan = rig.step(CommandInput(twists=(TwistCommand(math.nan, 0.0, 0.0, rig.t + DT, align=True),)))
+    assert nan.status.faults["cmd_invalid"]
+    s_aws = Rig("s_aws")
+    s_aws.drive(0.5, 0.0, 0.4, 80)  # wheels turned for an arc
+    turned = raw(s_aws.drive(0.0, 0.0, 0.0, 60)[-1])
+    assert all(abs(a) > 1000 for a, _ in turned)
+    outs = [s_aws.step(CommandInput(twists=(TwistCommand(0.0005, 1.0, 0.0, s_aws.t + DT, align=True),)))
+            for _ in range(80)]
+    assert all(a == 0 and v == 0 for a, v in raw(outs[-1]))
+    s_aws.assert_clean()
+
+
+def test_align_turn_is_not_stopped_by_a_wheel_speed_seen_after_it_started() -> None:
+    """Once every wheel was still, the align turn goes on even if a wheel then reports a small
+    speed (encoder noise, a scrub radius): no stop-and-go steering."""
+    from vcu.core import ALIGN_STILL_SPEED
+
+    rig = Rig()
+    codec = CanCodec()
+
+    def fb(speed: float) -> list[can.Message]:
+        return [codec.encode(WHEEL_FB[w], {"STEER_ANGLE": 0.0, "WHEEL_SPEED": speed, "FAULT": "NONE"})
+                for w in WHEELS]
+
+    def align() -> CommandInput:
+        return CommandInput(twists=(TwistCommand(0.0, 0.0, 0.3, rig.t + DT, align=True),))
+
+    first = raw(rig.step(align(), frames=fb(0.0)))
+    noisy = [raw(rig.step(align(), frames=fb(2.0 * ALIGN_STILL_SPEED))) for _ in range(3)]
+    angles = [abs(first[0][0])] + [abs(r[0][0]) for r in noisy]
+    assert angles == [STEP_A * (k + 1) for k in range(4)]
 
 
 def test_align_speed_closed_form() -> None:
@@ -643,6 +685,7 @@ def test_random_commands_never_break_a_limit(vehicle: str, seed: int | None = No
     rig = Rig(vehicle)
     seen: set[str] = set()
     tw = good = (0.0, 0.0, 0.0)
+    align = good_align = False
     silent = 0
     for _ in range(3000):
         dt = DT * rng.uniform(0.6, 1.6)
@@ -654,16 +697,19 @@ def test_random_commands_never_break_a_limit(vehicle: str, seed: int | None = No
         else:
             if rng.random() < 0.3:
                 tw = _random_twist(rng)
+                align = rng.random() < 0.1
             estops = ()
             if rng.random() < 0.005:
                 estops = (EstopRequest(rng.random() < 0.5, rig.t + dt),)
-            cmd = CommandInput(twists=(TwistCommand(*tw, rig.t + dt),), estops=estops)
+            cmd = CommandInput(twists=(TwistCommand(*tw, rig.t + dt, align=align),), estops=estops)
         fail = {"WHEEL_CMD_FR"} if rng.random() < 0.02 else ()
         out = rig.step(cmd, dt=dt, fail=fail)
         if cmd is not None and not out.status.faults["cmd_invalid"]:
             good = tw
+            good_align = align
         seen.update(k for k, v in out.status.limits.items() if v)
-        if vehicle == "baggage_carrier" and out.status.mode is Mode.ACTIVE and not any(out.status.limits.values()):
+        if vehicle == "baggage_carrier" and out.status.mode is Mode.ACTIVE and not any(out.status.limits.values()) \
+                and not good_align:
             # no flag ⇒ no limit acted: the frame is the plain kinematics of the command
             assert close(raw(out), closed_form(*good)), (good, raw(out))
     rig.assert_clean()
@@ -688,7 +734,7 @@ def test_limit_flags_stay_set_while_a_limit_holds_the_output() -> None:
 finite = st.floats(-8.0, 8.0, allow_nan=False)
 any_float = st.one_of(finite, st.sampled_from([math.nan, math.inf, -math.inf, 1e9, -1e9, 0.0]))
 op = st.one_of(
-    st.tuples(st.just("twist"), any_float, any_float, any_float),
+    st.tuples(st.just("twist"), any_float, any_float, any_float, st.booleans()),
     st.tuples(st.just("quiet"), st.integers(1, 30)),
     st.tuples(st.just("estop"), st.booleans()),
     st.tuples(st.just("txfail"), st.sampled_from(["WHEEL_CMD_FL", "WHEEL_CMD_RR", "VCU_STATUS"])),
@@ -704,7 +750,8 @@ def test_property_every_frame_within_limits(vehicle: str, ops: list) -> None:
     rig = Rig(vehicle)
     for (kind, *args), dt in ops:
         if kind == "twist":
-            rig.step(CommandInput(twists=(TwistCommand(*args, rig.t + dt),)), dt=dt)
+            vx, vy, wz, align = args
+            rig.step(CommandInput(twists=(TwistCommand(vx, vy, wz, rig.t + dt, align=align),)), dt=dt)
         elif kind == "quiet":
             rig.idle(args[0], dt=dt)
         elif kind == "estop":

@@ -331,6 +331,7 @@ class VcuCore:
         self._mode_now = Mode.INIT
         self._log_state: dict[str, tuple[float, int]] = {}
         self._targets_memo: tuple[tuple[float, float, float, tuple[int, ...]], stages.WheelTargets] | None = None
+        self._align_settled = False  # an align command found every wheel still: it may turn them
         self._events = dict.fromkeys(FAULT_NAMES, False)  # event faults since the last VCU_STATUS
         self._limits_acc = dict.fromkeys(LIMIT_NAMES, False)  # limits since the last VCU_STATUS
         self._wheels_out: tuple[WheelOutput, ...] = self._wheel_outputs(
@@ -434,25 +435,34 @@ class VcuCore:
         if mode is Mode.ACTIVE:
             assert self._last_twist is not None
             tw = self._last_twist
-            vx, vy, wz = direction_twist(self.vehicle, tw.vx, tw.vy, tw.wz) if tw.align else (tw.vx, tw.vy, tw.wz)
-            body = stages.body_limits(self.vehicle, vx, vy, wz)
+            body = stages.body_limits(self.vehicle, tw.vx, tw.vy, tw.wz)
             limits["vy_dropped"] = body.vy_dropped
             limits["yaw_rate"] = body.yaw_limited and not tw.align
-            key = (body.vx, body.vy, body.wz, tuple(last_steer))
+            # an align twist: its direction only (normalised after S-AWS dropped vy)
+            vx, vy, wz = body.vx, body.vy, body.wz
+            if tw.align:
+                vx, vy, wz = direction_twist(self.vehicle, vx, vy, wz)
+            key = (vx, vy, wz, tuple(last_steer))
             if self._targets_memo is not None and self._targets_memo[0] == key:
                 tg = self._targets_memo[1]  # steady state: same twist, same angles (saves ~1/4 step)
             else:
                 prev = [self.limits.angle_rad(r) for r in last_steer]
-                tg = stages.wheel_targets(self.vehicle, body.vx, body.vy, body.wz, prev)
+                tg = stages.wheel_targets(self.vehicle, vx, vy, wz, prev)
                 self._targets_memo = (key, tg)
             limits["steer_angle"] = any(tg.infeasible)
             steer_target = stages.quantise_steer(tg.steer, self.limits)
             speed_wanted = tg.speed
             if tw.align:
                 speed_wanted = (0.0,) * len(tg.speed)
-                if self._rolling(t, last_speed):
-                    steer_target = tuple(last_steer)  # turning a rolling wheel scrubs: stop first
+                # turning a rolling wheel scrubs: stop first. Latched once still, so measurement
+                # noise (or a scrub radius) does not make the turn stop and go.
+                self._align_settled = self._align_settled or not self._rolling(t, last_speed)
+                if not self._align_settled:
+                    steer_target = tuple(last_steer)
+            else:
+                self._align_settled = False
         else:
+            self._align_settled = False
             steer_target = tuple(last_steer)
             if mode is Mode.INIT:
                 steer_target = self._measured_steer(t, steer_target)
@@ -499,7 +509,7 @@ class VcuCore:
     # ---- commands --------------------------------------------------------------------------
 
     def _accept_twist(self, twist: TwistCommand) -> None:
-        reason = stages.validate_twist(self.vehicle, self.bounds, twist.vx, twist.vy, twist.wz)
+        reason = stages.validate_twist(self.vehicle, self.bounds, twist.vx, twist.vy, twist.wz, align=twist.align)
         if reason is not None:
             self._n["twists_rejected"] += 1
             self._warn("twist", twist.t, "rejected body twist: %s (keeping the last valid command)", reason)

@@ -170,11 +170,19 @@ class CommandBounds:
         )
 
 
-def validate_twist(vehicle: Vehicle, bounds: CommandBounds, vx: float, vy: float, wz: float) -> str | None:
-    """Why the body twist (m/s, m/s, rad/s) must be rejected, or ``None`` when it is acceptable."""
+def validate_twist(
+    vehicle: Vehicle, bounds: CommandBounds, vx: float, vy: float, wz: float, *, align: bool = False
+) -> str | None:
+    """Why the body twist (m/s, m/s, rad/s) must be rejected, or ``None`` when it is acceptable.
+
+    An *align* twist only has to be finite: it gives the wheels a direction and no speed, so its
+    magnitude is irrelevant (a small, slow vehicle's unit direction may exceed twice its limits).
+    """
     for name, value in (("vx", vx), ("vy", vy), ("wz", wz)):
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
             return f"{name} = {value!r} is not a finite number"
+    if align:
+        return None
     speed = math.hypot(vx, vy)
     if speed > bounds.speed:
         return f"|v| = {speed:.3f} m/s exceeds {bounds.speed:.3f} m/s (2× the wheel speed limit)"
