@@ -131,8 +131,12 @@ class FollowerCore:
         moving = np.flatnonzero(_moving_knots(trajectory))
         self._start_align = self._align_twist(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
         align = 0.0
-        target = np.asarray(trajectory.steer[0], dtype=float)
-        turn = float(np.max(np.abs(wrap_angle(target - self.wheel_angles)))) if target.size else 0.0
+        turn = 0.0
+        if self._start_align is not None:
+            # the angles the first move needs (what the align command turns the wheels to; a
+            # trajectory's knot 0 at rest may carry held angles instead)
+            target = wheel_states(self.vehicle, *self._start_align, prev_steer=self.wheel_angles).steer
+            turn = float(np.max(np.abs(wrap_angle(target - self.wheel_angles))))
         if self._start_align is not None and turn > 1e-3:
             first = self._rest_spans[0] if self._rest_spans else None
             already = first[1] - first[0] if first is not None and first[0] <= trajectory.t[0] else 0.0

@@ -25,6 +25,11 @@ def test_lockstep_follows_reaches_and_respects_the_bus_limits() -> None:
     assert m.tracking_error_m < 0.1
     assert r.sim_time_s > traj.duration  # simulated, not skipped
     assert any(f.arbitration_id == 0x100 for f in r.frames)
+    # the plan leaves rest crabbing at 0.5 rad: the follower first aligned the wheels (align
+    # commands, before the trajectory's time 0), then drove with plain twists only
+    align = r.commands[:, 4] == 1.0
+    assert align.any() and np.all(r.commands[align, 0] < 0.0) and np.all(r.commands[~align, 0] >= -0.1)
+    assert np.allclose(r.record.pose[0], 0.0, atol=1e-3)  # it had not moved while aligning
 
 
 def test_lockstep_is_deterministic() -> None:

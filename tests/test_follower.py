@@ -51,7 +51,7 @@ def run_ideal(core: FollowerCore, traj: Trajectory, start: tuple[float, float, f
         outs.append(out)
         if out.twist is None:
             break
-        cmd = out.twist
+        cmd = (0.0, 0.0, 0.0) if out.align else out.twist  # an align command turns wheels only
         for _ in range(10):
             c, s = math.cos(st[2]), math.sin(st[2])
             st += np.array([c * cmd[0] - s * cmd[1], s * cmd[0] + c * cmd[1], cmd[2]]) * 0.01
@@ -226,7 +226,7 @@ def test_at_the_goal_while_still_rolling_it_commands_zero_not_corrections() -> N
     core = FollowerCore(V, FollowerParams())
     core.start(traj, 0.0)
     gx, gy, gyaw = traj.pose[-1]
-    now = traj.duration + 0.1
+    now = core.t_start + traj.duration + 0.1
     rolling = core.step(now, PoseSample(gx + 0.02, gy, gyaw, 0.2, 0.0, 0.0, now))
     assert rolling.state == "tracking" and rolling.twist == (0.0, 0.0, 0.0) and rolling.solve_s is None
     now += 0.1
