@@ -137,7 +137,7 @@ class FollowerCore:
             # trajectory's knot 0 at rest may carry held angles instead)
             target = wheel_states(self.vehicle, *self._start_align, prev_steer=self.wheel_angles).steer
             turn = float(np.max(np.abs(wrap_angle(target - self.wheel_angles))))
-        if self._start_align is not None and turn > 1e-3:
+        if turn > 1e-3:
             first = self._rest_spans[0] if self._rest_spans else None
             already = first[1] - first[0] if first is not None and first[0] <= trajectory.t[0] else 0.0
             align = max(0.0, 1.1 * turn / self.vehicle.max_steer_rate + self.params.period_s - already)

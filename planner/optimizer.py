@@ -79,10 +79,6 @@ class OptimizerParams:
     #: Relative margin on the wheel-speed, wheel-acceleration, steering-rate and yaw limits of the
     #: NLP (the samples are exact; between them the motion may bulge by second-order terms).
     margin: float = 0.01
-    #: Extra relative headroom on the steering rate only: the plan turns its wheels at most at
-    #: (1 − min(margin + this, 0.9))·max_steer_rate, leaving the follower rate to catch up with
-    #: servo lag. Off: on 15 car-park pairs 0.25 lowered the slide ratio of S-AWS more than C-AWS's.
-    steer_rate_headroom: float = 0.0
     #: rad, shrinks each steering range (at most ``steer_margin_frac``·range/2): the angle bulges
     #: between the NLP's samples by up to ~0.3°. 2e-3 → 6e-3: S-AWS car-park failures of that kind 5 of
     #: 6 fixed, C-AWS unchanged (20/20, p50 132 → 130 ms)
@@ -686,7 +682,7 @@ class _Problem:
         lbx[ix[H, :3]] = ubx[ix[H, :3]] = self.goal
         # --- controls: yaw acceleration, dwell (no motion), dt bounds
         lbx[iu[:, 2]], ubx[iu[:, 2]] = -yaw_acc, yaw_acc
-        omega = vehicle.max_steer_rate * (1.0 - min(margin + prm.steer_rate_headroom, 0.9))
+        omega = vehicle.max_steer_rate * (1.0 - margin)
         dwell_max = math.pi / omega + prm.model.dwell_settle_s  # a half turn after the settle time
         lbx[iu[:, 3]], ubx[iu[:, 3]] = prm.dt_min, prm.dt_max
         dw = np.flatnonzero(self.dwell)
