@@ -28,6 +28,14 @@ File format (units are explicit in every key name; angles may be given in ``_deg
     [footprint]                     # either a box ...
     box = { length_m = 3.62, width_m = 2.20, center_x_m = 0.0, center_y_m = 0.0 }
     # ... or a polygon: polygon_m = [[x, y], ...] (body frame, metres)
+
+    [actuators]                     # optional: how the wheel modules respond below their limits
+    steer_time_constant_s = 0.05    # first-order lag of a steering servo (default 0.05 s)
+    drive_time_constant_s = 0.10    # first-order lag of a drive's speed loop (default 0.10 s)
+
+The ``[actuators]`` table is an extension of the contract's fields, optional and defaulted: the sim
+models its wheel modules with these lags, and the VCU matches the steering's response to the
+drives' with them (a wheel whose angle arrives before its speed scrubs, see :mod:`vcu.core`).
 """
 
 from __future__ import annotations
@@ -53,7 +61,11 @@ PRESET_DIR = Path(str(files("bridge").joinpath("vehicles")))
 DEFAULT_VEHICLE = "baggage_carrier"
 STEERING_MODES = ("independent", "symmetric")
 #: Absolute bound on any configured limit: a typo like 2500 m/s is an error, not a fast robot.
-_SANITY = {"m": 100.0, "mps": 100.0, "mps2": 100.0, "radps": 100.0, "radps2": 100.0}
+_SANITY = {"m": 100.0, "mps": 100.0, "mps2": 100.0, "radps": 100.0, "radps2": 100.0, "s": 10.0}
+#: s, the actuator lags when a file has no ``[actuators]`` table: a stiff steering position loop
+#: (bandwidth ≈ 3 Hz) and a traction motor's speed loop with a heavy vehicle on it.
+DEFAULT_STEER_TIME_CONSTANT_S = 0.05
+DEFAULT_DRIVE_TIME_CONSTANT_S = 0.10
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +105,10 @@ class Vehicle:
     steering_mode: str  #: "independent" or "symmetric" (S-AWS: no lateral velocity at the centre)
     footprint: tuple[tuple[float, float], ...]  #: polygon vertices, body frame, m, CCW
     source: str = ""  #: file the description came from
+    #: s, first-order lag of a steering servo below its rate limit (``[actuators]``)
+    steer_time_constant: float = DEFAULT_STEER_TIME_CONSTANT_S
+    #: s, first-order lag of a drive's speed loop below its acceleration limit (``[actuators]``)
+    drive_time_constant: float = DEFAULT_DRIVE_TIME_CONSTANT_S
     positions: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) wheel x, y
     steer_limits: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) min, max
 
@@ -130,6 +146,7 @@ def _replace(v: Vehicle, **changes: Any) -> Vehicle:
         for f in (
             "name", "description", "wheels", "wheel_radius", "max_wheel_speed", "max_wheel_accel",
             "max_steer_rate", "max_yaw_rate", "max_yaw_accel", "steering_mode", "footprint", "source",
+            "steer_time_constant", "drive_time_constant",
         )
     }
     kwargs.update(changes)
@@ -189,6 +206,15 @@ class _Reader:
         if has_rad:
             return self.number(data, f"{stem}_rad", prefix)
         raise self.fail(prefix + stem, f"missing (give {stem}_deg or {stem}_rad)")
+
+    def duration(self, data: Mapping[str, Any], key: str, default: float, prefix: str = "") -> float:
+        """An optional time in seconds, ≥ 0 (0: no lag)."""
+        if key not in data:
+            return default
+        value = self.number(data, key, prefix)
+        if not 0.0 <= value <= _SANITY["s"]:
+            raise self.fail(prefix + key, f"must be in 0 .. {_SANITY['s']:g} s, got {value!r}")
+        return value
 
     def positive_rate(self, data: Mapping[str, Any], stem: str, unit_rad: str, prefix: str = "") -> float:
         """A positive angular rate given as ``<stem>_deg<suffix>`` or ``<stem>_rad<suffix>``."""
@@ -307,6 +333,16 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     if mode == "symmetric" and len(wheels) != 4:
         raise r.fail("steering.mode", "symmetric steering needs exactly 4 wheels FL, FR, RL, RR")
     footprint = _footprint(r, data)
+    act = data.get("actuators", {})
+    if not isinstance(act, Mapping):
+        raise r.fail("actuators", "must be a table")
+    unknown = sorted(set(act) - {"steer_time_constant_s", "drive_time_constant_s"})
+    if unknown:
+        raise r.fail(
+            "actuators." + unknown[0], "unknown key (known: steer_time_constant_s, drive_time_constant_s)"
+        )
+    steer_tc = r.duration(act, "steer_time_constant_s", DEFAULT_STEER_TIME_CONSTANT_S, "actuators.")
+    drive_tc = r.duration(act, "drive_time_constant_s", DEFAULT_DRIVE_TIME_CONSTANT_S, "actuators.")
     return Vehicle(
         name=name,
         description=description,
@@ -320,6 +356,8 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
         steering_mode=mode,
         footprint=footprint,
         source=source,
+        steer_time_constant=steer_tc,
+        drive_time_constant=drive_tc,
     )
 
 

@@ -27,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  steering rate   <= {math.degrees(v.max_steer_rate):g} deg/s")
     print(f"  yaw rate        <= {math.degrees(v.max_yaw_rate):g} deg/s, "
           f"accel <= {math.degrees(v.max_yaw_accel):g} deg/s^2")
+    print(f"  actuator lags   steering {v.steer_time_constant:g} s, drive {v.drive_time_constant:g} s")
     for w in v.wheels:
         print(f"  wheel {w.name:3s} at ({w.x:+.3f}, {w.y:+.3f}) m, steer "
               f"[{math.degrees(w.steer_min):+.3f}, {math.degrees(w.steer_max):+.3f}] deg")

@@ -20,7 +20,7 @@ import logging
 import math
 import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -93,7 +93,12 @@ class FollowerCore:
         self.params = params or FollowerParams()
         if abs(self.params.mpc.dt - self.params.period_s) > 1e-9:
             raise ConfigError("follower: the MPC interval must equal the control period")
-        self.mpc = Mpc(vehicle, self.params.mpc)
+        mpc = self.params.mpc
+        if mpc.steer_lead_s is not None:
+            # the last command was the plan one period plus the lead ahead: that knot is now
+            # ``command_lead_s`` ahead, and the wheels may turn from its angles on
+            mpc = replace(mpc, steer_lead_s=self.params.command_lead_s)
+        self.mpc = Mpc(vehicle, mpc)
         self.trajectory: Trajectory | None = None
         self.t_start = 0.0
         self.state = "idle"
@@ -119,17 +124,22 @@ class FollowerCore:
         Why: a plan starts and resumes from rest with its wheels already at the angles of the
         coming motion (the optimizer budgets the re-steering time at a stop), but a follower
         commands body twists only, and at zero twist the VCU holds its angles. So while the plan
-        is at rest before a move the follower sends an *align* command: the twist of that move
-        with ``align`` set, and the VCU turns the wheels at its rate limit with the wheel speeds at
-        zero. (A slow creep along the move's direction did the same before the VCU had the align
-        command, but scrubbed the tyres while the wheels turned: 71 % of C-AWS's car-park slide ratio.)
+        is at rest before a move the follower sends an *align* command: the direction the plan
+        leaves the rest with (:meth:`_departure`) with ``align`` set, and the VCU turns the wheels
+        at its rate limit with the wheel speeds at zero. (A slow creep along the move's direction
+        did the same before the VCU had the align command, but scrubbed the tyres while the wheels
+        turned: 71 % of C-AWS's car-park slide ratio.)
         """
         self.trajectory = trajectory
-        self._rest_spans = []
-        for t0, t1, move in _rest_spans(trajectory):
-            self._rest_spans.append((t0, t1, self._align_twist(move)))
+        yaw = trajectory.pose[:, 2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        vb = trajectory.twist
+        self._world_vel = np.column_stack([c * vb[:, 0] - s * vb[:, 1], s * vb[:, 0] + c * vb[:, 1]])
+        self._rest_spans = [
+            (t0, t1, self._align_twist(self._departure(j))) for t0, t1, j in _rest_spans(trajectory)
+        ]
         moving = np.flatnonzero(_moving_knots(trajectory))
-        self._start_align = self._align_twist(np.asarray(trajectory.twist[moving[0]])) if moving.size else None
+        self._start_align = self._align_twist(self._departure(int(moving[0]))) if moving.size else None
         align = 0.0
         turn = 0.0
         if self._start_align is not None:
@@ -150,10 +160,26 @@ class FollowerCore:
         self.reason = ""
         self._failures = 0
         self.mpc.reset()
-        yaw = trajectory.pose[:, 2]
-        c, s = np.cos(yaw), np.sin(yaw)
-        vb = trajectory.twist
-        self._world_vel = np.column_stack([c * vb[:, 0] - s * vb[:, 1], s * vb[:, 0] + c * vb[:, 1]])
+
+    def _departure(self, j: int) -> np.ndarray:
+        """The body twist direction the plan leaves a rest with, when knot ``j`` is its first
+        moving knot (any magnitude).
+
+        An optimized trajectory accelerates at a constant *world*-frame rate over the interval
+        that leaves the rest, so it departs along that acceleration seen from the rest pose:
+        knot j's world velocity turned into the body frame at knot j−1. Knot j's own body twist
+        differs by the body's turn over the interval (0.17 rad on the car park's s9-e1 start: the
+        wheels aligned 6° off and re-steered while the drives pushed). A raw search path's body
+        twist is constant over the interval: its knot j twist is the departure.
+        """
+        traj = self.trajectory
+        assert traj is not None
+        if j == 0 or traj.method == "search":
+            return np.asarray(traj.twist[j], dtype=float)
+        th = float(traj.pose[j - 1, 2])
+        c, s = math.cos(th), math.sin(th)
+        wx, wy = self._world_vel[j]
+        return np.array([c * wx + s * wy, -s * wx + c * wy, float(traj.twist[j, 2])])
 
     def reference(self, tau: float) -> np.ndarray:
         """(6, N+1) world-frame reference states at trajectory times τ + k·dt (held at the end)."""
@@ -235,7 +261,7 @@ class FollowerCore:
             return self._out(self._commanded(align), progress, err, yerr, align=True)
         c, s = math.cos(yaw), math.sin(yaw)
         s0 = np.array([pose.x, pose.y, yaw, c * pose.vx - s * pose.vy, s * pose.vx + c * pose.vy, pose.wz])
-        sol = self.mpc.solve(s0, self.reference(tau))
+        sol = self.mpc.solve(s0, self.reference(tau), self.wheel_angles)
         self.solve_times.append(sol.solve_s)
         late = (not sol.ok) or (p.wall_clock_deadline and sol.solve_s > p.mpc.max_wall_s)
         if late:
@@ -287,13 +313,12 @@ def _moving_knots(traj: Trajectory, still: float = 1e-9) -> np.ndarray:
     return np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1)
 
 
-def _rest_spans(traj: Trajectory) -> list[tuple[float, float, np.ndarray]]:
-    """(t_begin, t_end, twist of the coming move) of every stretch at rest followed by a move.
+def _rest_spans(traj: Trajectory) -> list[tuple[float, float, int]]:
+    """(t_begin, t_end, j) of every stretch at rest followed by a move, j its first moving knot.
 
     Knots k..j-1 at rest and knot j moving. An optimized trajectory's twist is the state
     velocity, so the robot leaves at t_{j-1}; a raw search path's twist is piecewise constant
-    (knot k's twist drives the interval after it), so it leaves at t_j. It leaves along knot j's
-    twist, whose wheel directions are the angles the plan pre-steers to.
+    (knot k's twist drives the interval after it), so it leaves at t_j.
     """
     piecewise = traj.method == "search"
     moving = _moving_knots(traj)
@@ -308,7 +333,7 @@ def _rest_spans(traj: Trajectory) -> list[tuple[float, float, np.ndarray]]:
             j += 1
         if j < n:
             end = traj.t[j] if piecewise else traj.t[j - 1]
-            out.append((float(traj.t[k]), float(end), np.asarray(traj.twist[j], dtype=float)))
+            out.append((float(traj.t[k]), float(end), j))
         k = j
     return out
 

@@ -6,7 +6,12 @@ zero-order-hold discretisation below integrates exactly). Wheel contact velociti
 body-frame twist through :func:`bridge.kinematics.wheel_velocity`; the steering limit is the
 paper's cross-product constraint :func:`bridge.kinematics.limit_product` ≤ 0; wheel speed,
 wheel contact acceleration (eq. 7, with the centripetal term), yaw rate and yaw acceleration are
-bounded. Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a
+bounded; and the steering rate is bounded against the wheels' *actual* state: at knot k each
+wheel's rolling line lies within ``ω·(t_k − lead)`` of the angle it was last commanded to (a
+cone on the line, so it holds through the 180° flip and says nothing at rest). Without it, the
+first command of a start from rest (or after a stop) is free to point anywhere the position
+correction wants, and the wheels turn while the drives already push: on 15 car-park pairs it
+was 96 % of one run's slide ratio. Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a
 real robot can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz would
 leave the robot without a command. The first state is the measurement (hard).
 
@@ -49,6 +54,13 @@ class MpcParams:
     acceptable_tol: float = 1e-4  #: IPOPT acceptable_tol (after acceptable_iter such iterations)
     acceptable_iter: int = 1  #: measured: p99 solve 16.5 → 8.3 ms in lockstep, tracking unchanged
     margin: float = 0.98  #: fraction of each limit the MPC plans with (room for tracking)
+    #: s, how far ahead of "now" the knot lies whose angles the wheels were last commanded to
+    #: (the follower sends the state one period plus its command lead ahead, and sets this to its
+    #: lead): from there on each wheel's rolling line may turn at the steering-rate limit.
+    #: None: no steering-rate rows.
+    steer_lead_s: float | None = 0.1
+    #: rad, the least turn a knot may ask for (DBC angle steps, the servo's lag)
+    steer_floor_rad: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -75,9 +87,11 @@ class Mpc:
         u = ca.SX.sym("u", 3, n)
         n_w = vehicle.n_wheels
         # per knot k ≥ 1: one slack per wheel-constraint family
-        e = ca.SX.sym("e", 3, n)
+        e = ca.SX.sym("e", 4, n)
         s0 = ca.SX.sym("s0", 6)
         ref = ca.SX.sym("ref", 6, n + 1)
+        # per wheel: the unit vector of the rolling line it was last commanded to (body frame)
+        line = ca.SX.sym("line", 2, vehicle.n_wheels)
         dt = p.dt
         g: list[ca.SX] = []
         lbg: list[float] = []
@@ -102,11 +116,25 @@ class Mpc:
             vbx, vby = c * vx_w + si * vy_w, -si * vx_w + c * vy_w
             slack = e[:, k - 1]
             acc = u[:, min(k, n - 1)] if k < n else u[:, n - 1]
-            for w in vehicle.wheels:
+            turn = self._turn_bound(k)
+            for i, w in enumerate(vehicle.wheels):
                 wx_, wy_ = wheel_velocity(vbx, vby, om, w.x, w.y)
                 g.append(wx_**2 + wy_**2 - slack[0])
                 lbg.append(-ca.inf)
                 ubg.append(vmax**2)
+                if turn is not None:
+                    # Steering rate against the wheels' actual state: the rolling line at knot k
+                    # lies within ω·(t_k − lead) of the commanded line, either direction
+                    # (|h × u|² ≤ sin²(bound)·|h|², flip-free, vacuous at rest). The optimizer's
+                    # rate rows bound the change between samples and say nothing at zero speed,
+                    # where a start's tracking corrections would otherwise pick any direction and
+                    # the wheels turn while the drives already push (tyre scrub).
+                    # slack in units of sin² (relative to |h|²): a violation costs the same at
+                    # any speed, so the corrections of a slow start cannot buy it cheaply
+                    cross = wx_ * line[1, i] - wy_ * line[0, i]
+                    g.append(cross**2 - (math.sin(turn) ** 2 + slack[3]) * (wx_**2 + wy_**2))
+                    lbg.append(-ca.inf)
+                    ubg.append(0.0)
                 if not w.unlimited:
                     # normalised by the speed scale so the slack is comparable across speeds
                     g.append(limit_product(wx_, wy_, w.steer_min, w.steer_max) - slack[1])
@@ -160,7 +188,8 @@ class Mpc:
             "ipopt.linear_solver": "mumps",
         }
         self._solver = ca.nlpsol(
-            "follower_mpc", "ipopt", {"x": x, "p": ca.vertcat(s0, ca.vec(ref)), "f": cost, "g": ca.vertcat(*g)}, opts
+            "follower_mpc", "ipopt",
+            {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}, opts,
         )
         self._last: MpcSolution | None = None
         self._lam_x: np.ndarray | None = None
@@ -177,13 +206,27 @@ class Mpc:
             st = ref.T.copy()
             st[0] = s0
             ctl = np.zeros((n, 3))
-        return np.concatenate([st.reshape(-1), ctl.reshape(-1), np.zeros(3 * n)])
+        return np.concatenate([st.reshape(-1), ctl.reshape(-1), np.zeros(4 * n)])
 
-    def solve(self, s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
-        """Solve for the measured state ``s0`` (6,) and the reference ``ref`` (6, N+1), world frame."""
+    def _turn_bound(self, k: int) -> float | None:
+        """rad, how far knot ``k``'s rolling lines may lie from the commanded ones (None: no row;
+        beyond 90° a line constraint says nothing)."""
+        p = self.params
+        if p.steer_lead_s is None:
+            return None
+        turn = max(p.margin * self.vehicle.max_steer_rate * (k * p.dt - p.steer_lead_s), p.steer_floor_rad)
+        return turn if turn < 0.5 * math.pi else None
+
+    def solve(self, s0: np.ndarray, ref: np.ndarray, wheel_angles: np.ndarray | None = None) -> MpcSolution:
+        """Solve for the measured state ``s0`` (6,) and the reference ``ref`` (6, N+1), world frame.
+
+        :param wheel_angles: (n_wheels,) rad, the angles the wheels were last commanded to (what
+            the VCU holds at rest); None: the middle of each range.
+        """
         n = self.n
         x0 = self.initial_guess(s0, ref)
-        pv = np.concatenate([s0, ref.T.reshape(-1)])
+        ang = np.mean(self.vehicle.steer_limits, axis=1) if wheel_angles is None else np.asarray(wheel_angles)
+        pv = np.concatenate([s0, ref.T.reshape(-1), np.column_stack([np.cos(ang), np.sin(ang)]).reshape(-1)])
         args = {"x0": x0, "p": pv, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         if self._lam_x is not None:
             args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g

@@ -166,7 +166,9 @@ class ModelOptions:
     #: s: at a stop the wheels start re-steering only this long after the body reached rest — the
     #: drives lag their commands and the VCU turns a wheel only once every wheel has stopped
     #: rolling (turning a rolling wheel scrubs it). The dwell budget is ω·max(τ − this, 0).
-    dwell_settle_s: float = 0.5
+    #: Measured in lockstep (sim drive lag 0.1 s, VCU "still" at 0.002 m/s): the turn began up to
+    #: 0.55 s after the plan's rest began (0.41 s with "still" at 0.01 m/s).
+    dwell_settle_s: float = 0.7
 
 
 @dataclass

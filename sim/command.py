@@ -26,9 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--y", type=float, default=0.0, help="initial y (m, world; default 0)")
     parser.add_argument("--yaw", type=float, default=0.0, help="initial yaw (rad, CCW +; default 0)")
     parser.add_argument("--steer-tau", type=float, default=None, metavar="S",
-                        help="steering servo time constant below the rate limit (default 0.05 s)")
+                        help="steering servo time constant below the rate limit (default: the vehicle "
+                             "file's [actuators] value, 0.05 s for the presets)")
     parser.add_argument("--drive-tau", type=float, default=None, metavar="S",
-                        help="drive speed-loop time constant below the acceleration limit (default 0.1 s)")
+                        help="drive speed-loop time constant below the acceleration limit (default: "
+                             "the vehicle file's, 0.1 s for the presets)")
     parser.add_argument("--watchdog", type=float, default=None, metavar="S",
                         help="wheel-module command timeout: hold steering, brake, report CMD_TIMEOUT "
                              "(default 0.2 s = 10 WHEEL_CMD cycles)")

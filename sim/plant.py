@@ -11,9 +11,9 @@ Three layers, each usable on its own:
 * :class:`Plant` — the physics. :meth:`Plant.step` takes per-wheel :class:`WheelCommand` objects (or
   ``None``: no new command) and a time step and returns a :class:`PlantState`:
 
-  - each **steering servo** follows its target with a first-order lag (time constant
-    :attr:`SimParams.steer_time_constant_s`) whose rate is clipped at the vehicle's
-    ``max_steer_rate``, inside the wheel's mechanical limits. The solution over a step with a
+  - each **steering servo** follows its target with a first-order lag (time constant: the
+    vehicle's ``steer_time_constant``, or :attr:`SimParams.steer_time_constant_s`) whose rate is
+    clipped at the vehicle's ``max_steer_rate``, inside the wheel's mechanical limits. The solution over a step with a
     constant target is computed in closed form (a ramp at the rate limit, then an exponential), so
     the result does not depend on the step size;
   - each **drive** does the same with its own time constant and the vehicle's ``max_wheel_accel``;
@@ -94,11 +94,13 @@ class SimParams:
     here: they belong to the vehicle description (DESIGN §3), so the sim cannot disagree with the
     planner and the VCU about them.
 
-    :ivar steer_time_constant_s: s, first-order lag of a steering servo below its rate limit. 50 ms
-        is a stiff position loop of an industrial steering actuator (bandwidth ≈ 3 Hz); 0 gives a
-        pure rate limiter.
+    :ivar steer_time_constant_s: s, first-order lag of a steering servo below its rate limit; 0 gives
+        a pure rate limiter. None (default): the vehicle file's ``[actuators]`` value (0.05 s for
+        the presets: a stiff position loop of an industrial steering actuator, bandwidth ≈ 3 Hz),
+        which the VCU also knows; set it to model a plant that differs from its description.
     :ivar drive_time_constant_s: s, first-order lag of a drive's speed loop below its acceleration
-        limit (100 ms: a traction motor with a heavy vehicle on it); 0 gives a pure ramp.
+        limit; 0 gives a pure ramp. None (default): the vehicle's (0.10 s for the presets: a
+        traction motor with a heavy vehicle on it).
     :ivar watchdog_timeout_s: s without a valid command after which a wheel module stops on its own
         (holds the steering, brakes at the acceleration limit) and reports ``CMD_TIMEOUT``. 0.2 s =
         10 ``WHEEL_CMD`` cycles of 20 ms, the DBC's definition of ``CMD_TIMEOUT``.
@@ -113,8 +115,8 @@ class SimParams:
         longer stall (a suspended process) the clock skips ahead instead of replaying the gap.
     """
 
-    steer_time_constant_s: float = 0.05
-    drive_time_constant_s: float = 0.10
+    steer_time_constant_s: float | None = None
+    drive_time_constant_s: float | None = None
     watchdog_timeout_s: float = 0.20
     physics_period_s: float = 0.01
     output_period_s: float = 0.02
@@ -125,6 +127,8 @@ class SimParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if value is None and f.name.endswith("_time_constant_s"):
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"must be a finite number >= 0, got {value!r}", field=f"SimParams.{f.name}")
         for name in ("physics_period_s", "output_period_s"):
@@ -327,6 +331,10 @@ class Plant:
     ) -> None:
         self.vehicle = vehicle
         self.params = params or SimParams()
+        p = self.params
+        #: s, the lags in use: the params' where set, else the vehicle description's
+        self.steer_tau = vehicle.steer_time_constant if p.steer_time_constant_s is None else p.steer_time_constant_s
+        self.drive_tau = vehicle.drive_time_constant if p.drive_time_constant_s is None else p.drive_time_constant_s
         self.grid = grid
         self._n = vehicle.n_wheels
         self._lo = vehicle.steer_limits[:, 0].copy()
@@ -473,10 +481,10 @@ class Plant:
             if not stale and cmd is not None and cmd.enable:
                 enabled[i] = True
                 self._steer[i] = rate_limited_lag(
-                    float(self._steer[i]), cmd.steer, p.steer_time_constant_s, v.max_steer_rate, dt
+                    float(self._steer[i]), cmd.steer, self.steer_tau, v.max_steer_rate, dt
                 )
                 self._speed[i] = rate_limited_lag(
-                    float(self._speed[i]), cmd.speed, p.drive_time_constant_s, v.max_wheel_accel, dt
+                    float(self._speed[i]), cmd.speed, self.drive_tau, v.max_wheel_accel, dt
                 )
             else:
                 # Stopped or disabled: steering stays where it is, the drive brakes at the limit.

@@ -95,9 +95,9 @@ def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) 
     real = core.mpc.solve
     calls = {"n": 0}
 
-    def slow_every_third(s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
+    def slow_every_third(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
         calls["n"] += 1
-        sol = real(s0, ref)
+        sol = real(s0, ref, wheels)
         if calls["n"] % 3 == 0:  # a solve that took longer than its deadline
             return replace(sol, solve_s=core.params.mpc.max_wall_s * 2)
         return sol
@@ -116,9 +116,9 @@ def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> No
     real = core.mpc.solve
     calls = {"n": 0}
 
-    def failing_after_ten(s0: np.ndarray, ref: np.ndarray) -> MpcSolution:
+    def failing_after_ten(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
         calls["n"] += 1
-        sol = real(s0, ref)
+        sol = real(s0, ref, wheels)
         return sol if calls["n"] <= 10 else replace(sol, ok=False, status="Infeasible_Problem_Detected")
 
     monkeypatch.setattr(core.mpc, "solve", failing_after_ten)
@@ -235,3 +235,58 @@ def test_at_the_goal_while_still_rolling_it_commands_zero_not_corrections() -> N
     now += 0.1
     done = core.step(now, PoseSample(gx + 0.02, gy, gyaw, 0.0, 0.0, 0.0, now))
     assert done.state == "arrived"
+
+
+def test_mpc_turns_the_rolling_lines_no_faster_than_the_steering_rate() -> None:
+    """The MPC knows where the wheels point: at rest with the wheels straight and a reference that
+    crabs sideways, knot k's wheel lines stay within ω·(t_k − lead) of 0° (closed-form bound, up to
+    the soft rows' slack), while without the rows the first knots already point sideways."""
+    from planner.mpc import Mpc, MpcParams
+
+    ref = np.zeros((6, 11))
+    ref[1] = 0.5 * 0.1 * np.arange(11)  # y = 0.5 m/s · t
+    ref[4] = 0.5
+    straight = np.zeros(V.n_wheels)
+    for lead in (0.1, None):
+        mpc = Mpc(V, MpcParams(steer_lead_s=lead, max_wall_s=5.0))
+        sol = mpc.solve(np.zeros(6), ref, straight)
+        assert sol.ok
+        worst = []
+        for k in range(1, 11):
+            th, vx, vy, om = sol.states[k][2:]
+            c, s = math.cos(th), math.sin(th)
+            wx, wy = wheel_velocity(c * vx + s * vy, -s * vx + c * vy, om, V.positions[:, 0], V.positions[:, 1])
+            speed = np.hypot(wx, wy)
+            line = np.where(speed > 1e-3, np.abs(np.arcsin(np.clip(np.abs(wy) / np.maximum(speed, 1e-12), 0, 1))), 0.0)
+            bound = max(0.98 * V.max_steer_rate * (0.1 * k - 0.1), 0.01)
+            worst.append(float(np.max(line)) - bound)
+        if lead is None:
+            assert worst[1] > 0.5  # knot 2 already ~sideways: nothing told the MPC the wheels point ahead
+        else:
+            assert max(worst) < 2e-3, worst
+
+
+def test_align_aims_at_the_direction_the_plan_leaves_the_rest_with() -> None:
+    """An optimized plan accelerates at a constant world-frame rate out of a rest, so it leaves
+    along knot 1's world velocity seen from the rest pose — the heading the optimizer gives the
+    rest knot (κ-shifted) — not along knot 1's body twist, which the body's turn over the first
+    interval has rotated."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_optimizer import search_like
+
+    from planner.optimizer import optimize
+
+    traj = optimize(search_like(V, [(1.0, 0.6, 0.45, 3.0)]), V)  # crab and turn from rest
+    assert np.all(np.abs(traj.twist[0]) < 1e-9) and np.any(np.abs(traj.twist[1]) > 1e-3)
+    core = FollowerCore(V)
+    core.start(traj, 0.0)
+    out = core.step(-0.05 + core.t_start, PoseSample(*traj.pose[0], 0.0, 0.0, 0.0, core.t_start - 0.05))
+    assert out.align
+    aimed = np.asarray(wheel_states(V, *out.twist).steer)
+    knot1 = np.asarray(wheel_states(V, *traj.twist[1]).steer)
+    leave = np.asarray(traj.steer[0])  # the optimizer's departure heading at the rest knot
+    assert np.max(np.abs(aimed - leave)) < math.radians(0.5)
+    assert np.max(np.abs(knot1 - leave)) > math.radians(2.0)  # the case tells the two apart

@@ -63,7 +63,7 @@ def test_steering_servo_ramps_at_the_rate_limit_then_decays_exponentially() -> N
     target = math.radians(45)
     cmd = [WheelCommand(target, 0.0)] * 4
     states = run(plant, 1.5, cmd)
-    tau = P.steer_time_constant_s
+    tau = CARRIER.steer_time_constant
     t_ramp = (target - RATE * tau) / RATE
     assert 0.6 < t_ramp < 0.8  # the case really has both phases
     prev = 0.0
@@ -78,6 +78,20 @@ def test_steering_servo_ramps_at_the_rate_limit_then_decays_exponentially() -> N
     assert states[-1].x == 0.0 and states[-1].y == 0.0  # steering at standstill moves nothing
 
 
+def test_actuator_lags_come_from_the_vehicle_unless_the_params_set_them() -> None:
+    """The plant's lags are the vehicle file's ``[actuators]`` (what the VCU matches), a SimParams
+    value overrides them (a plant that differs from its description)."""
+    from bridge.vehicle import _replace
+
+    slow = _replace(CARRIER, steer_time_constant=0.2, drive_time_constant=0.3)
+    cmd = [WheelCommand(math.radians(10), 0.5)] * 4
+    for plant, st, dr in ((Plant(slow), 0.2, 0.3), (Plant(slow, SimParams(drive_time_constant_s=0.05)), 0.2, 0.05)):
+        assert (plant.steer_tau, plant.drive_tau) == (st, dr)
+        s = run(plant, 0.5, cmd)[-1]
+        assert s.steer[0] == pytest.approx(servo_closed_form(0.5, 0.0, math.radians(10), st, RATE), abs=1e-9)
+        assert s.speed[0] == pytest.approx(servo_closed_form(0.5, 0.0, 0.5, dr, ACCEL), abs=1e-9)
+
+
 def test_servo_stays_inside_the_mechanical_limit_and_flags_the_command() -> None:
     plant = Plant(CARRIER)
     states = run(plant, 3.0, [WheelCommand(math.radians(90), 0.0)] * 4)
@@ -90,7 +104,7 @@ def test_servo_stays_inside_the_mechanical_limit_and_flags_the_command() -> None
 def test_drive_respects_the_acceleration_limit_then_lags() -> None:
     plant = Plant(CARRIER)
     states = run(plant, 1.5, [WheelCommand(0.0, 2.0)] * 4)
-    tau = P.drive_time_constant_s
+    tau = CARRIER.drive_time_constant
     prev = 0.0
     for s in states:
         assert s.speed[0] == pytest.approx(servo_closed_form(s.t, 0.0, 2.0, tau, ACCEL), abs=1e-9)
@@ -403,12 +417,12 @@ def test_cli_help_quotes_the_param_defaults() -> None:
     add_arguments(parser)
     text = parser.format_help().replace("\n", " ")
     text = " ".join(text.split())
-    assert f"(default {P.steer_time_constant_s:g} s)" in text
-    assert f"(default {P.drive_time_constant_s:g} s)" in text
+    assert "(default: the vehicle file's [actuators] value, 0.05 s for the presets)" in text
+    assert "(default: the vehicle file's, 0.1 s for the presets)" in text
     assert f"(default {P.watchdog_timeout_s:g} s = 10 WHEEL_CMD cycles)" in text
     args = parser.parse_args(["--x", "1", "--steer-tau", "0.2"])
     from sim.node import config_from_args
 
     cfg = config_from_args(args)
     assert cfg.pose == (1.0, 0.0, 0.0) and cfg.params.steer_time_constant_s == 0.2
-    assert cfg.params.drive_time_constant_s == P.drive_time_constant_s
+    assert cfg.params.drive_time_constant_s is None  # the vehicle's

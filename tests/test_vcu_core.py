@@ -334,7 +334,7 @@ def test_s_aws_drops_vy_and_flags_it() -> None:
 
 
 def test_steering_rate_limit_per_cycle() -> None:
-    rig = Rig()
+    rig = Rig(match_drive_lag=False)  # the rate limit alone (the lag match: its own test below)
     a = math.radians(60)
     outs = rig.drive(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0, 60)
     angles = [raw(o)[0][0] for o in outs]
@@ -352,7 +352,7 @@ def test_steering_rate_limit_moves_the_wheels_together() -> None:
     # a wheel whose step is smaller (an event step: its last frame was sent more recently) sets the pace
     assert stages.limit_steer_rate([1000, 1000], [0, 0], [120, 60]) == ((60, 60), True)
     # from straight ahead to a crab-and-turn: each wheel its own angle, all arrive together
-    rig = Rig()
+    rig = Rig(match_drive_lag=False)
     outs = rig.drive(0.6, 0.3, 0.3, 60)
     want = closed_form(0.6, 0.3, 0.3)
     assert len({abs(a) for a, _ in want}) == 4  # four different jumps
@@ -362,6 +362,49 @@ def test_steering_rate_limit_moves_the_wheels_together() -> None:
     for i in range(4):  # every wheel reaches its angle in the same cycle
         assert abs(ramps[i][n_cycles - 1] - want[i][0]) <= 1 and abs(ramps[i][n_cycles - 2] - want[i][0]) > 1
     rig.assert_clean()
+
+
+def test_fraction_cap_is_a_first_order_lag_that_never_stalls() -> None:
+    """max_fraction k: every wheel moves round(k·Δ) (closed form), at least one raw unit, never past
+    its target nor its step; the rate limit still wins where it is tighter."""
+    k = stages.lag_fraction(0.02, 0.05)
+    assert k == pytest.approx(1.0 - math.exp(-0.4))
+    assert stages.lag_fraction(0.02, 0.0) == 1.0 and stages.lag_fraction(0.0, 0.05) == 0.0
+    new, limited = stages.limit_steer_rate([300, -90, 2, 0], [0, 0, 0, 0], [120] * 4, k)
+    assert new == (round(300 * k), round(-90 * k), 1, 0) and not limited  # 2·k rounds to 1
+    assert stages.limit_steer_rate([1, -1], [0, 0], [120, 120], k) == ((1, -1), False)  # no stall
+    assert stages.limit_steer_rate([3000, 0], [0, 0], [120, 120], k) == ((120, 0), True)  # rate tighter
+    assert stages.limit_steer_rate([5, 5], [0, 0], [0, 0], k) == ((0, 0), True)  # no time, no move
+
+
+def test_steering_gets_the_drives_lag_while_rolling() -> None:
+    """With the vehicle's lags (steer 0.05 s, drive 0.10 s) the angles sent approach a new twist's
+    as a first-order lag of 0.05 s would — e^{-0.4} of the remaining way left per 20 ms cycle
+    (closed form, within rounding) — so servo plus pre-lag respond like the drive; an align twist
+    (wheels not rolling) still turns at the plain rate limit; without the match the angle jumps."""
+    assert (CARRIER.drive_time_constant, CARRIER.steer_time_constant) == (0.10, 0.05)
+    rig = Rig()
+    rig.drive(1.0, 0.0, 0.0, 60)  # rolling straight ahead
+    a = math.radians(1)  # a small change: the rate limit (1.2° per cycle) does not act
+    outs = rig.drive(math.cos(a), math.sin(a), 0.0, 30)
+    target = round(math.degrees(a) * 100)
+    left = target
+    for o in outs[:20]:
+        expected = target - left * math.exp(-0.4)
+        assert abs(raw(o)[0][0] - expected) <= 1.0
+        left = target - raw(o)[0][0]
+        assert not o.status.limits["steer_rate"]
+    assert raw(outs[-1])[0][0] == target
+    rig.assert_clean()
+    plain = Rig(match_drive_lag=False)
+    plain.drive(1.0, 0.0, 0.0, 60)
+    assert raw(plain.drive(math.cos(a), math.sin(a), 0.0, 1)[0])[0][0] == target
+    # align: the wheels do not roll, nothing to match — the rate limit's ramp (cf. the test below)
+    still = Rig()
+    outs = [still.step(CommandInput(twists=(TwistCommand(math.cos(1.0), math.sin(1.0), 0.0, still.t + DT,
+                                                          align=True),))) for _ in range(3)]
+    assert [raw(o)[0][0] for o in outs] == [STEP_A, 2 * STEP_A, 3 * STEP_A]
+    still.assert_clean()
 
 
 def test_align_command_turns_the_wheels_at_zero_speed() -> None:

@@ -94,12 +94,27 @@ def _bad(tmp_path: Path, text: str) -> str:
         ("steer_min_deg = -75.0", "steer_min_deg = -200.0", "wheels[0].steer_min"),
         ('name = "FR"', 'name = "FL"', "wheels[1].name"),
         ("length_m = 3.62", "length_m = 0.0", "footprint.box.length_m"),
+        ("steer_time_constant_s = 0.05", "steer_time_constant_s = -0.05", "actuators.steer_time_constant_s"),
+        ("drive_time_constant_s = 0.10", "drive_time_constant_s = 50.0", "actuators.drive_time_constant_s"),
+        ("drive_time_constant_s = 0.10", 'drive_time_constant_s = "slow"', "actuators.drive_time_constant_s"),
+        ("drive_time_constant_s = 0.10", "drive_tau = 0.1", "actuators.drive_tau"),
     ],
 )
 def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str) -> None:
     assert old in BASE
     msg = _bad(tmp_path, BASE.replace(old, new, 1))
     assert field in msg, msg
+
+
+def test_actuator_lags_are_optional_and_read_from_the_file(tmp_path: Path) -> None:
+    v = load_vehicle("baggage_carrier")
+    assert (v.steer_time_constant, v.drive_time_constant) == (0.05, 0.10)
+    f = tmp_path / "plain.toml"
+    f.write_text(BASE.split("[actuators]")[0])  # a file of the contract's fields only
+    assert (load_vehicle(f).steer_time_constant, load_vehicle(f).drive_time_constant) == (0.05, 0.10)
+    f.write_text(BASE.replace("drive_time_constant_s = 0.10", "drive_time_constant_s = 0.25"))
+    assert load_vehicle(f).drive_time_constant == 0.25
+    assert load_vehicle(f).with_steer_limits(-1.0, 1.0).drive_time_constant == 0.25  # variants keep it
 
 
 def test_too_few_wheels(tmp_path: Path) -> None:

@@ -21,7 +21,9 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
    twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0; the
    steering holds until every wheel has stopped rolling (:data:`ALIGN_STILL_SPEED`).
 5. **Steering-rate limit**: one common fraction of the way for all wheels (they turn together,
-   see :func:`vcu.stages.limit_steer_rate`), then speed × cos(remaining angle error) (0 beyond 90°).
+   see :func:`vcu.stages.limit_steer_rate`), while rolling at most the fraction a first-order lag
+   of ``drive − steer`` time constant covers (the angles arrive with the speeds: see
+   :attr:`VcuConfig.match_drive_lag`); then speed × cos(remaining angle error) (0 beyond 90°).
 6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
 7. **Acceleration limit**: one common fraction of the way for all wheels (see
    :func:`vcu.stages.limit_accel` for why common).
@@ -92,8 +94,11 @@ CMD_AGE_MAX_MS = 10_000
 #: CMD_TIMEOUT / CMD_INVALID are about our frames (expected at start-up) and are only counted.
 WHEEL_FAULTS_STOPPING = frozenset({"STEER_FAULT", "DRIVE_FAULT"})
 #: m/s: an align command turns the wheels only once every wheel's measured speed is below this
-#: (and every commanded speed is zero): turning a rolling wheel scrubs it sideways.
-ALIGN_STILL_SPEED = 0.01
+#: (and every commanded speed is zero): turning a rolling wheel scrubs it sideways. Two DBC steps
+#: of WHEEL_SPEED (0.001 m/s): at 0.01 m/s a drive's lag tail still rolled while the wheels turned
+#: (15 car-park pairs: 8.0e-8 of C-AWS's slide ratio at rest, 2.1e-8 with this value). The
+#: optimizer budgets the wait (``planner.ocp.ModelOptions.dwell_settle_s``).
+ALIGN_STILL_SPEED = 0.002
 #: Repeated warnings of one kind are logged at most once per this many seconds (core time).
 LOG_BURST_S = 5.0
 
@@ -253,12 +258,23 @@ class VcuConfig:
         losing it (stale, bad counter history) or a STEER/DRIVE fault → MODE FAULT. False
         (``--no-feedback``): feedback is reported but never stops the vehicle.
     :ivar bound_factor: commands beyond this many times a vehicle limit are rejected as invalid.
+    :ivar match_drive_lag: give the steering the drives' response. A drive's speed loop lags its
+        command more than a steering servo does (vehicle ``[actuators]``: 0.10 s against 0.05 s for
+        the presets), so after each new twist the wheels would point along the new twist while
+        still rolling at the old one's speeds — a set of wheel velocities no rigid body has: the
+        tyres scrub. With this on, the angles sent move toward their targets as a first-order lag
+        of ``drive − steer`` time constant would (one common fraction per cycle, on top of the rate
+        limit), so servo and pre-lag together respond like the drive. Not for align twists (the
+        wheels do not roll) and not when the steering is the slower one (the speeds are never
+        delayed: a stop must not wait for a filter). Measured in lockstep on 15 car-park pairs
+        (every 7th): slide ratio 5.3e-6 → 6.1e-7 (C-AWS), 3.7e-6 → 4.8e-7 (S-AWS).
     """
 
     period_s: float = DEFAULT_PERIOD_S
     cmd_timeout_s: float = DEFAULT_CMD_TIMEOUT_S
     expect_feedback: bool = True
     bound_factor: float = 2.0
+    match_drive_lag: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0005 <= self.period_s <= 1.0):
@@ -308,6 +324,10 @@ class VcuCore:
         self.codec = codec or CanCodec()
         self.limits = RawLimits.from_vehicle(vehicle, self.codec)
         self.bounds = CommandBounds.for_vehicle(vehicle, self.config.bound_factor)
+        #: s, the lag the angles get on top of the servo's own (0: none; see VcuConfig.match_drive_lag)
+        self._steer_lag_s = (
+            max(vehicle.drive_time_constant - vehicle.steer_time_constant, 0.0) if self.config.match_drive_lag else 0.0
+        )
         self._names = vehicle.wheel_names
         self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
         self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
@@ -430,6 +450,7 @@ class VcuCore:
 
         # ---- targets
         limits = dict.fromkeys(LIMIT_NAMES, False)
+        steer_lag = 0.0  # s, the angles' extra lag (only while the wheels roll on a twist)
         last_steer = [s.steer_raw for s in self._sent]
         last_speed = [s.speed_raw for s in self._sent]
         if mode is Mode.ACTIVE:
@@ -461,6 +482,7 @@ class VcuCore:
                     steer_target = tuple(last_steer)
             else:
                 self._align_settled = False
+                steer_lag = self._steer_lag_s
         else:
             self._align_settled = False
             steer_target = tuple(last_steer)
@@ -471,7 +493,8 @@ class VcuCore:
         # ---- rate, alignment, speed, acceleration (raw units, from the last frame sent)
         dts = [self._dt(s, t) for s in self._sent]
         steer_new, limits["steer_rate"] = stages.limit_steer_rate(
-            steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts]
+            steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts],
+            stages.lag_fraction(max(dts), steer_lag),
         )
         speed_aligned = stages.align_speed(speed_wanted, steer_target, steer_new, self.limits)
         speed_target, limits["wheel_speed"] = stages.desaturate(speed_aligned, self.limits)
