@@ -168,8 +168,8 @@ class FollowerCore:
         An optimized trajectory accelerates at a constant *world*-frame rate over the interval
         that leaves the rest, so it departs along that acceleration seen from the rest pose:
         knot j's world velocity turned into the body frame at knot j−1. Knot j's own body twist
-        differs by the body's turn over the interval (0.17 rad on the car park's s9-e1 start: the
-        wheels aligned 6° off and re-steered while the drives pushed). A raw search path's body
+        differs by the body's turn over the interval (≈ 0.17 rad on the car park's s9-e1 start: the
+        wheels aligned about 5° off and re-steered while the drives pushed). A raw search path's body
         twist is constant over the interval: its knot j twist is the departure.
         """
         traj = self.trajectory

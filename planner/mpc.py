@@ -10,13 +10,18 @@ bounded; and the steering rate is bounded against the wheels' *actual* state: at
 wheel's rolling line lies within ``ω·(t_k − lead)`` of the angle it was last commanded to (a
 cone on the line, so it holds through the 180° flip and says nothing at rest). Without it, the
 first command of a start from rest (or after a stop) is free to point anywhere the position
-correction wants, and the wheels turn while the drives already push: on 15 car-park pairs it
-was 96 % of one run's slide ratio. Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a
-real robot can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz would
-leave the robot without a command. The first state is the measurement (hard).
+correction wants, and the wheels turn while the drives already push (car park s7-e0, with the
+actuator lags matched: 96 % of the run's slide ratio; on 15 pairs the rows cut C-AWS's slide
+ratio 1.85e-6 → 5.9e-7 there, and 5.8e-6 → 5.3e-6 with the VCU as it was; OMNI's plans, which
+ask for steering faster than the wheels turn, now leave the tolerance tube less often).
 
-The NLP is built once per (vehicle, params) with every reference as a parameter, solved with
-IPOPT warm-started from the shifted previous solution.
+Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a real robot
+can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz would leave the
+robot without a command. The first state is the measurement (hard).
+
+The NLP is built once per (vehicle, params) with every reference and the commanded wheel angles as
+parameters, solved with IPOPT warm-started from the shifted previous solution (two solver
+instances of the one NLP: barrier settings for a cold and for a warm start).
 """
 
 from __future__ import annotations
@@ -61,6 +66,9 @@ class MpcParams:
     steer_lead_s: float | None = 0.1
     #: rad, the least turn a knot may ask for (DBC angle steps, the servo's lag)
     steer_floor_rad: float = 0.01
+    #: knots 1..this carry the steering-rate rows (the command is knot 2; later knots only
+    #: predict, and each row costs solve time)
+    steer_knots: int = 10
 
 
 @dataclass(frozen=True)
@@ -129,10 +137,8 @@ class Mpc:
                     # rate rows bound the change between samples and say nothing at zero speed,
                     # where a start's tracking corrections would otherwise pick any direction and
                     # the wheels turn while the drives already push (tyre scrub).
-                    # slack in units of sin² (relative to |h|²): a violation costs the same at
-                    # any speed, so the corrections of a slow start cannot buy it cheaply
                     cross = wx_ * line[1, i] - wy_ * line[0, i]
-                    g.append(cross**2 - (math.sin(turn) ** 2 + slack[3]) * (wx_**2 + wy_**2))
+                    g.append(cross**2 - math.sin(turn) ** 2 * (wx_**2 + wy_**2) - slack[3])
                     lbg.append(-ca.inf)
                     ubg.append(0.0)
                 if not w.unlimited:
@@ -187,10 +193,16 @@ class Mpc:
             "ipopt.mu_init": 1e-3,
             "ipopt.linear_solver": "mumps",
         }
-        self._solver = ca.nlpsol(
-            "follower_mpc", "ipopt",
-            {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}, opts,
-        )
+        nlp = {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}
+        #: from scratch (a new trajectory, after a rest): a moderate barrier
+        self._cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, opts)
+        # Warm-started from the shifted previous solution and its multipliers: start the barrier
+        # near the previous one's end and keep the iterate where it was. Measured in lockstep on
+        # 3 car-park C-AWS runs (727 solves): 6.7 → 1.5 iterations, p50 4.6 → 1.9 ms, slide ratio
+        # and tracking unchanged; from scratch this barrier struggled (OMNI p99 > 100 ms).
+        warm = {**opts, "ipopt.mu_init": 1e-5, "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6}
+        self._warm = ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
         self._last: MpcSolution | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
@@ -212,7 +224,7 @@ class Mpc:
         """rad, how far knot ``k``'s rolling lines may lie from the commanded ones (None: no row;
         beyond 90° a line constraint says nothing)."""
         p = self.params
-        if p.steer_lead_s is None:
+        if p.steer_lead_s is None or k > p.steer_knots:
             return None
         turn = max(p.margin * self.vehicle.max_steer_rate * (k * p.dt - p.steer_lead_s), p.steer_floor_rad)
         return turn if turn < 0.5 * math.pi else None
@@ -228,12 +240,14 @@ class Mpc:
         ang = np.mean(self.vehicle.steer_limits, axis=1) if wheel_angles is None else np.asarray(wheel_angles)
         pv = np.concatenate([s0, ref.T.reshape(-1), np.column_stack([np.cos(ang), np.sin(ang)]).reshape(-1)])
         args = {"x0": x0, "p": pv, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
+        solver = self._cold
         if self._lam_x is not None:
             args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
+            solver = self._warm
         t0 = time.perf_counter()
-        out = self._solver(**args)
+        out = solver(**args)
         solve_s = time.perf_counter() - t0
-        stats = self._solver.stats()
+        stats = solver.stats()
         status = str(stats.get("return_status", "?"))
         ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level",)
         x = np.asarray(out["x"]).reshape(-1)

@@ -239,8 +239,9 @@ def test_at_the_goal_while_still_rolling_it_commands_zero_not_corrections() -> N
 
 def test_mpc_turns_the_rolling_lines_no_faster_than_the_steering_rate() -> None:
     """The MPC knows where the wheels point: at rest with the wheels straight and a reference that
-    crabs sideways, knot k's wheel lines stay within ω·(t_k − lead) of 0° (closed-form bound, up to
-    the soft rows' slack), while without the rows the first knots already point sideways."""
+    crabs sideways, each wheel's velocity at knot k stays inside the cone of half-angle
+    ω·(t_k − lead) about its commanded line (closed-form bound; the rows are soft, so what sticks
+    out is measured as lateral speed), while without the rows knot 2 already rolls sideways."""
     from planner.mpc import Mpc, MpcParams
 
     ref = np.zeros((6, 11))
@@ -251,19 +252,22 @@ def test_mpc_turns_the_rolling_lines_no_faster_than_the_steering_rate() -> None:
         mpc = Mpc(V, MpcParams(steer_lead_s=lead, max_wall_s=5.0))
         sol = mpc.solve(np.zeros(6), ref, straight)
         assert sol.ok
-        worst = []
+        outside, angle = [], []
         for k in range(1, 11):
             th, vx, vy, om = sol.states[k][2:]
             c, s = math.cos(th), math.sin(th)
             wx, wy = wheel_velocity(c * vx + s * vy, -s * vx + c * vy, om, V.positions[:, 0], V.positions[:, 1])
-            speed = np.hypot(wx, wy)
-            line = np.where(speed > 1e-3, np.abs(np.arcsin(np.clip(np.abs(wy) / np.maximum(speed, 1e-12), 0, 1))), 0.0)
             bound = max(0.98 * V.max_steer_rate * (0.1 * k - 0.1), 0.01)
-            worst.append(float(np.max(line)) - bound)
+            # lateral speed beyond the cone: sqrt(max(cross² − sin²(bound)·|h|², 0)), u = (1, 0)
+            excess = np.sqrt(np.maximum(wy**2 - math.sin(bound) ** 2 * (wx**2 + wy**2), 0.0))
+            outside.append(float(np.max(excess)))
+            angle.append(float(np.max(np.abs(np.arctan2(np.abs(wy), np.abs(wx))))))
         if lead is None:
-            assert worst[1] > 0.5  # knot 2 already ~sideways: nothing told the MPC the wheels point ahead
+            assert angle[1] > 0.5 and outside[1] > 0.05  # nothing told the MPC the wheels point ahead
         else:
-            assert max(worst) < 2e-3, worst
+            # knot 2 on is what this command and the next ones decide: inside (within solver
+            # tolerance); knot 1 the soft row trades against position error at 0.1 s from rest
+            assert max(outside[1:]) < 1e-3 and outside[0] < 0.03, outside
 
 
 def test_align_aims_at_the_direction_the_plan_leaves_the_rest_with() -> None:

@@ -267,7 +267,7 @@ class VcuConfig:
         limit), so servo and pre-lag together respond like the drive. Not for align twists (the
         wheels do not roll) and not when the steering is the slower one (the speeds are never
         delayed: a stop must not wait for a filter). Measured in lockstep on 15 car-park pairs
-        (every 7th): slide ratio 5.3e-6 → 6.1e-7 (C-AWS), 3.7e-6 → 4.8e-7 (S-AWS).
+        (every 7th): slide ratio 5.3e-6 → 6.6e-7 (C-AWS), 3.7e-6 → 5.0e-7 (S-AWS).
     """
 
     period_s: float = DEFAULT_PERIOD_S
