@@ -272,6 +272,12 @@ class FollowerCore:
                 return self._stop(f"MPC failed {self._failures} times in a row ({sol.status})", progress, err, yerr)
             shifted = self.mpc.shifted_previous(self._steps_since_ok)
             if shifted is None:
+                if still:
+                    # a first solve from scratch (a start, the end of a rest) that missed its
+                    # deadline: the robot stands, so holding it one more period is safe; the
+                    # next period tries again (max_failures in a row stop it)
+                    return self._out(self._commanded((0.0, 0.0, 0.0)), progress, err, yerr,
+                                     solve_s=sol.solve_s, late=True)
                 return self._stop(f"MPC failed with no previous plan ({sol.status})", progress, err, yerr)
             sol = shifted
         else:

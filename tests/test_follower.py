@@ -110,6 +110,28 @@ def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) 
     assert all(o.twist is not None and o.state == "tracking" for o in late)
 
 
+def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No previous plan to shift (a fresh start) and the solve missed its deadline: the robot is
+    at rest, so the follower holds it (zero twist, late) and tries again next period."""
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+    real = core.mpc.solve
+    calls = {"n": 0}
+
+    def first_two_late(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
+        calls["n"] += 1
+        if calls["n"] <= 2:  # out of time: nothing stored to shift
+            return MpcSolution(np.zeros((11, 6)), np.zeros((10, 3)), False, "Maximum_WallTime_Exceeded", 0.09, 0.0)
+        return real(s0, ref, wheels)
+
+    monkeypatch.setattr(core.mpc, "solve", first_two_late)
+    outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
+    driving = [o for o in outs if not o.align]
+    assert [o.late for o in driving[:3]] == [True, True, False]
+    assert driving[0].twist == (0.0, 0.0, 0.0) and driving[1].twist == (0.0, 0.0, 0.0)
+    assert outs[-1].state == "arrived"
+
+
 def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> None:
     traj = crab_arc_trajectory()
     core = FollowerCore(V)
