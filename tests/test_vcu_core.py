@@ -364,47 +364,74 @@ def test_steering_rate_limit_moves_the_wheels_together() -> None:
     rig.assert_clean()
 
 
-def test_fraction_cap_is_a_first_order_lag_that_never_stalls() -> None:
-    """max_fraction k: every wheel moves round(k·Δ) (closed form), at least one raw unit, never past
-    its target nor its step; the rate limit still wins where it is tighter."""
-    k = stages.lag_fraction(0.02, 0.05)
-    assert k == pytest.approx(1.0 - math.exp(-0.4))
-    assert stages.lag_fraction(0.02, 0.0) == 1.0 and stages.lag_fraction(0.0, 0.05) == 0.0
-    new, limited = stages.limit_steer_rate([300, -90, 2, 0], [0, 0, 0, 0], [120] * 4, k)
-    assert new == (round(300 * k), round(-90 * k), 1, 0) and not limited  # 2·k rounds to 1
-    assert stages.limit_steer_rate([1, -1], [0, 0], [120, 120], k) == ((1, -1), False)  # no stall
-    assert stages.limit_steer_rate([3000, 0], [0, 0], [120, 120], k) == ((120, 0), True)  # rate tighter
-    assert stages.limit_steer_rate([5, 5], [0, 0], [0, 0], k) == ((0, 0), True)  # no time, no move
+def test_lead_lag_stage_closed_form() -> None:
+    """``r·target + (1 − r)·f``, f the target through a first-order lag τ_d: a step moves r of the
+    way at once, then the rest with τ_d (closed form); τ_s = 0 leaves the pure lag."""
+    assert stages.lag_fraction(0.02, 0.1) == pytest.approx(1.0 - math.exp(-0.2))
+    assert stages.lag_fraction(0.02, 0.0) == 1.0 and stages.lag_fraction(0.0, 0.1) == 0.0
+    state: tuple[float, ...] = (0.0, 0.0)
+    for n in range(1, 30):
+        out, state = stages.match_drive_lag([1000, -400], state, 0.02, 0.05, 0.10)
+        for tgt, got in zip((1000, -400), out, strict=True):
+            assert got == round(tgt * (1.0 - 0.5 * math.exp(-0.02 * n / 0.10)))
+    out, _ = stages.match_drive_lag([1000], (0.0,), 0.02, 0.0, 0.10)
+    assert out == (round(1000 * (1.0 - math.exp(-0.2))),)
 
 
-def test_steering_gets_the_drives_lag_while_rolling() -> None:
-    """With the vehicle's lags (steer 0.05 s, drive 0.10 s) the angles sent approach a new twist's
-    as a first-order lag of 0.05 s would — e^{-0.4} of the remaining way left per 20 ms cycle
-    (closed form, within rounding) — so servo plus pre-lag respond like the drive; an align twist
-    (wheels not rolling) still turns at the plain rate limit; without the match the angle jumps."""
+def test_steering_gets_the_drives_response_while_rolling() -> None:
+    """With the vehicle's lags (steer 0.05 s, drive 0.10 s) the angles sent after a new twist are
+    the lead-lag's (closed form, within rounding), so servo plus shaping answer like the drive;
+    without the match the angle is sent at once; an align twist (wheels not rolling) turns at the
+    plain rate limit."""
     assert (CARRIER.drive_time_constant, CARRIER.steer_time_constant) == (0.10, 0.05)
     rig = Rig()
     rig.drive(1.0, 0.0, 0.0, 60)  # rolling straight ahead
     a = math.radians(1)  # a small change: the rate limit (1.2° per cycle) does not act
-    outs = rig.drive(math.cos(a), math.sin(a), 0.0, 30)
+    outs = rig.drive(math.cos(a), math.sin(a), 0.0, 40)
     target = round(math.degrees(a) * 100)
-    left = target
-    for o in outs[:20]:
-        expected = target - left * math.exp(-0.4)
-        assert abs(raw(o)[0][0] - expected) <= 1.0
-        left = target - raw(o)[0][0]
+    for n, o in enumerate(outs, start=1):
+        assert abs(raw(o)[0][0] - target * (1.0 - 0.5 * math.exp(-0.02 * n / 0.10))) <= 1.0
         assert not o.status.limits["steer_rate"]
-    assert raw(outs[-1])[0][0] == target
     rig.assert_clean()
     plain = Rig(match_drive_lag=False)
     plain.drive(1.0, 0.0, 0.0, 60)
     assert raw(plain.drive(math.cos(a), math.sin(a), 0.0, 1)[0])[0][0] == target
-    # align: the wheels do not roll, nothing to match — the rate limit's ramp (cf. the test below)
     still = Rig()
     outs = [still.step(CommandInput(twists=(TwistCommand(math.cos(1.0), math.sin(1.0), 0.0, still.t + DT,
                                                           align=True),))) for _ in range(3)]
     assert [raw(o)[0][0] for o in outs] == [STEP_A, 2 * STEP_A, 3 * STEP_A]
     still.assert_clean()
+
+
+def test_angle_and_speed_reach_the_simulated_wheel_together() -> None:
+    """The physical invariant behind the match: through the VCU and the sim's wheel modules, the
+    fraction of a twist change the steering angle has reached equals the fraction the wheel speed
+    has reached (within quantisation), where without the match the angle runs ahead."""
+    from sim.plant import SimCore
+
+    def fractions(match: bool) -> float:
+        vcu = VcuCore(CARRIER, VcuConfig(match_drive_lag=match))
+        sim = SimCore(CARRIER)
+        a, v0, v1 = math.radians(2.0), 1.0, 1.045  # small: no rate or acceleration limit acts
+        worst = 0.0
+        for k in range(400):
+            t = k * 0.01
+            st = sim.step(t).state
+            if k >= 300:
+                fs = st.steer[0] / a
+                fv = (st.speed[0] - v0) / (v1 - v0)
+                worst = max(worst, abs(fs - fv))
+            if k % 2 == 0:
+                v = v0 if k < 300 else v1
+                ang = 0.0 if k < 300 else a
+                out = vcu.step(CommandInput(twists=(TwistCommand(v * math.cos(ang), v * math.sin(ang), 0.0, t),)),
+                               None, t)
+                for m in out.frames:
+                    sim.receive(m, t)
+        return worst
+
+    assert fractions(True) < 0.06
+    assert fractions(False) > 0.15
 
 
 def test_align_command_turns_the_wheels_at_zero_speed() -> None:

@@ -20,10 +20,11 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
    guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``). An *align*
    twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0; the
    steering holds until every wheel has stopped rolling (:data:`ALIGN_STILL_SPEED`).
-5. **Steering-rate limit**: one common fraction of the way for all wheels (they turn together,
-   see :func:`vcu.stages.limit_steer_rate`), while rolling at most the fraction a first-order lag
-   of ``drive − steer`` time constant covers (the angles arrive with the speeds: see
-   :attr:`VcuConfig.match_drive_lag`); then speed × cos(remaining angle error) (0 beyond 90°).
+5. **Steering-rate limit**: while rolling, the angle targets first get the drives' response (a
+   lead-lag, :func:`vcu.stages.match_drive_lag`: the angles arrive with the speeds, see
+   :attr:`VcuConfig.match_drive_lag`); then one common fraction of the way for all wheels (they
+   turn together, see :func:`vcu.stages.limit_steer_rate`); then speed × cos(remaining angle
+   error) (0 beyond 90°).
 6. **Desaturate**: one common factor so no wheel exceeds the speed limit.
 7. **Acceleration limit**: one common fraction of the way for all wheels (see
    :func:`vcu.stages.limit_accel` for why common).
@@ -262,12 +263,13 @@ class VcuConfig:
         command more than a steering servo does (vehicle ``[actuators]``: 0.10 s against 0.05 s for
         the presets), so after each new twist the wheels would point along the new twist while
         still rolling at the old one's speeds — a set of wheel velocities no rigid body has: the
-        tyres scrub. With this on, the angles sent move toward their targets as a first-order lag
-        of ``drive − steer`` time constant would (one common fraction per cycle, on top of the rate
-        limit), so servo and pre-lag together respond like the drive. Not for align twists (the
-        wheels do not roll) and not when the steering is the slower one (the speeds are never
-        delayed: a stop must not wait for a filter). Measured in lockstep on 15 car-park pairs
-        (every 7th): slide ratio 5.3e-6 → 6.6e-7 (C-AWS), 3.7e-6 → 5.0e-7 (S-AWS).
+        tyres scrub. With this on, the angle targets pass a lead-lag ``(1 + τ_s·s)/(1 + τ_d·s)``
+        that turns the servo's response into the drive's (:func:`vcu.stages.match_drive_lag`),
+        before the rate limit. Not for align twists (the wheels do not roll) and not when the
+        steering is the slower one (the speeds are never delayed: a stop must not wait for a
+        filter). Measured in lockstep on 15 car-park pairs (every 7th): slide ratio 5.3e-6 →
+        3.6e-7 (C-AWS), 3.7e-6 → 4.5e-7 (S-AWS); a plain first-order lag of τ_d − τ_s in its place
+        (an approximation: two lags in series are not one) reached 6.6e-7 and 5.0e-7.
     """
 
     period_s: float = DEFAULT_PERIOD_S
@@ -324,10 +326,9 @@ class VcuCore:
         self.codec = codec or CanCodec()
         self.limits = RawLimits.from_vehicle(vehicle, self.codec)
         self.bounds = CommandBounds.for_vehicle(vehicle, self.config.bound_factor)
-        #: s, the lag the angles get on top of the servo's own (0: none; see VcuConfig.match_drive_lag)
-        self._steer_lag_s = (
-            max(vehicle.drive_time_constant - vehicle.steer_time_constant, 0.0) if self.config.match_drive_lag else 0.0
-        )
+        #: shape the angles like the drives respond (VcuConfig.match_drive_lag; only if they are slower)
+        self._match_lag = self.config.match_drive_lag and vehicle.drive_time_constant > vehicle.steer_time_constant
+        self._steer_filter: tuple[float, ...] | None = None  #: the lead-lag's state (raw units)
         self._names = vehicle.wheel_names
         self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
         self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
@@ -450,7 +451,7 @@ class VcuCore:
 
         # ---- targets
         limits = dict.fromkeys(LIMIT_NAMES, False)
-        steer_lag = 0.0  # s, the angles' extra lag (only while the wheels roll on a twist)
+        lagged = False  # the angles get the drives' response (only while the wheels roll on a twist)
         last_steer = [s.steer_raw for s in self._sent]
         last_speed = [s.speed_raw for s in self._sent]
         if mode is Mode.ACTIVE:
@@ -482,7 +483,7 @@ class VcuCore:
                     steer_target = tuple(last_steer)
             else:
                 self._align_settled = False
-                steer_lag = self._steer_lag_s
+                lagged = self._match_lag
         else:
             self._align_settled = False
             steer_target = tuple(last_steer)
@@ -492,9 +493,17 @@ class VcuCore:
 
         # ---- rate, alignment, speed, acceleration (raw units, from the last frame sent)
         dts = [self._dt(s, t) for s in self._sent]
+        if lagged:
+            if self._steer_filter is None:  # from where the wheels were sent to
+                self._steer_filter = tuple(float(v) for v in last_steer)
+            steer_target, self._steer_filter = stages.match_drive_lag(
+                steer_target, self._steer_filter, max(dts),
+                self.vehicle.steer_time_constant, self.vehicle.drive_time_constant,
+            )
+        else:
+            self._steer_filter = None
         steer_new, limits["steer_rate"] = stages.limit_steer_rate(
-            steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts],
-            stages.lag_fraction(max(dts), steer_lag),
+            steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts]
         )
         speed_aligned = stages.align_speed(speed_wanted, steer_target, steer_new, self.limits)
         speed_target, limits["wheel_speed"] = stages.desaturate(speed_aligned, self.limits)

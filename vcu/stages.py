@@ -285,7 +285,7 @@ def quantise_speed(speed: Sequence[float], limits: RawLimits) -> tuple[int, ...]
 
 
 def limit_steer_rate(
-    target: Sequence[int], last: Sequence[int], steps: Sequence[int], max_fraction: float = 1.0
+    target: Sequence[int], last: Sequence[int], steps: Sequence[int]
 ) -> tuple[tuple[int, ...], bool]:
     """Move all raw angles from ``last`` toward ``target`` by one common fraction of the way, the
     wheel with the largest change (relative to its step) at exactly ``steps`` raw units.
@@ -301,12 +301,9 @@ def limit_steer_rate(
     later — on the 100 car-park pairs W/O Smooth collided 6 more times (success 98 → 92 %) while
     its slide ratio fell 2.4e-3 → 7.3e-4; C-AWS stayed at 100 %.
 
-    :param max_fraction: at most this fraction of the way in this step (≤ 1): a first-order lag of
-        the angles (:func:`lag_fraction`). Every wheel still moves at least one raw unit toward its
-        target, so a small remainder never stalls short of it.
-    :returns: the new raw angles and whether the *rate* limit held any wheel back.
+    :returns: the new raw angles and whether any wheel was held back.
     """
-    return _move_together(target, last, steps, max_fraction)
+    return _move_together(target, last, steps)
 
 
 def lag_fraction(dt: float, tau: float) -> float:
@@ -315,6 +312,25 @@ def lag_fraction(dt: float, tau: float) -> float:
     if tau <= 0.0:
         return 1.0
     return 1.0 - math.exp(-max(dt, 0.0) / tau)
+
+
+def match_drive_lag(
+    target: Sequence[int], state: Sequence[float], dt: float, tau_steer: float, tau_drive: float
+) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """Raw angle targets shaped so that a steering servo of lag ``τ_s`` answers like a drive of lag
+    ``τ_d`` (> ``τ_s``): the lead-lag ``(1 + τ_s·s)/(1 + τ_d·s)`` cancels the servo's pole and puts
+    the drive's in its place, so the angle and the speed of a new twist reach the wheel together.
+
+    As a sum: ``r·target + (1 − r)·f`` with ``r = τ_s/τ_d`` and ``f`` the target through a
+    first-order lag ``τ_d`` (``state``, float raw units, advanced here by ``dt``). A step of the
+    target moves the command by ``r`` of the way at once, the rest follows with ``τ_d``.
+
+    :returns: the shaped raw targets (for the rate limit) and the new filter state.
+    """
+    a = lag_fraction(dt, tau_drive)
+    r = tau_steer / tau_drive
+    f = tuple(fs + a * (tg - fs) for tg, fs in zip(target, state, strict=True))
+    return tuple(round(r * tg + (1.0 - r) * fs) for tg, fs in zip(target, f, strict=True)), f
 
 
 def align_speed(
@@ -376,33 +392,19 @@ def limit_accel(
 
 
 def _move_together(
-    target: Sequence[int], last: Sequence[int], steps: Sequence[int], max_fraction: float = 1.0
+    target: Sequence[int], last: Sequence[int], steps: Sequence[int]
 ) -> tuple[tuple[int, ...], bool]:
     """``last`` toward ``target`` by ``k = min(1, min_i step_i / |Δ_i|)`` of the way, rounded
-    (never past ``step_i`` nor the target); and whether ``k < 1``.
-
-    With ``max_fraction`` < 1 the fraction is also at most that, and each wheel that is not at its
-    target moves at least one raw unit (within its step); the returned flag still says only
-    whether a *step* bound set the fraction.
-    """
+    (never past ``step_i`` nor the target); and whether ``k < 1``."""
     k = 1.0
     for tgt, prev, step in zip(target, last, steps, strict=True):
         delta = abs(tgt - prev)
         if delta > step:
             k = min(k, step / delta)
-    limited = k < min(max_fraction, 1.0)  # a step bound, not the lag, set the fraction
-    if max_fraction < k:
-        k = max_fraction
-        floor = 1
-    else:
-        floor = 0
     if k >= 1.0:
         return tuple(target), False
     out = []
     for tgt, prev, step in zip(target, last, steps, strict=True):
-        delta = round(k * (tgt - prev))
-        if floor and delta == 0 and tgt != prev:
-            delta = 1 if tgt > prev else -1
-        delta = min(max(delta, -step, -abs(tgt - prev)), step, abs(tgt - prev))
+        delta = min(max(round(k * (tgt - prev)), -step), step)
         out.append(prev + delta)
-    return tuple(out), limited
+    return tuple(out), True
