@@ -329,8 +329,10 @@ def test_watchdog_stops_when_the_commander_is_killed(vcu: Rig) -> None:
     try:
         want = closed_form(1.5, 0.0, 0.3)
         poll(lambda: _moving(vcu, 1.2), 20, "wheels up to speed from the commander process")
-        poll(lambda: all(abs(vcu.rec.wheels()[n]["WHEEL_SPEED"] - want[n][1]) < 0.0011 for n in WHEELS),
-             10, "settled speeds")
+        # settled: the angles too (the VCU gives them the drives' lag, whose tail is the longer)
+        poll(lambda: all(abs(vcu.rec.wheels()[n]["WHEEL_SPEED"] - want[n][1]) < 0.0011
+                         and abs(vcu.rec.wheels()[n]["STEER_ANGLE"] - want[n][0]) < 0.0051 for n in WHEELS),
+             10, "settled speeds and angles")
         held = {n: f["STEER_ANGLE"] for n, f in vcu.rec.wheels().items()}
         os.kill(proc.pid, signal.SIGKILL)
         t_kill = time.monotonic()
