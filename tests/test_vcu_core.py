@@ -403,6 +403,22 @@ def test_steering_gets_the_drives_response_while_rolling() -> None:
     still.assert_clean()
 
 
+def test_no_wheel_pushes_against_its_direction_while_the_shaped_angles_turn() -> None:
+    """The speed is scaled by the angle error to the *true* target, not to the lead-lag's shaped
+    one: from a stop at a 60° crab to a −60° crab (120° to turn) no wheel may drive while it points
+    more than 90° away from where it should roll (the shaped target is only ~70° away after one
+    cycle: scaled by that, the wheels pushed the wrong way)."""
+    rig = Rig()
+    rig.drive(0.5, 0.866, 0.0, 100)
+    rig.drive(0.0, 0.0, 0.0, 60)  # stopped, wheels held at 60°
+    vx, vy = 0.5, -0.866
+    for o in rig.drive(vx, vy, 0.0, 150):
+        for (a, s), w in zip(raw(o), CARRIER.wheels, strict=True):
+            ang = math.radians(a / 100)
+            assert (s / 1000) * (math.cos(ang) * vx + math.sin(ang) * vy) >= 0.0, (a, s, w.name)
+    rig.assert_clean()
+
+
 def test_angle_and_speed_reach_the_simulated_wheel_together() -> None:
     """The physical invariant behind the match: through the VCU and the sim's wheel modules, the
     fraction of a twist change the steering angle has reached equals the fraction the wheel speed

@@ -493,6 +493,7 @@ class VcuCore:
 
         # ---- rate, alignment, speed, acceleration (raw units, from the last frame sent)
         dts = [self._dt(s, t) for s in self._sent]
+        steer_goal = steer_target  # where the wheels must point (the speeds are scaled by it)
         if lagged:
             if self._steer_filter is None:  # from where the wheels were sent to
                 self._steer_filter = tuple(float(v) for v in last_steer)
@@ -505,7 +506,7 @@ class VcuCore:
         steer_new, limits["steer_rate"] = stages.limit_steer_rate(
             steer_target, last_steer, [self.limits.steer_step(dt) for dt in dts]
         )
-        speed_aligned = stages.align_speed(speed_wanted, steer_target, steer_new, self.limits)
+        speed_aligned = stages.align_speed(speed_wanted, steer_goal, steer_new, self.limits)
         speed_target, limits["wheel_speed"] = stages.desaturate(speed_aligned, self.limits)
         speed_new, limits["wheel_accel"] = stages.limit_accel(
             speed_target, last_speed, [self.limits.speed_step(dt) for dt in dts]
