@@ -329,6 +329,7 @@ class VcuCore:
         #: shape the angles like the drives respond (VcuConfig.match_drive_lag; only if they are slower)
         self._match_lag = self.config.match_drive_lag and vehicle.drive_time_constant > vehicle.steer_time_constant
         self._steer_filter: tuple[float, ...] | None = None  #: the lead-lag's state (raw units)
+        self._filter_t = 0.0  #: when the lead-lag last advanced
         self._names = vehicle.wheel_names
         self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
         self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
@@ -495,10 +496,14 @@ class VcuCore:
         dts = [self._dt(s, t) for s in self._sent]
         steer_goal = steer_target  # where the wheels must point (the speeds are scaled by it)
         if lagged:
-            if self._steer_filter is None:  # from where the wheels were sent to
+            if self._steer_filter is None:  # from where the wheels were sent to, one cycle ago
                 self._steer_filter = tuple(float(v) for v in last_steer)
+                dt_f = max(dts)
+            else:  # its own clock: sent frames may lag (TX errors, event steps without a change)
+                dt_f = min(max(t - self._filter_t, 0.0), self.config.period_s)
+            self._filter_t = t
             steer_target, self._steer_filter = stages.match_drive_lag(
-                steer_target, self._steer_filter, max(dts),
+                steer_target, self._steer_filter, dt_f,
                 self.vehicle.steer_time_constant, self.vehicle.drive_time_constant,
             )
         else:
