@@ -108,6 +108,8 @@ class FollowerCore:
         self._world_vel = np.zeros((0, 2))
         self._rest_spans: list[tuple[float, float, tuple[float, float, float]]] = []
         self._start_align: tuple[float, float, float] | None = None
+        #: the align twist of the rest the robot last stood in (repeated if the first solve is late)
+        self._last_align: tuple[float, float, float] | None = None
         self._started_at = 0.0  #: follower clock when the current trajectory arrived
         #: rad, where the follower believes the wheels point: the angles its last moving command
         #: asked for (the VCU holds them at rest); the middle of each range before any command
@@ -140,6 +142,7 @@ class FollowerCore:
         ]
         moving = np.flatnonzero(_moving_knots(trajectory))
         self._start_align = self._align_twist(self._departure(int(moving[0]))) if moving.size else None
+        self._last_align = None
         align = 0.0
         turn = 0.0
         if self._start_align is not None:
@@ -256,6 +259,7 @@ class FollowerCore:
             self.mpc.reset()
             return self._out(self._commanded((0.0, 0.0, 0.0)), progress, err, yerr)
         align = self._presteer(tau)
+        self._last_align = align if align is not None else self._last_align
         if align is not None:
             self.mpc.reset()  # the plan holds still here; the next solve starts afresh
             return self._out(self._commanded(align), progress, err, yerr, align=True)
@@ -274,8 +278,13 @@ class FollowerCore:
             if shifted is None:
                 if still:
                     # a first solve from scratch (a start, the end of a rest) that missed its
-                    # deadline: the robot stands, so holding it one more period is safe; the
-                    # next period tries again (max_failures in a row stop it)
+                    # deadline: the robot stands, so holding it one more period is safe (and the
+                    # wheels keep turning to the move's angles); the next period tries again,
+                    # max_failures in a row stop it
+                    log.warning("MPC %s with no previous plan: holding the robot this period", sol.status)
+                    if self._last_align is not None:
+                        return self._out(self._commanded(self._last_align), progress, err, yerr,
+                                         solve_s=sol.solve_s, late=True, align=True)
                     return self._out(self._commanded((0.0, 0.0, 0.0)), progress, err, yerr,
                                      solve_s=sol.solve_s, late=True)
                 return self._stop(f"MPC failed with no previous plan ({sol.status})", progress, err, yerr)

@@ -112,7 +112,8 @@ def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) 
 
 def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytest.MonkeyPatch) -> None:
     """No previous plan to shift (a fresh start) and the solve missed its deadline: the robot is
-    at rest, so the follower holds it (zero twist, late) and tries again next period."""
+    at rest, so the follower holds it — repeating the start's align command, so the wheels keep
+    turning to the first move's angles — and tries again next period."""
     traj = crab_arc_trajectory()
     core = FollowerCore(V)
     real = core.mpc.solve
@@ -126,9 +127,14 @@ def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytes
 
     monkeypatch.setattr(core.mpc, "solve", first_two_late)
     outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
-    driving = [o for o in outs if not o.align]
-    assert [o.late for o in driving[:3]] == [True, True, False]
-    assert driving[0].twist == (0.0, 0.0, 0.0) and driving[1].twist == (0.0, 0.0, 0.0)
+    late = [i for i, o in enumerate(outs) if o.late]
+    assert len(late) == 2 and late[1] == late[0] + 1
+    aligned = [o for o in outs[: late[0]] if o.align]
+    assert aligned, "the trajectory starts with an align command"
+    for i in late:  # held: the same align command again, no driving twist
+        assert outs[i].align and outs[i].twist == aligned[-1].twist and outs[i].state == "tracking"
+    after = outs[late[1] + 1]
+    assert not after.align and not after.late and after.solve_s is not None
     assert outs[-1].state == "arrived"
 
 

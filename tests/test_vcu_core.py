@@ -3,6 +3,7 @@ by the independent :mod:`sim.bus_check` (zero violations of angle, rate, speed, 
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 from collections.abc import Iterable
@@ -376,6 +377,10 @@ def test_lead_lag_stage_closed_form() -> None:
             assert got == round(tgt * (1.0 - 0.5 * math.exp(-0.02 * n / 0.10)))
     out, _ = stages.match_drive_lag([1000], (0.0,), 0.02, 0.0, 0.10)
     assert out == (round(1000 * (1.0 - math.exp(-0.2))),)
+    # clipped between the last angles sent and the target: a state ahead of the sent angle (the
+    # rate limit held it back) cannot push the wheel away from a target behind it, nor move a hold
+    out, _ = stages.match_drive_lag([0, 300], (800.0, 800.0), 0.02, 0.05, 0.10, last=[300, 300])
+    assert out == (min(300, round(0.5 * 800 * math.exp(-0.2))), 300)
 
 
 def test_steering_gets_the_drives_response_while_rolling() -> None:
@@ -417,6 +422,28 @@ def test_no_wheel_pushes_against_its_direction_while_the_shaped_angles_turn() ->
             ang = math.radians(a / 100)
             assert (s / 1000) * (math.cos(ang) * vx + math.sin(ang) * vy) >= 0.0, (a, s, w.name)
     rig.assert_clean()
+
+
+def test_the_shaping_only_slows_a_turn_never_reverses_or_moves_a_hold() -> None:
+    """Interrupted turns (the rate limit held the wheels back while the lead-lag's state ran ahead):
+    a zero twist holds every angle where it was sent; a new target back the way the wheel came makes
+    it turn toward that target at once (monotonic), never on away from it first."""
+    a = math.radians(40)
+    rig = Rig()
+    rig.drive(1.0, 0.0, 0.0, 60)
+    rig.drive(math.cos(a), math.sin(a), 0.0, 10)  # rate-limited half-way into a 40° crab
+    held = [st for st, _ in raw(rig.drive(math.cos(a), math.sin(a), 0.0, 1)[0])]
+    assert all(0 < st < 4000 for st in held)
+    stop = rig.drive(0.0, 0.0, 0.0, 30)
+    assert all([st for st, _ in raw(o)] == held for o in stop)  # zero twist: held, while rolling down
+    rig.assert_clean()
+    back = Rig()
+    back.drive(1.0, 0.0, 0.0, 60)
+    back.drive(math.cos(a), math.sin(a), 0.0, 10)
+    start = raw(back.drive(math.cos(a), math.sin(a), 0.0, 1)[0])[0][0]
+    angles = [start] + [raw(o)[0][0] for o in back.drive(1.0, 0.0, 0.0, 60)]
+    assert all(b <= a_ for a_, b in itertools.pairwise(angles)) and angles[-1] == 0
+    back.assert_clean()
 
 
 def test_angle_and_speed_reach_the_simulated_wheel_together() -> None:

@@ -20,8 +20,9 @@ Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of
    guard** (nearest feasible angle, speed × cos(angle error), ``LIMIT_STEER_ANGLE``). An *align*
    twist (``TwistCommand.align``) gets the angles of its direction and a wheel speed of 0; the
    steering holds until every wheel has stopped rolling (:data:`ALIGN_STILL_SPEED`).
-5. **Steering-rate limit**: while rolling, the angle targets first get the drives' response (a
-   lead-lag, :func:`vcu.stages.match_drive_lag`: the angles arrive with the speeds, see
+5. **Steering-rate limit**: on a plain (non-align) twist the angle targets first get the drives'
+   response (a lead-lag, :func:`vcu.stages.match_drive_lag`, which only ever slows a turn: the
+   angles arrive with the speeds, see
    :attr:`VcuConfig.match_drive_lag`); then one common fraction of the way for all wheels (they
    turn together, see :func:`vcu.stages.limit_steer_rate`); then speed × cos(remaining angle
    error) (0 beyond 90°).
@@ -452,7 +453,7 @@ class VcuCore:
 
         # ---- targets
         limits = dict.fromkeys(LIMIT_NAMES, False)
-        lagged = False  # the angles get the drives' response (only while the wheels roll on a twist)
+        lagged = False  # the angles get the drives' response (plain twists only, not align)
         last_steer = [s.steer_raw for s in self._sent]
         last_speed = [s.speed_raw for s in self._sent]
         if mode is Mode.ACTIVE:
@@ -504,7 +505,7 @@ class VcuCore:
             self._filter_t = t
             steer_target, self._steer_filter = stages.match_drive_lag(
                 steer_target, self._steer_filter, dt_f,
-                self.vehicle.steer_time_constant, self.vehicle.drive_time_constant,
+                self.vehicle.steer_time_constant, self.vehicle.drive_time_constant, last_steer,
             )
         else:
             self._steer_filter = None
