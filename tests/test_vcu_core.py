@@ -537,6 +537,26 @@ def test_align_command_waits_for_the_measured_wheels_to_stop() -> None:
     assert all(sp == 0 for o in turned for _, sp in raw(o))
 
 
+def test_align_turn_starts_after_a_timeout_when_the_speed_reading_never_settles() -> None:
+    """A speed reading stuck above ALIGN_STILL_SPEED (noise, an offset) delays the align turn by
+    ALIGN_STILL_TIMEOUT_S after the commanded speeds reached zero, not for ever."""
+    from vcu.core import ALIGN_STILL_SPEED, ALIGN_STILL_TIMEOUT_S
+
+    rig = Rig()
+    codec = CanCodec()
+
+    def stuck() -> list[can.Message]:
+        return [codec.encode(WHEEL_FB[w], {"STEER_ANGLE": 0.0, "WHEEL_SPEED": 3 * ALIGN_STILL_SPEED, "FAULT": "NONE"})
+                for w in WHEELS]
+
+    outs = [rig.step(CommandInput(twists=(TwistCommand(0.0, 0.0, 0.3, rig.t + DT, align=True),)), frames=stuck())
+            for _ in range(round(ALIGN_STILL_TIMEOUT_S / DT) + 10)]
+    first = next(i for i, o in enumerate(outs) if raw(o)[0][0] != 0)
+    assert first * DT == pytest.approx(ALIGN_STILL_TIMEOUT_S, abs=2 * DT)
+    assert all(sp == 0 for o in outs for _, sp in raw(o))
+    rig.assert_clean()
+
+
 def test_align_command_magnitude_is_free_and_s_aws_drops_vy_first() -> None:
     """An align twist is only a direction: far beyond twice the limits it is accepted (a plain one
     is rejected); on S-AWS vy is dropped before normalising, so a tiny vx still points the

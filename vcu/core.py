@@ -101,6 +101,9 @@ WHEEL_FAULTS_STOPPING = frozenset({"STEER_FAULT", "DRIVE_FAULT"})
 #: (15 car-park pairs: 8.0e-8 of C-AWS's slide ratio at rest, 2.1e-8 with this value). The
 #: optimizer budgets the wait (``planner.ocp.ModelOptions.dwell_settle_s``).
 ALIGN_STILL_SPEED = 0.002
+#: s: an align turn starts at the latest this long after every commanded speed became zero, whatever
+#: the feedback says (a drive stops in ~0.5 s from the plans' speeds; measured ≤ 0.55 s in lockstep).
+ALIGN_STILL_TIMEOUT_S = 1.5
 #: Repeated warnings of one kind are logged at most once per this many seconds (core time).
 LOG_BURST_S = 5.0
 
@@ -331,6 +334,7 @@ class VcuCore:
         self._match_lag = self.config.match_drive_lag and vehicle.drive_time_constant > vehicle.steer_time_constant
         self._steer_filter: tuple[float, ...] | None = None  #: the lead-lag's state (raw units)
         self._filter_t = 0.0  #: when the lead-lag last advanced
+        self._zero_since: float | None = None  #: since when every commanded speed is zero
         self._names = vehicle.wheel_names
         self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
         self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
@@ -648,9 +652,16 @@ class VcuCore:
 
     def _rolling(self, t: float, last_speed: Sequence[int]) -> bool:
         """Whether any wheel still rolls: a speed in the last frames sent, or (where feedback is
-        valid) a measured speed above :data:`ALIGN_STILL_SPEED` — a drive lags its command."""
+        valid) a measured speed above :data:`ALIGN_STILL_SPEED` — a drive lags its command. Not
+        longer than :data:`ALIGN_STILL_TIMEOUT_S` after the commanded speeds reached zero: a speed
+        reading that never settles (noise, an offset) must not block the turn for good."""
         if any(v != 0 for v in last_speed):
+            self._zero_since = None
             return True
+        if self._zero_since is None:
+            self._zero_since = t
+        if t - self._zero_since >= ALIGN_STILL_TIMEOUT_S:
+            return False
         for name in self._fb_names:
             if self.receiver.valid(name, t):
                 latest = self.receiver.latest(name)
