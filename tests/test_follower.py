@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -89,20 +90,31 @@ def test_recovers_from_a_perturbed_start() -> None:
     assert errs[0] > 0.35 and errs[-1] < 0.05
 
 
-def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) -> None:
-    traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+def patch_solve(monkeypatch: pytest.MonkeyPatch, core: FollowerCore,
+                per_call: Callable[[int, Callable[[], MpcSolution]], MpcSolution]) -> None:
+    """Replace the core's MPC solve: ``per_call(n, solve)`` gets the call number (from 1) and a
+    thunk running the real solve with that call's arguments."""
     real = core.mpc.solve
     calls = {"n": 0}
 
-    def slow_every_third(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
+    def fake(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
         calls["n"] += 1
-        sol = real(s0, ref, wheels)
-        if calls["n"] % 3 == 0:  # a solve that took longer than its deadline
+        return per_call(calls["n"], lambda: real(s0, ref, wheels))
+
+    monkeypatch.setattr(core.mpc, "solve", fake)
+
+
+def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    traj = crab_arc_trajectory()
+    core = FollowerCore(V)
+
+    def slow_every_third(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
+        sol = solve()
+        if n % 3 == 0:  # a solve that took longer than its deadline
             return replace(sol, solve_s=core.params.mpc.max_wall_s * 2)
         return sol
 
-    monkeypatch.setattr(core.mpc, "solve", slow_every_third)
+    patch_solve(monkeypatch, core, slow_every_third)
     outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
     assert outs[-1].state == "arrived"
     late = [o for o in outs if o.late]
@@ -116,16 +128,13 @@ def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytes
     turning to the first move's angles — and tries again next period."""
     traj = crab_arc_trajectory()
     core = FollowerCore(V)
-    real = core.mpc.solve
-    calls = {"n": 0}
 
-    def first_two_late(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
-        calls["n"] += 1
-        if calls["n"] <= 2:  # out of time: nothing stored to shift
+    def first_two_late(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
+        if n <= 2:  # out of time: nothing stored to shift
             return MpcSolution(np.zeros((11, 6)), np.zeros((10, 3)), False, "Maximum_WallTime_Exceeded", 0.09, 0.0)
-        return real(s0, ref, wheels)
+        return solve()
 
-    monkeypatch.setattr(core.mpc, "solve", first_two_late)
+    patch_solve(monkeypatch, core, first_two_late)
     outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
     late = [i for i, o in enumerate(outs) if o.late]
     assert len(late) == 2 and late[1] == late[0] + 1
@@ -141,15 +150,12 @@ def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytes
 def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> None:
     traj = crab_arc_trajectory()
     core = FollowerCore(V)
-    real = core.mpc.solve
-    calls = {"n": 0}
 
-    def failing_after_ten(s0: np.ndarray, ref: np.ndarray, wheels: np.ndarray | None = None) -> MpcSolution:
-        calls["n"] += 1
-        sol = real(s0, ref, wheels)
-        return sol if calls["n"] <= 10 else replace(sol, ok=False, status="Infeasible_Problem_Detected")
+    def failing_after_ten(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
+        sol = solve()
+        return sol if n <= 10 else replace(sol, ok=False, status="Infeasible_Problem_Detected")
 
-    monkeypatch.setattr(core.mpc, "solve", failing_after_ten)
+    patch_solve(monkeypatch, core, failing_after_ten)
     outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0))
     assert outs[-1].state == "failed" and "3 times" in outs[-1].reason
     assert outs[-1].twist == (0.0, 0.0, 0.0)
