@@ -66,9 +66,6 @@ class MpcParams:
     steer_lead_s: float | None = 0.1
     #: rad, the least turn a knot may ask for (DBC angle steps, the servo's lag)
     steer_floor_rad: float = 0.01
-    #: knots 1..this carry the steering-rate rows (the command is knot 2; later knots only
-    #: predict, and each row costs solve time)
-    steer_knots: int = 10
 
 
 @dataclass(frozen=True)
@@ -224,7 +221,7 @@ class Mpc:
         """rad, how far knot ``k``'s rolling lines may lie from the commanded ones (None: no row;
         beyond 90° a line constraint says nothing)."""
         p = self.params
-        if p.steer_lead_s is None or k > p.steer_knots:
+        if p.steer_lead_s is None:
             return None
         turn = max(p.margin * self.vehicle.max_steer_rate * (k * p.dt - p.steer_lead_s), p.steer_floor_rad)
         return turn if turn < 0.5 * math.pi else None

@@ -371,15 +371,16 @@ def test_lead_lag_stage_closed_form() -> None:
     assert stages.lag_fraction(0.02, 0.1) == pytest.approx(1.0 - math.exp(-0.2))
     assert stages.lag_fraction(0.02, 0.0) == 1.0 and stages.lag_fraction(0.0, 0.1) == 0.0
     state: tuple[float, ...] = (0.0, 0.0)
+    out: tuple[int, ...] = (0, 0)
     for n in range(1, 30):
-        out, state = stages.match_drive_lag([1000, -400], state, 0.02, 0.05, 0.10)
+        out, state = stages.match_drive_lag([1000, -400], state, out, 0.02, 0.05, 0.10)
         for tgt, got in zip((1000, -400), out, strict=True):
             assert got == round(tgt * (1.0 - 0.5 * math.exp(-0.02 * n / 0.10)))
-    out, _ = stages.match_drive_lag([1000], (0.0,), 0.02, 0.0, 0.10)
+    out, _ = stages.match_drive_lag([1000], (0.0,), [0], 0.02, 0.0, 0.10)
     assert out == (round(1000 * (1.0 - math.exp(-0.2))),)
     # clipped between the last angles sent and the target: a state ahead of the sent angle (the
     # rate limit held it back) cannot push the wheel away from a target behind it, nor move a hold
-    out, _ = stages.match_drive_lag([0, 300], (800.0, 800.0), 0.02, 0.05, 0.10, last=[300, 300])
+    out, _ = stages.match_drive_lag([0, 300], (800.0, 800.0), [300, 300], 0.02, 0.05, 0.10)
     assert out == (min(300, round(0.5 * 800 * math.exp(-0.2))), 300)
 
 

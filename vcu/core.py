@@ -508,8 +508,8 @@ class VcuCore:
                 dt_f = min(max(t - self._filter_t, 0.0), self.config.period_s)
             self._filter_t = t
             steer_target, self._steer_filter = stages.match_drive_lag(
-                steer_target, self._steer_filter, dt_f,
-                self.vehicle.steer_time_constant, self.vehicle.drive_time_constant, last_steer,
+                steer_target, self._steer_filter, last_steer, dt_f,
+                self.vehicle.steer_time_constant, self.vehicle.drive_time_constant,
             )
         else:
             self._steer_filter = None

@@ -315,8 +315,8 @@ def lag_fraction(dt: float, tau: float) -> float:
 
 
 def match_drive_lag(
-    target: Sequence[int], state: Sequence[float], dt: float, tau_steer: float, tau_drive: float,
-    last: Sequence[int] | None = None,
+    target: Sequence[int], state: Sequence[float], last: Sequence[int], dt: float, tau_steer: float,
+    tau_drive: float,
 ) -> tuple[tuple[int, ...], tuple[float, ...]]:
     """Raw angle targets shaped so that a steering servo of lag ``τ_s`` answers like a drive of lag
     ``τ_d`` (> ``τ_s``): the lead-lag ``(1 + τ_s·s)/(1 + τ_d·s)`` cancels the servo's pole and puts
@@ -326,20 +326,18 @@ def match_drive_lag(
     first-order lag ``τ_d`` (``state``, float raw units, advanced here by ``dt``). A step of the
     target moves the command by ``r`` of the way at once, the rest follows with ``τ_d``.
 
-    With ``last`` (the angles last sent) each shaped target is clipped to lie between ``last`` and
-    its target: the shaping may only slow a turn, never turn a wheel away from where it should go
-    nor move a held one. Without it a filter state that ran ahead while the rate limit held the
-    wheels back (or a target that is a hold at zero speed) turned rolling wheels the wrong way.
+    Each shaped target is clipped to lie between ``last`` (the angle last sent) and its target:
+    the shaping may only slow a turn, never turn a wheel away from where it should go nor move a
+    held one. Without it a filter state that ran ahead while the rate limit held the wheels back
+    (or a target that is a hold at zero speed) turned rolling wheels the wrong way.
 
     :returns: the shaped raw targets (for the rate limit) and the new filter state.
     """
     a = lag_fraction(dt, tau_drive)
     r = tau_steer / tau_drive
     f = tuple(fs + a * (tg - fs) for tg, fs in zip(target, state, strict=True))
-    shaped = [round(r * tg + (1.0 - r) * fs) for tg, fs in zip(target, f, strict=True)]
-    if last is not None:
-        shaped = [min(max(y, min(lt, tg)), max(lt, tg)) for y, lt, tg in zip(shaped, last, target, strict=True)]
-    return tuple(shaped), f
+    shaped = (round(r * tg + (1.0 - r) * fs) for tg, fs in zip(target, f, strict=True))
+    return tuple(min(max(y, min(lt, tg)), max(lt, tg)) for y, lt, tg in zip(shaped, last, target, strict=True)), f
 
 
 def align_speed(
