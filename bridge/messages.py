@@ -2,9 +2,13 @@
 
 Every payload is a UTF-8 JSON object with ``"schema": "<name>/<version>"``, a sequence number
 ``seq`` (int ≥ 0, per publisher) and a timestamp ``stamp`` (s since the Unix epoch, the sender's
-wall clock). Decoding validates types, ranges and finiteness; a bad payload raises
-:class:`~bridge.errors.MessageError` with the reason. Subscribers use :class:`Inbox`, which counts
-rejections and logs them once per burst, so a flood of bad messages is never fatal nor noisy.
+wall clock), plus an optional publisher id ``src`` (:class:`Outbox` fills a random 64-bit hex id
+per instance). Decoding checks the payload's size against its schema's limit *before* parsing
+(:data:`POLICIES`), then validates types, ranges and finiteness; a bad payload raises
+:class:`~bridge.errors.MessageError` with the reason. Subscribers use :class:`Inbox`, which also
+enforces each schema's freshness and replay policy (stamp window on the wall clock, increasing
+``seq`` per ``src``), counts rejections by short code and logs them once per burst, so a flood of
+bad, oversized or replayed messages is never fatal nor noisy.
 
 JSON keeps every message readable with any zenoh tool and any language; the rates are low.
 """
@@ -14,9 +18,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+import secrets
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,6 +35,7 @@ MAX_SPEED = 100.0  # m/s
 MAX_YAW_RATE = 100.0  # rad/s
 MAX_COORD = 1.0e6  # m
 MAX_PAYLOAD = 16 * 1024 * 1024  # bytes (a trajectory of thousands of knots fits)
+MAX_SRC_LEN = 64  # characters of a publisher id
 
 MODES = ("INIT", "ACTIVE", "TIMEOUT", "ESTOP", "FAULT")
 FOLLOWER_STATES = ("idle", "tracking", "arrived", "failed", "stopped")
@@ -53,7 +59,14 @@ def _num(lo: float, hi: float, **kw: Any) -> Field:
     return Field("float", lo=lo, hi=hi, **kw)
 
 
-_COMMON = {"seq": Field("int", lo=0, hi=2**63 - 1), "stamp": _num(0.0, 1.0e11)}
+def _check_src(value: Any, where: str) -> None:
+    if not 0 < len(value) <= MAX_SRC_LEN:
+        raise MessageError(f"{where}: publisher id must have 1..{MAX_SRC_LEN} characters")
+
+
+#: Optional publisher id of every schema (a contract addition: Outbox fills it).
+_SRC = {"src": Field("str", required=False, check=_check_src)}
+_COMMON = {"seq": Field("int", lo=0, hi=2**63 - 1), "stamp": _num(0.0, 1.0e11), **_SRC}
 _POSE = {"x": _num(-MAX_COORD, MAX_COORD), "y": _num(-MAX_COORD, MAX_COORD), "yaw": _num(-1e3, 1e3)}
 _TWIST = {
     "vx": _num(-MAX_SPEED, MAX_SPEED),
@@ -172,6 +185,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "vehicle": Field("str", required=False),
         "seq": Field("int", required=False, lo=0, hi=2**63 - 1),
         "stamp": _num(0.0, 1.0e11, required=False),
+        **_SRC,
     },
 }
 #: Deep checks that go beyond flat fields.
@@ -238,22 +252,104 @@ def validate(schema: str, obj: Any) -> dict[str, Any]:
     return obj
 
 
+@dataclass(frozen=True, slots=True)
+class Policy:
+    """What a subscriber of one schema accepts beyond the schema's fields.
+
+    ``max_bytes`` is checked before anything is copied or parsed, so an oversized payload costs
+    no parse time in the receiver's callback. ``max_age_s`` / ``max_ahead_s`` bound the message's
+    ``stamp`` against the receiver's wall clock (None: no check) — which is why hosts of a
+    multi-host stack need synchronised clocks (NTP/PTP). ``increasing_seq``: a message whose
+    ``seq`` is not above the last one accepted from the same publisher (``src``; no ``src`` is
+    one anonymous publisher) is a replay. Only :class:`Inbox` applies the stamp and seq checks;
+    :func:`decode` is stateless and applies the size limit only.
+    """
+
+    max_bytes: int
+    max_age_s: float | None = None
+    max_ahead_s: float | None = None
+    increasing_seq: bool = False
+
+
+_SMALL = 2 * 1024  # a twist, E-stop, goal or pose is ~200 bytes
+#: Per-schema policy (documented in the README's "Zenoh interface" section).
+POLICIES: dict[str, Policy] = {
+    # a command drives the robot: it must be recent and in order
+    "caws.body_twist/1": Policy(_SMALL, max_age_s=0.5, max_ahead_s=0.25, increasing_seq=True),
+    # an ENGAGE is always accepted (see Inbox); a CLEAR must be fresh and in order
+    "caws.estop/1": Policy(_SMALL, max_age_s=1.0, max_ahead_s=0.25, increasing_seq=True),
+    # a goal or reset that has waited somewhere for more than 10 s must not start a drive
+    "caws.goal/1": Policy(_SMALL, max_age_s=10.0, max_ahead_s=1.0, increasing_seq=True),
+    "caws.plan_request/1": Policy(4 * 1024, max_age_s=10.0, max_ahead_s=1.0, increasing_seq=True),
+    "caws.sim_reset/1": Policy(_SMALL, max_age_s=10.0, max_ahead_s=1.0, increasing_seq=True),
+    # state and status: the latest wins anyway; sizes only
+    "caws.pose/1": Policy(_SMALL),
+    "caws.vcu_status/1": Policy(64 * 1024),
+    "caws.follower_status/1": Policy(8 * 1024),
+    "caws.can_signals/1": Policy(16 * 1024),
+    "caws.trajectory/1": Policy(MAX_PAYLOAD),
+}
+#: How many publishers an Inbox remembers the last seq of (least recently heard forgotten first).
+MAX_PUBLISHERS = 64
+
+
+class Rejected(MessageError):
+    """A payload rejected before or beyond schema validation; ``code`` is a short reason.
+
+    Codes: ``too_large``, ``too_deep``, ``not_json``, ``stale``, ``future``, ``replay``,
+    ``error`` (anything unexpected while decoding). Plain :class:`MessageError` is ``schema``.
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def policy(schema: str) -> Policy:
+    """The policy of ``schema`` (an unknown schema gets the global size limit only)."""
+    return POLICIES.get(schema) or Policy(MAX_PAYLOAD)
+
+
+def payload_size(payload: Any) -> int:
+    """Length in bytes of a payload: bytes-like, str (UTF-8 length bound) or zenoh ``ZBytes``.
+
+    ``len(ZBytes)`` reads the buffer's length without copying it (zenoh-python 1.x), so the size
+    check happens before ``to_bytes()`` copies megabytes in a zenoh callback.
+    """
+    if isinstance(payload, memoryview):
+        return payload.nbytes
+    return len(payload)
+
+
 def _reject_constant(token: str) -> Any:
     raise ValueError(f"non-finite number {token} is not valid JSON")
 
 
-def decode(schema: str, payload: bytes | bytearray | memoryview | str) -> dict[str, Any]:
-    """Parse and validate one payload.
+def decode(schema: str, payload: Any) -> dict[str, Any]:
+    """Parse and validate one payload (bytes-like, str or zenoh ``ZBytes``).
 
-    :raises MessageError: not UTF-8, not JSON, not an object, or invalid for ``schema``.
+    The size limit of the schema's :class:`Policy` is checked first, before any copy or parse.
+
+    :raises MessageError: too large (:class:`Rejected` ``too_large``), too deeply nested
+        (``too_deep``), not UTF-8 JSON (``not_json``), not an object, or invalid for ``schema``.
     """
-    if len(payload) > MAX_PAYLOAD:
-        raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    limit = policy(schema).max_bytes
+    size = payload_size(payload)
+    if size > limit:
+        raise Rejected("too_large", f"payload of {size} bytes exceeds the {limit} bytes of {schema}")
     try:
-        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+        if isinstance(payload, str):
+            text = payload
+            if len(text.encode("utf-8")) > limit:
+                raise Rejected("too_large", f"payload exceeds the {limit} bytes of {schema}")
+        else:
+            raw = payload.to_bytes() if hasattr(payload, "to_bytes") else bytes(payload)
+            text = raw.decode("utf-8")
         obj = json.loads(text, parse_constant=_reject_constant)
+    except RecursionError:
+        raise Rejected("too_deep", "payload nests too deeply to parse") from None
     except (UnicodeDecodeError, ValueError) as exc:
-        raise MessageError(f"not a UTF-8 JSON document: {exc}") from None
+        raise Rejected("not_json", f"not a UTF-8 JSON document: {exc}") from None
     return validate(schema, obj)
 
 
@@ -267,17 +363,28 @@ def encode(schema: str, obj: Mapping[str, Any]) -> bytes:
     return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
+def new_src() -> str:
+    """A random 64-bit publisher id (16 hex digits)."""
+    return secrets.token_hex(8)
+
+
 @dataclass
 class Outbox:
-    """Fills ``seq`` and ``stamp`` for one publisher of one schema."""
+    """Fills ``seq``, ``stamp`` and ``src`` for one publisher of one schema.
+
+    ``src`` is random per instance (zenoh-python 1.x leaves ``Sample.source_info`` empty unless the
+    sender sets it, so the payload carries the id): a restarted publisher is a new publisher, and
+    its ``seq`` may start again at 0 without being taken for a replay.
+    """
 
     schema: str
     clock: Callable[[], float] = time.time
     seq: int = 0
+    src: str = field(default_factory=new_src)
 
     def make(self, **fields: Any) -> bytes:
         """Encode the next message of this publisher."""
-        doc = {"seq": self.seq, "stamp": self.clock(), **fields}
+        doc = {"seq": self.seq, "stamp": self.clock(), "src": self.src, **fields}
         payload = encode(self.schema, doc)
         self.seq += 1
         return payload
@@ -288,38 +395,123 @@ class Inbox:
     """Decodes one subscription's payloads, counting rejections and logging once per burst.
 
     Thread-safe (zenoh callbacks run on zenoh's threads). ``burst_s``: a rejection is logged
-    at most once per this many seconds, with the number suppressed since.
+    at most once per this many seconds, with the number suppressed since. ``policy`` defaults to
+    the schema's entry in :data:`POLICIES`; ``wall`` is the clock stamps are compared with and
+    ``clock`` the monotonic one that ages out publishers' seq memory.
+
+    Counters: ``accepted``, ``rejected`` (total), ``reasons`` (short code → count: ``too_large``,
+    ``too_deep``, ``not_json``, ``schema``, ``stale``, ``future``, ``replay``, ``error``) and
+    ``last_reason`` (the full text of the latest rejection).
+
+    Seq memory: the last accepted ``seq`` per publisher is forgotten after ``seq_memory_s`` of
+    silence (default: the stamp window plus 1 s), so an anonymous publisher that restarts from 0
+    is accepted again — a replay of its old messages is stale by then.
     """
 
     schema: str
     name: str = ""
     burst_s: float = 5.0
+    policy: Policy | None = None
+    wall: Callable[[], float] = time.time
+    clock: Callable[[], float] = time.monotonic
+    seq_memory_s: float | None = None
     accepted: int = 0
     rejected: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
+    last_reason: str = ""
     _last_log: float = field(default=-math.inf, repr=False)
     _suppressed: int = field(default=0, repr=False)
+    _seen: OrderedDict[str, tuple[int, float]] = field(default_factory=OrderedDict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
-    def decode(self, payload: bytes | bytearray | memoryview | str) -> dict[str, Any] | None:
-        """The validated message, or None (counted and logged) when it is bad."""
+    def __post_init__(self) -> None:
+        if self.policy is None:
+            self.policy = policy(self.schema)
+        if self.seq_memory_s is None:
+            p = self.policy
+            self.seq_memory_s = (p.max_age_s or 0.0) + (p.max_ahead_s or 0.0) + 1.0
+
+    def decode(self, payload: Any) -> dict[str, Any] | None:
+        """The validated message, or None (counted and logged) when it is bad.
+
+        ``payload``: bytes-like, str or zenoh ``ZBytes`` (its size is checked before a copy).
+        Never raises: any failure while decoding is a counted rejection.
+        """
         try:
             msg = decode(self.schema, payload)
+            self._admit(msg)
         except MessageError as exc:
-            self._reject(str(exc))
+            self._reject(getattr(exc, "code", "schema"), str(exc))
+            return None
+        except RecursionError:
+            self._reject("too_deep", "payload nests too deeply")
+            return None
+        except Exception as exc:  # a decoder must never take its caller's thread down
+            self._reject("error", f"{type(exc).__name__}: {exc}")
             return None
         with self._lock:
             self.accepted += 1
         return msg
 
-    def _reject(self, reason: str) -> None:
+    def decode_sample(self, sample: Any) -> dict[str, Any] | None:
+        """:meth:`decode` of a zenoh sample's payload without copying an oversized one first."""
+        try:
+            payload = sample.payload
+        except Exception as exc:
+            self._reject("error", f"sample without a payload: {exc}")
+            return None
+        return self.decode(payload)
+
+    def _admit(self, msg: dict[str, Any]) -> None:
+        """Apply the stamp window and the seq order; raises :class:`Rejected`."""
+        p = self.policy
+        assert p is not None
+        if self.schema == "caws.estop/1" and msg.get("engage") is True:
+            # Engaging is always safe, even as a replay: never refuse it. Its seq still counts,
+            # so a CLEAR replayed from before it is out of order.
+            self._check_seq(msg, enforce=False)
+            return
+        stamp = msg.get("stamp")
+        if stamp is not None and (p.max_age_s is not None or p.max_ahead_s is not None):
+            now = self.wall()
+            if p.max_age_s is not None and stamp < now - p.max_age_s:
+                raise Rejected("stale", f"stamp {now - stamp:.3f} s old (limit {p.max_age_s:g} s; "
+                                        "are the hosts' clocks synchronised?)")
+            if p.max_ahead_s is not None and stamp > now + p.max_ahead_s:
+                raise Rejected("future", f"stamp {stamp - now:.3f} s ahead of this host's clock "
+                                         f"(limit {p.max_ahead_s:g} s; are the clocks synchronised?)")
+        if p.increasing_seq:
+            self._check_seq(msg, enforce=True)
+
+    def _check_seq(self, msg: dict[str, Any], *, enforce: bool) -> None:
+        seq = msg.get("seq")
+        if not isinstance(seq, int):
+            return
+        src = msg.get("src") or ""
+        now = self.clock()
+        with self._lock:
+            last = self._seen.get(src)
+            if last is not None and now - last[1] > (self.seq_memory_s or 0.0):
+                last = None  # forgotten: anything it could replay is stale by now
+            if last is not None and seq <= last[0]:
+                if enforce:
+                    raise Rejected("replay", f"seq {seq} is not above {last[0]}, the last one from "
+                                             f"publisher {src or '(anonymous)'}")
+                return
+            self._seen[src] = (seq, now)
+            self._seen.move_to_end(src)
+            while len(self._seen) > MAX_PUBLISHERS:
+                self._seen.popitem(last=False)
+
+    def _reject(self, code: str, reason: str) -> None:
         now = time.monotonic()
         with self._lock:
             self.rejected += 1
-            self.reasons[reason.split(":")[0]] += 1
+            self.reasons[code] += 1
+            self.last_reason = reason
             if now - self._last_log < self.burst_s:
                 self._suppressed += 1
                 return
             suppressed, self._suppressed, self._last_log = self._suppressed, 0, now
         more = f" ({suppressed} more suppressed)" if suppressed else ""
-        log.warning("rejected %s message on %s: %s%s", self.schema, self.name or "?", reason, more)
+        log.warning("rejected %s message on %s [%s]: %s%s", self.schema, self.name or "?", code, reason, more)

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from typing import Any
 
 import pytest
+import zenoh
 
 from bridge.errors import MessageError
-from bridge.messages import Inbox, Outbox, decode, encode
+from bridge.messages import MAX_PUBLISHERS, POLICIES, SCHEMAS, Inbox, Outbox, Rejected, decode, encode
 
 
 def _twist(**over: object) -> dict[str, object]:
@@ -115,6 +118,204 @@ def test_inbox_counts_and_survives() -> None:
     inbox = Inbox("caws.body_twist/1", name="test")
     for _ in range(100):
         assert inbox.decode(b"garbage") is None
-    assert inbox.decode(json.dumps(_twist()).encode()) is not None
+    assert inbox.decode(json.dumps(_twist(stamp=time.time())).encode()) is not None
     assert inbox.rejected == 100 and inbox.accepted == 1
-    assert sum(inbox.reasons.values()) == 100
+    assert inbox.reasons == {"not_json": 100}
+    assert "not a UTF-8 JSON" in inbox.last_reason
+
+
+# ---------------------------------------------------------------- sizes, nesting, odd failures
+
+class _Clock:
+    """A settable clock (wall or monotonic) for deterministic freshness tests."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class _NoCopy:
+    """A ZBytes stand-in whose length is huge and whose copy must never be made."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def to_bytes(self) -> bytes:
+        raise AssertionError("the payload was copied before its size was checked")
+
+
+def test_size_limit_per_schema_is_checked_before_copying() -> None:
+    assert POLICIES["caws.body_twist/1"].max_bytes <= 4096  # a twist is ~200 bytes
+    assert POLICIES["caws.trajectory/1"].max_bytes >= 8 * 1024 * 1024  # a trajectory may be MBs
+    inbox = Inbox("caws.body_twist/1")
+    assert inbox.decode(_NoCopy(10 * 1024 * 1024)) is None
+    assert inbox.decode_sample(type("S", (), {"payload": _NoCopy(5000)})()) is None
+    big = b"[" + b"0," * (5 * 1024 * 1024) + b"0]"
+    assert inbox.decode(big) is None
+    assert inbox.reasons == {"too_large": 3} and inbox.accepted == 0
+    with pytest.raises(Rejected, match="exceeds") as info:
+        decode("caws.body_twist/1", "x" * 3000)
+    assert info.value.code == "too_large"
+    # the same size is fine where the schema allows MBs (it fails later, as a schema error)
+    with pytest.raises(MessageError, match="JSON object"):
+        decode("caws.trajectory/1", big)
+
+
+def test_zenoh_zbytes_payloads_are_decoded() -> None:
+    out = Outbox("caws.body_twist/1")
+    zb = zenoh.ZBytes(out.make(vx=0.1, vy=0.0, wz=0.0))
+    inbox = Inbox("caws.body_twist/1")
+    msg = inbox.decode(zb)
+    assert msg is not None and msg["vx"] == 0.1
+    assert inbox.decode(zenoh.ZBytes(b"x" * 5000)) is None and inbox.reasons == {"too_large": 1}
+
+
+def test_deep_nesting_is_a_counted_rejection_not_a_traceback() -> None:
+    deep = b'{"schema":"caws.trajectory/1","ok":true,"knots":' + b"[" * 200_000 + b"]" * 200_000 + b"}"
+    inbox = Inbox("caws.trajectory/1")
+    assert inbox.decode(deep) is None
+    twist_inbox = Inbox("caws.body_twist/1")
+    assert twist_inbox.decode(b"[" * 1020 + b"]" * 1020) is None  # under the size limit, too deep
+    assert inbox.reasons == {"too_deep": 1} and twist_inbox.reasons == {"too_deep": 1}
+
+
+def test_any_decoding_failure_is_counted() -> None:
+    class Broken:
+        def __len__(self) -> int:
+            return 10
+
+        def to_bytes(self) -> bytes:
+            raise RuntimeError("buffer gone")
+
+    inbox = Inbox("caws.body_twist/1")
+    assert inbox.decode(Broken()) is None
+    assert inbox.decode(12345) is None  # not a payload at all
+    assert inbox.decode_sample(object()) is None  # no .payload
+    assert inbox.reasons == {"error": 3}
+
+
+def test_schema_errors_count_as_schema() -> None:
+    inbox = Inbox("caws.body_twist/1")
+    assert inbox.decode(json.dumps(_twist(stamp=time.time(), vx="fast"))) is None
+    assert "vx: must be a number" in inbox.last_reason
+    assert inbox.decode(json.dumps(_twist(stamp=time.time(), src=""))) is None  # empty publisher id
+    assert inbox.decode(json.dumps(_twist(stamp=time.time(), src=7))) is None
+    assert inbox.reasons == {"schema": 3}
+
+
+# ---------------------------------------------------------------- publisher ids, freshness, replay
+
+def test_outbox_stamps_a_random_publisher_id() -> None:
+    a, b = Outbox("caws.body_twist/1"), Outbox("caws.body_twist/1")
+    ma = json.loads(a.make(vx=0.0, vy=0.0, wz=0.0))
+    mb = json.loads(b.make(vx=0.0, vy=0.0, wz=0.0))
+    assert len(ma["src"]) == 16 and int(ma["src"], 16) >= 0
+    assert ma["src"] != mb["src"] and ma["src"] == a.src
+    for schema in POLICIES:  # the id is a valid optional field of every schema
+        assert "src" in SCHEMAS[schema] and not SCHEMAS[schema]["src"].required
+
+
+def _twist_at(stamp: float, seq: int, src: str | None = "aa") -> bytes:
+    doc = _twist(stamp=stamp, seq=seq)
+    if src is not None:
+        doc["src"] = src
+    return json.dumps(doc).encode()
+
+
+def _rig(schema: str = "caws.body_twist/1") -> tuple[Inbox, _Clock, _Clock]:
+    wall, mono = _Clock(1.7e9), _Clock(100.0)
+    return Inbox(schema, wall=wall, clock=mono), wall, mono
+
+
+@pytest.mark.parametrize(
+    ("offset", "code"),
+    [(-3600.0, "stale"), (-0.6, "stale"), (86400.0, "future"), (0.3, "future")],
+)
+def test_twist_outside_the_stamp_window_is_refused(offset: float, code: str) -> None:
+    inbox, wall, _ = _rig()
+    assert inbox.decode(_twist_at(wall.t + offset, 1)) is None
+    assert inbox.reasons == {code: 1}
+
+
+def test_twist_from_1970_is_stale_and_window_edges_pass() -> None:
+    inbox, wall, _ = _rig()
+    assert inbox.decode(_twist_at(1.0, 1)) is None
+    assert inbox.decode(_twist_at(wall.t - 0.45, 2)) is not None
+    assert inbox.decode(_twist_at(wall.t + 0.2, 3)) is not None
+    assert inbox.reasons == {"stale": 1} and inbox.accepted == 2
+
+
+def test_repeated_or_decreasing_seq_is_a_replay_per_publisher() -> None:
+    inbox, wall, _ = _rig()
+    t = wall.t
+    assert inbox.decode(_twist_at(t, 5, "aa")) is not None
+    assert inbox.decode(_twist_at(t, 5, "aa")) is None  # repeated
+    assert inbox.decode(_twist_at(t, 4, "aa")) is None  # decreasing
+    assert inbox.decode(_twist_at(t, 0, "bb")) is not None  # another publisher has its own order
+    assert inbox.decode(_twist_at(t, 6, "aa")) is not None
+    assert inbox.decode(_twist_at(t, 3, None)) is not None  # no src: one anonymous publisher
+    assert inbox.decode(_twist_at(t, 3, None)) is None
+    assert inbox.reasons == {"replay": 3} and inbox.accepted == 4
+
+
+def test_seq_memory_is_forgotten_after_silence_and_bounded() -> None:
+    inbox, wall, mono = _rig()
+    assert inbox.decode(_twist_at(wall.t, 9, None)) is not None
+    mono.t += 0.5
+    assert inbox.decode(_twist_at(wall.t, 0, None)) is None  # still remembered: replay
+    mono.t += 5.0
+    wall.t += 5.0
+    assert inbox.decode(_twist_at(wall.t, 0, None)) is not None  # a restarted anonymous script
+    for i in range(MAX_PUBLISHERS + 10):  # many publishers: the memory stays bounded
+        assert inbox.decode(_twist_at(wall.t, 1, f"p{i}")) is not None
+    assert len(inbox._seen) == MAX_PUBLISHERS
+
+
+def test_estop_engage_always_accepted_clear_must_be_fresh_and_in_order() -> None:
+    inbox, wall, _ = _rig("caws.estop/1")
+
+    def estop(engage: bool, seq: int, stamp: float) -> bytes:
+        return json.dumps({"schema": "caws.estop/1", "seq": seq, "stamp": stamp, "src": "cc",
+                           "engage": engage}).encode()
+
+    assert inbox.decode(estop(True, 10, 1.0)) is not None  # a 1970 ENGAGE: still engages
+    assert inbox.decode(estop(True, 10, wall.t)) is not None  # repeated ENGAGE: still engages
+    assert inbox.decode(estop(False, 11, wall.t - 3600)) is None  # stale CLEAR
+    assert inbox.decode(estop(False, 11, wall.t + 3600)) is None  # future CLEAR
+    assert inbox.decode(estop(False, 9, wall.t)) is None  # CLEAR from before the ENGAGE
+    assert inbox.decode(estop(False, 11, wall.t)) is not None
+    assert inbox.decode(estop(False, 11, wall.t)) is None  # replayed CLEAR
+    assert inbox.reasons == {"stale": 1, "future": 1, "replay": 2}
+
+
+def test_goal_has_a_generous_age_bound_and_state_none() -> None:
+    goal, wall, _ = _rig("caws.goal/1")
+
+    def doc(schema: str, stamp: float, **f: Any) -> str:
+        return json.dumps({"schema": schema, "seq": 0, "stamp": stamp, **f})
+
+    assert goal.decode(doc("caws.goal/1", wall.t - 5.0, x=0, y=0, yaw=0)) is not None
+    assert goal.decode(doc("caws.goal/1", wall.t - 60.0, x=0, y=0, yaw=0)) is None
+    assert goal.reasons == {"stale": 1}
+    pose, wall, _ = _rig("caws.pose/1")
+    for _ in range(2):  # old and repeated poses: the latest wins, no check
+        assert pose.decode(doc("caws.pose/1", 1.0, x=0, y=0, yaw=0, vx=0, vy=0, wz=0)) is not None
+    traj, _, _ = _rig("caws.trajectory/1")
+    assert traj.decode(json.dumps(_traj(stamp=1.0, seq=1))) is not None
+    assert traj.decode(json.dumps(_traj(stamp=1.0, seq=1))) is not None
+
+
+def test_outbox_messages_pass_a_live_inbox() -> None:
+    for schema, fields in {
+        "caws.body_twist/1": {"vx": 0.1, "vy": 0.0, "wz": 0.0},
+        "caws.estop/1": {"engage": False},
+        "caws.goal/1": {"x": 1.0, "y": 0.0, "yaw": 0.0},
+    }.items():
+        out, inbox = Outbox(schema), Inbox(schema)
+        for _ in range(20):
+            assert inbox.decode(out.make(**fields)) is not None, inbox.last_reason
