@@ -108,6 +108,8 @@ EXPECTED_SIGNALS: Mapping[str, frozenset[str]] = MappingProxyType(
                 "FAULT_FB_COUNTER",
                 "FAULT_FB_STALE",
                 "FAULT_CAN_TX",
+                "FAULT_FOREIGN_CMD",
+                "FAULT_FB_MISMATCH",
                 "CMD_AGE",
             }
         ),

@@ -158,13 +158,14 @@ def caws_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
 
 @pytest.fixture
 def caws_stack(
-    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
+    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Callable[..., Stack]]:
     """Factory: ``caws_stack(nodes=("vcu",), can=None, vehicle=None, node_args=None)`` → Stack.
 
     Starts a router and the nodes as real OS processes on the chosen bus and waits until every
     node has declared its liveliness token. Teardown stops all of them, even on failure.
     """
+    from bridge.estop_latch import STATE_DIR_ENV
     from bridge.launch import NODES, LaunchConfig, Launcher
     from bridge.zenoh_session import PORT_ENV
 
@@ -191,6 +192,9 @@ def caws_stack(
         port = free_loopback_port()
         monkeypatch.setenv(PORT_ENV, str(port))
         monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+        # a state dir of its own: the VCU persists its E-stop latch there (a latch engaged by one
+        # test must not hold the next test's robot, nor touch the user's ~/.local/state)
+        monkeypatch.setenv(STATE_DIR_ENV, str(tmp_path_factory.mktemp("caws-state")))
         cfg = LaunchConfig(
             nodes=[NODES[n] for n in nodes], can=can, vehicle=vehicle, robot=robot, zenoh_port=port,
             node_args={k: list(v) for k, v in (node_args or {}).items()}, map=map,

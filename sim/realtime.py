@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -158,12 +159,18 @@ def run_realtime(
     from bridge.zenoh_session import resolve_port
 
     port = resolve_port(zenoh_port)
+    state_dir = tempfile.TemporaryDirectory(prefix="caws-run-state-")
     names = ["sim", "vcu", "follower"] + (["planner"] if goal is not None else [])
     x0, y0, th0 = start_pose
     cfg = LaunchConfig(
         nodes=[NODES[n] for n in names], can=can, vehicle=vehicle_arg or vehicle.source, map=map_path,
         robot=robot, zenoh_port=port, output=output,
-        node_args={"sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))]},
+        node_args={
+            "sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))],
+            # an emulated run of its own: an E-stop latched earlier on this robot name (in the
+            # user's state dir) must not hold it, and its own latch must not outlive it
+            "vcu": ["--state-dir", state_dir.name],
+        },
     )
     checker = LimitChecker(vehicle.source or vehicle.name, time_tolerance_s=bus_time_tolerance_s)
     log_file = open(candump_path, "w", encoding="utf-8") if candump_path else None  # noqa: SIM115
@@ -219,6 +226,7 @@ def run_realtime(
     finally:
         if log_file is not None:
             log_file.close()
+        state_dir.cleanup()
     with rec.lock:
         statuses = list(rec.statuses)
         poses = list(rec.poses)

@@ -9,6 +9,13 @@ from collections.abc import Iterator
 import pytest
 
 
+@pytest.fixture(autouse=True)
+def _own_state_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test gets an empty state dir (the VCU's persisted E-stop latch lives there): a latch
+    one test engages must not hold the next one's robot, nor touch the user's ~/.local/state."""
+    monkeypatch.setenv("CAWS_STATE_DIR", str(tmp_path_factory.mktemp("state")))
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

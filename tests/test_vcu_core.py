@@ -42,6 +42,8 @@ class Rig:
 
     def __init__(self, vehicle: str = "baggage_carrier", **config: object) -> None:
         self.vehicle = load_vehicle(vehicle)
+        # the pipeline tests start at once; the start-up wait for feedback has tests of its own
+        config.setdefault("startup_feedback_wait_s", 0.0)
         self.core = VcuCore(self.vehicle, VcuConfig(**config))  # type: ignore[arg-type]
         self.codec = CanCodec()  # a separate codec: the "other nodes" on the bus
         self.checker = LimitChecker(vehicle)

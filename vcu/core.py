@@ -110,7 +110,9 @@ LOG_BURST_S = 5.0
 #: Keys of :attr:`VcuStatus.limits` (zenoh status); the CAN flag each maps to is in ``_CAN_LIMIT``.
 LIMIT_NAMES = ("steer_angle", "steer_rate", "wheel_speed", "wheel_accel", "yaw_rate", "vy_dropped")
 #: Keys of :attr:`VcuStatus.faults`.
-FAULT_NAMES = ("cmd_invalid", "fb_crc", "fb_counter", "fb_stale", "fb_wheel_fault", "can_tx")
+FAULT_NAMES = (
+    "cmd_invalid", "fb_crc", "fb_counter", "fb_stale", "fb_wheel_fault", "can_tx", "foreign_cmd", "fb_mismatch",
+)
 # CAN has four LIMIT bits: S-AWS's dropped vy is a steering-geometry limit and the yaw-rate limit
 # slows the wheels, so they are reported on the nearest bit rather than hidden from CAN listeners.
 _CAN_LIMIT = {
@@ -125,10 +127,16 @@ _CAN_FAULT = {
     "FAULT_FB_COUNTER": "fb_counter",
     "FAULT_FB_STALE": "fb_stale",
     "FAULT_CAN_TX": "can_tx",
+    "FAULT_FOREIGN_CMD": "foreign_cmd",
+    "FAULT_FB_MISMATCH": "fb_mismatch",
 }
 #: Faults that describe a state (reported as they are now); the others are events since the last
 #: report ("since the last VCU_STATUS", DBC comments).
-STATE_FAULTS = frozenset({"cmd_invalid", "fb_stale", "fb_wheel_fault"})
+STATE_FAULTS = frozenset({"cmd_invalid", "fb_stale", "fb_wheel_fault", "foreign_cmd", "fb_mismatch"})
+#: Faults that latch MODE FAULT until an E-stop CLEAR (a reset an operator gives on purpose): the
+#: bus itself is not trustworthy (:attr:`VcuConfig.foreign_quiet_s`) or a wheel does not do what it
+#: is told (:attr:`VcuConfig.mismatch_time_s`) — neither heals by waiting.
+LATCHED_FAULTS = ("foreign_cmd", "fb_mismatch")
 
 
 class Mode(IntEnum):
@@ -157,6 +165,15 @@ class TwistCommand:
     #: steer only: turn the wheels to this twist's angles (its direction; the magnitude does not
     #: matter) and hold them there at zero wheel speed — pre-steering at rest without scrubbing
     align: bool = False
+    #: s, when the publisher sent it (its ``stamp``) in the core time base; None = ``t``. A twist
+    #: is obeyed only if it was *sent* after the VCU started and after the last E-stop clear or
+    #: fault recovery: one in flight across a restart or a clear must not resume a drive.
+    sent_t: float | None = None
+
+    @property
+    def issued_t(self) -> float:
+        """When the command was issued (``sent_t``, else the receive time)."""
+        return self.t if self.sent_t is None else min(self.sent_t, self.t)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,10 +207,15 @@ class FeedbackInput:
 
     :ivar frames: received frames, oldest first (WHEEL_FB_*, ESTOP; anything else is counted).
     :ivar tx_failed: names of frames returned by the *previous* step that could not be sent.
+    :ivar tx_times: name → when each frame of the previous step actually left (after ``bus.send``
+        returned, core time base). The limits of the next frame count from there, not from the
+        step time: a send that was late must not let the next frame follow it closely with a full
+        period's change (the limits hold between frames *as timed on the bus*).
     """
 
     frames: tuple[RxFrame, ...] = ()
     tx_failed: frozenset[str] = frozenset()
+    tx_times: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,6 +296,20 @@ class VcuConfig:
         filter). Measured in lockstep on 15 car-park pairs (every 7th): slide ratio 5.3e-6 →
         3.6e-7 (C-AWS), 3.7e-6 → 4.5e-7 (S-AWS); a plain first-order lag of τ_d − τ_s in its place
         (an approximation: two lags in series are not one) reached 6.6e-7 and 5.0e-7.
+    :ivar startup_feedback_wait_s: a (re)started VCU sends no wheel frame until every wheel has
+        reported, for at most this long, and then starts from the *measured* angles at zero speed:
+        a VCU restarted mid-crab must not command 0° to wheels standing at 47° (its first frames
+        would swing them while they still roll). After the wait it starts from 0° for the wheels
+        that never reported (none may be there).
+    :ivar mismatch_steer_deg, mismatch_speed_mps, mismatch_time_s: a wheel whose measured angle or
+        speed differs from what the VCU commanded — passed through the vehicle's actuator lags —
+        by more than these tolerances (speed: plus 10 % of the command) for ``mismatch_time_s``
+        without a break latches ``fb_mismatch`` (MODE FAULT until an E-stop clear): the wheel
+        obeys someone else, or cannot do what it is told. With the presets' lags the prediction
+        error of a healthy wheel at the rate and acceleration limits is ≈ 3° and ≈ 0.25 m/s.
+    :ivar foreign_quiet_s: a frame on the VCU's own IDs that it did not send (a second VCU, a
+        spoofer) latches ``foreign_cmd``; an E-stop clear releases it only after this long without
+        one.
     """
 
     period_s: float = DEFAULT_PERIOD_S
@@ -281,6 +317,11 @@ class VcuConfig:
     expect_feedback: bool = True
     bound_factor: float = 2.0
     match_drive_lag: bool = True
+    startup_feedback_wait_s: float = 0.5
+    mismatch_steer_deg: float = 10.0
+    mismatch_speed_mps: float = 0.3
+    mismatch_time_s: float = 0.5
+    foreign_quiet_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0005 <= self.period_s <= 1.0):
@@ -289,6 +330,11 @@ class VcuConfig:
             raise ConfigError(f"command timeout must be > 0 s, got {self.cmd_timeout_s!r}")
         if not (math.isfinite(self.bound_factor) and self.bound_factor >= 1.0):
             raise ConfigError(f"bound factor must be >= 1, got {self.bound_factor!r}")
+        for name in ("startup_feedback_wait_s", "mismatch_steer_deg", "mismatch_speed_mps", "mismatch_time_s",
+                     "foreign_quiet_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"VcuConfig.{name} must be a finite number >= 0, got {value!r}")
 
 
 @dataclass(slots=True)
@@ -321,10 +367,22 @@ class VcuCore:
     :param vehicle: the vehicle (wheels FL, FR, RL, RR; any order in the file).
     :param config: :class:`VcuConfig`.
     :param codec: the DBC codec (default: the shipped DBC). The core sets COUNTER itself.
+    :param estop_latched: start with the E-stop latched (the shell persists the latch: it survives
+        a crash and restart of the VCU until an explicit clear).
+    :param start_t: when the VCU started (core time base; default: the first step's ``t``). Only
+        twists issued after it are obeyed.
     :raises ConfigError: a vehicle the DBC cannot carry.
     """
 
-    def __init__(self, vehicle: Vehicle, config: VcuConfig | None = None, codec: CanCodec | None = None) -> None:
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        config: VcuConfig | None = None,
+        codec: CanCodec | None = None,
+        *,
+        estop_latched: bool = False,
+        start_t: float | None = None,
+    ) -> None:
         self.vehicle = vehicle
         self.config = config or VcuConfig()
         self.codec = codec or CanCodec()
@@ -339,6 +397,16 @@ class VcuCore:
         self._cmd_names = tuple(WHEEL_CMD[w] for w in self._names)
         self._fb_names = tuple(WHEEL_FB[w] for w in self._names)
         self._cmd_index = {n: i for i, n in enumerate(self._cmd_names)}
+        #: IDs only this VCU may send: seeing one that it did not send is a foreign sender
+        self._own_ids = frozenset(self.codec.message_id(n) for n in (*self._cmd_names, VCU_STATUS))
+        self._foreign_last = -math.inf  #: receive time of the last foreign frame
+        self._latched: set[str] = set()  #: LATCHED_FAULTS in force
+        self._started = False  #: a wheel frame was produced (the start-up wait is over)
+        self._start_t = start_t
+        #: per wheel: the commanded angle (deg) and speed (m/s) through the actuator lags
+        self._predicted: list[tuple[float, float]] | None = None
+        self._predicted_t = 0.0
+        self._mismatch_since: list[float | None] = [None] * len(self._names)
         self.receiver = FrameReceiver(self.codec, [*self._fb_names, ESTOP])
         self._estop_id = self.codec.message_id(ESTOP)
         self._counter_mask = 0xF
@@ -352,7 +420,7 @@ class VcuCore:
         self._last_twist: TwistCommand | None = None  # last accepted (valid) twist
         self._cmd_invalid = False
         self._release_t = -math.inf  # twists received at or before this are not obeyed
-        self._estop = False
+        self._estop = bool(estop_latched)
         self._fault = False
         self._t: float | None = None
         self._mode_now = Mode.INIT
@@ -376,6 +444,8 @@ class VcuCore:
                 "tx_failed",
                 "encode_errors",
                 "time_backwards",
+                "foreign_frames",
+                "twists_before_start",
             ),
             0,
         )
@@ -386,6 +456,16 @@ class VcuCore:
     def mode(self) -> Mode:
         """The mode of the last step (INIT before the first)."""
         return self._mode_now
+
+    @property
+    def estop_latched(self) -> bool:
+        """Whether the E-stop is latched now (what the shell persists)."""
+        return self._estop
+
+    @property
+    def latched_faults(self) -> frozenset[str]:
+        """The :data:`LATCHED_FAULTS` in force (released by an E-stop clear)."""
+        return frozenset(self._latched)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -427,8 +507,12 @@ class VcuCore:
             t = self._t
         self._t = t
         self._n["steps"] += 1
+        if self._start_t is None:
+            self._start_t = t
+        elif self._n["steps"] == 1:
+            self._release_t = max(self._release_t, self._start_t)  # only twists issued after our start
 
-        self._commit(feedback.tx_failed)
+        self._commit(feedback.tx_failed, feedback.tx_times)
         step_faults = dict.fromkeys(FAULT_NAMES, False)
         if feedback.tx_failed:
             step_faults["can_tx"] = True
@@ -445,12 +529,16 @@ class VcuCore:
         fb_stale, fb_invalid, wheel_fault = self._feedback_health(t)
         step_faults["fb_stale"] = fb_stale
         step_faults["fb_wheel_fault"] = wheel_fault
-        fault = self.config.expect_feedback and (fb_invalid or wheel_fault)
+        self._check_mismatch(t)
+        for name in LATCHED_FAULTS:
+            step_faults[name] = name in self._latched
+        fault = bool(self._latched) or (self.config.expect_feedback and (fb_invalid or wheel_fault))
         if self._fault and not fault:
             self._release_t = t  # recovered: obey only twists received from now on
             log.info("feedback fault cleared; waiting for a fresh command")
         elif fault and not self._fault:
-            log.warning("feedback fault: stopping (stale=%s invalid=%s wheel=%s)", fb_stale, fb_invalid, wheel_fault)
+            log.warning("fault: stopping (stale=%s invalid=%s wheel=%s latched=%s)", fb_stale, fb_invalid,
+                        wheel_fault, sorted(self._latched))
         self._fault = fault
         mode = self._mode(t)
         self._mode_now = mode
@@ -458,6 +546,7 @@ class VcuCore:
         # ---- targets
         limits = dict.fromkeys(LIMIT_NAMES, False)
         lagged = False  # the angles get the drives' response (plain twists only, not align)
+        may_send = self._start_from_feedback(t)
         last_steer = [s.steer_raw for s in self._sent]
         last_speed = [s.speed_raw for s in self._sent]
         if mode is Mode.ACTIVE:
@@ -526,7 +615,7 @@ class VcuCore:
         # ---- frames
         changed = steer_new != tuple(last_steer) or speed_new != tuple(last_speed)
         frames: list[can.Message] = []
-        if cyclic or changed:
+        if may_send and (cyclic or changed):
             frames.extend(self._encode_wheels(steer_new, speed_new, enable, t, step_faults))
             self._wheels_out = self._wheel_outputs(steer_new, speed_new, enable)
         for k, v in limits.items():
@@ -582,12 +671,26 @@ class VcuCore:
             if not self._estop:
                 log.warning("E-stop engaged (%s)", req.source)
             self._estop = True
-        else:
-            self._n["estop_cleared"] += 1
-            if self._estop:
-                log.warning("E-stop cleared (%s); waiting for a fresh command", req.source)
-                self._estop = False
-                self._release_t = req.t
+            return
+        self._n["estop_cleared"] += 1
+        released = False
+        if self._estop:
+            log.warning("E-stop cleared (%s); waiting for a fresh command", req.source)
+            self._estop = False
+            released = True
+        if self._latched:  # the clear is also the operator's fault reset
+            if "foreign_cmd" in self._latched and req.t - self._foreign_last < self.config.foreign_quiet_s:
+                log.warning("clear (%s): a foreign sender was on the VCU's IDs %.2f s ago; fault kept",
+                            req.source, req.t - self._foreign_last)
+                self._latched.discard("fb_mismatch")
+            else:
+                log.warning("clear (%s): latched faults %s reset; waiting for a fresh command",
+                            req.source, sorted(self._latched))
+                self._latched.clear()
+                self._mismatch_since = [None] * len(self._names)
+            released = True
+        if released:
+            self._release_t = req.t
 
     def _receive_frames(self, frames: tuple[RxFrame, ...], faults: dict[str, bool]) -> list[EstopRequest]:
         """Check every frame; bad ones are counted and dropped. Returns the E-stop requests.
@@ -602,6 +705,10 @@ class VcuCore:
         estops: list[EstopRequest] = []
         estop_id = self._estop_id
         for rx in frames:
+            if rx.msg.arbitration_id in self._own_ids and not rx.msg.is_extended_id:
+                if rx.msg.is_rx:  # python-can marks a copy of our own send is_rx=False
+                    self._foreign(rx, faults)
+                continue
             live = rx.msg.arbitration_id == estop_id and not self.receiver.stale(ESTOP, rx.t)
             try:
                 frame = self.receiver.receive(rx.msg, rx.t)
@@ -628,6 +735,79 @@ class VcuCore:
             else:
                 self._n["estop_ignored"] += 1  # NONE is invalid by the DBC; a lone CLEAR, see above
         return estops
+
+    def _foreign(self, rx: RxFrame, faults: dict[str, bool]) -> None:
+        """A frame on our own IDs that we did not send: a second VCU or a spoofer. Like a production
+        safety layer's relay-malfunction check, the bus is then not ours alone: latch a FAULT (the
+        wheel modules may be obeying the other sender)."""
+        self._n["foreign_frames"] += 1
+        self._foreign_last = rx.t
+        faults["foreign_cmd"] = True
+        if "foreign_cmd" not in self._latched:
+            name = self.codec.message_name(rx.msg.arbitration_id)
+            log.error("foreign sender: a %s frame this VCU did not send (a second VCU or a spoofer on the bus); "
+                      "FAULT until the bus is quiet for %g s and an E-stop clear", name, self.config.foreign_quiet_s)
+            self._latched.add("foreign_cmd")
+
+    def _start_from_feedback(self, t: float) -> bool:
+        """Whether wheel frames may go out. Before the first one: wait (at most
+        :attr:`VcuConfig.startup_feedback_wait_s`) for every wheel's feedback, then start from the
+        measured angles at zero speed — a restarted VCU takes over from where the wheels are."""
+        if self._started:
+            return True
+        measured = self._measured_steer(t, tuple(s.steer_raw for s in self._sent))
+        heard = all(self.receiver.valid(n, t) for n in self._fb_names)
+        waited = self._start_t is not None and t - self._start_t >= self.config.startup_feedback_wait_s
+        if self.config.expect_feedback and not heard and not waited:
+            return False
+        for i, raw in enumerate(measured):
+            self._sent[i].steer_raw = raw
+        self._steer_filter = None
+        self._targets_memo = None
+        self._started = True
+        if heard:
+            log.info("starting from the measured wheel angles %s (deg)",
+                     [round(r * self.limits.angle_res_deg, 2) for r in measured])
+        else:
+            log.info("starting without feedback from %s", [n for n in self._fb_names if not self.receiver.valid(n, t)])
+        return True
+
+    def _check_mismatch(self, t: float) -> None:
+        """Latch ``fb_mismatch`` when a wheel's valid feedback disagrees with its lagged command."""
+        if not (self.config.expect_feedback and self._started):
+            return
+        res_a, res_s = self.limits.angle_res_deg, self.limits.speed_res
+        cmd = [(s.steer_raw * res_a, s.speed_raw * res_s) for s in self._sent]
+        if self._predicted is None:
+            self._predicted, self._predicted_t = cmd, t
+            return
+        dt = max(0.0, t - self._predicted_t)
+        self._predicted_t = t
+        ka = 1.0 - math.exp(-dt / max(self.vehicle.steer_time_constant, 1e-6))
+        ks = 1.0 - math.exp(-dt / max(self.vehicle.drive_time_constant, 1e-6))
+        self._predicted = [(pa + (ca - pa) * ka, ps + (cs - ps) * ks)
+                           for (pa, ps), (ca, cs) in zip(self._predicted, cmd, strict=True)]
+        cfg = self.config
+        for i, name in enumerate(self._fb_names):
+            if not self.receiver.valid(name, t):
+                self._mismatch_since[i] = None
+                continue
+            latest = self.receiver.latest(name)
+            assert latest is not None
+            pa, ps = self._predicted[i]
+            bad = (abs(float(latest["STEER_ANGLE"]) - pa) > cfg.mismatch_steer_deg
+                   or abs(float(latest["WHEEL_SPEED"]) - ps) > cfg.mismatch_speed_mps + 0.1 * abs(ps))
+            if not bad:
+                self._mismatch_since[i] = None
+                continue
+            since = self._mismatch_since[i]
+            if since is None:
+                self._mismatch_since[i] = t
+            elif t - since >= cfg.mismatch_time_s and "fb_mismatch" not in self._latched:
+                log.error("wheel %s does not follow its commands for %.2f s (measured %.1f deg %.3f m/s, "
+                          "expected %.1f deg %.3f m/s): FAULT until an E-stop clear", self._names[i], t - since,
+                          float(latest["STEER_ANGLE"]), float(latest["WHEEL_SPEED"]), pa, ps)
+                self._latched.add("fb_mismatch")
 
     def _feedback_health(self, t: float) -> tuple[bool, bool, bool]:
         """(stale, invalid, stopping wheel fault) over the wheels whose feedback was ever seen.
@@ -689,7 +869,7 @@ class VcuCore:
         if self._fault:
             return Mode.FAULT
         tw = self._last_twist
-        if tw is None or tw.t <= self._release_t:
+        if tw is None or tw.issued_t <= self._release_t:
             return Mode.INIT
         if t - tw.t > self.config.cmd_timeout_s:
             return Mode.TIMEOUT
@@ -706,14 +886,18 @@ class VcuCore:
 
     # ---- transmit bookkeeping --------------------------------------------------------------
 
-    def _commit(self, failed: frozenset[str]) -> None:
-        """Make the last step's frames the reference, except those that failed to send."""
+    def _commit(self, failed: frozenset[str], tx_times: Mapping[str, float]) -> None:
+        """Make the last step's frames the reference, except those that failed to send; each sent
+        frame counts from when it actually left (``tx_times``), if later than its step."""
         pending = self._pending
         for i, state in pending.wheels.items():
             name = self._cmd_names[i]
             if name in failed:
                 self._n["tx_failed"] += 1
             else:
+                sent_at = tx_times.get(name)
+                if sent_at is not None and state.t is not None and sent_at > state.t:
+                    state.t = sent_at
                 self._sent[i] = state
         if pending.status_counter is not None:
             if VCU_STATUS in failed:

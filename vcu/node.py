@@ -50,6 +50,7 @@ from vcu.core import (
     VcuConfig,
     VcuCore,
 )
+from bridge.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--status-rate", type=float, default=DEFAULT_STATUS_RATE_HZ,
                         help=f"rate of caws/<robot>/vcu/status in Hz (default {DEFAULT_STATUS_RATE_HZ:g}), "
                              "plus one on every mode change")
+    parser.add_argument("--state-dir", default=None, metavar="DIR",
+                        help=f"where the E-stop latch is kept across restarts (default ${STATE_DIR_ENV}, "
+                             "else $XDG_STATE_HOME/caws or ~/.local/state/caws)")
 
 
 def _drain(q: deque[Any]) -> tuple[Any, ...]:
@@ -145,6 +149,8 @@ class VcuNode:
     :param event_frames: see the module docstring.
     :param status_rate_hz: zenoh status rate.
     :param clock: monotonic clock (s).
+    :param latch: where the E-stop latch is persisted (None: not persisted, e.g. in tests of the shell).
+    :param wall_clock: the wall clock the publishers' ``stamp`` is on.
     """
 
     def __init__(
@@ -157,6 +163,8 @@ class VcuNode:
         event_frames: bool = False,
         status_rate_hz: float = DEFAULT_STATUS_RATE_HZ,
         clock: Callable[[], float] = time.monotonic,
+        latch: LatchStore | None = None,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         if not (math.isfinite(status_rate_hz) and status_rate_hz > 0):
             raise ConfigError(f"--status-rate must be > 0 Hz, got {status_rate_hz!r}")
@@ -166,6 +174,10 @@ class VcuNode:
         self.keys = keys
         self.event_frames = event_frames
         self.clock = clock
+        self.wall_clock = wall_clock
+        self.latch = latch
+        self._latched = core.estop_latched
+        self._tx_times: dict[str, float] = {}
         self.counters = ShellCounters()
         self._status_every = max(1, round(1.0 / (status_rate_hz * core.config.period_s)))
         self._twists: deque[TwistCommand] = deque()
@@ -203,7 +215,8 @@ class VcuNode:
         msg = self._twist_inbox.decode(sample.payload.to_bytes())
         if msg is None:
             return
-        twist = TwistCommand(msg["vx"], msg["vy"], msg["wz"], t, bool(msg.get("align", False)))
+        sent_t = t - max(0.0, self.wall_clock() - float(msg["stamp"]))  # its stamp on our clock
+        twist = TwistCommand(msg["vx"], msg["vy"], msg["wz"], t, bool(msg.get("align", False)), sent_t)
         self._push(self._twists, twist)
         values = (twist.vx, twist.vy, twist.wz, twist.align)
         if self.event_frames and values != self._last_values:  # a follower republishing: no event
@@ -325,11 +338,16 @@ class VcuNode:
     def cycle(self, cyclic: bool = True) -> StepOutput:
         """One step: drain inputs, run the core, send its frames, publish the status if due."""
         command = CommandInput(twists=_drain(self._twists), estops=_drain(self._estops))
-        feedback = FeedbackInput(frames=_drain(self._frames), tx_failed=self._tx_failed)
+        feedback = FeedbackInput(frames=_drain(self._frames), tx_failed=self._tx_failed, tx_times=self._tx_times)
         t = self.clock()  # after draining: every input's receive time is <= t
         out = self.core.step(command, feedback, t, cyclic=cyclic)
         self.last_output = out
+        if self.core.estop_latched != self._latched:
+            self._latched = self.core.estop_latched
+            if self.latch is not None:
+                self.latch.set(self._latched, f"mode {out.status.mode.name}")
         failed = []
+        tx_times: dict[str, float] = {}
         for msg in out.frames:
             try:
                 self.bus.send(msg, timeout=SEND_TIMEOUT_S)
@@ -341,7 +359,11 @@ class VcuNode:
                                     self.counters.tx_errors)
             else:
                 self.counters.tx_frames += 1
+                name = self.core.codec.message_name(msg.arbitration_id)
+                if name is not None:
+                    tx_times[name] = self.clock()  # the next frame's limits count from here
         self._tx_failed = frozenset(failed)
+        self._tx_times = tx_times
         if cyclic:
             self.counters.cycles += 1
         else:
@@ -438,7 +460,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--rate must be in 1..1000 Hz, got {args.rate!r}")
     vehicle = load_vehicle(args.vehicle)
     config = VcuConfig(period_s=1.0 / args.rate, cmd_timeout_s=args.timeout, expect_feedback=not args.no_feedback)
-    core = VcuCore(vehicle, config)
+    latch = LatchStore(latch_path(keys.robot, args.state_dir))
+    core = VcuCore(vehicle, config, estop_latched=latch.load(), start_t=time.monotonic())
     spec = args.can or DEFAULT_SPEC
     stop = stop_event()
     bus_kwargs: dict[str, Any] = {}
@@ -446,7 +469,8 @@ def run(args: argparse.Namespace) -> int:
         bus_kwargs = {"robot": keys.robot, "zenoh_port": args.zenoh_port}
     with open_session(args.zenoh_port) as session:
         bus = open_bus(spec, **bus_kwargs)
-        node = VcuNode(core, session, bus, keys, event_frames=args.event_frames, status_rate_hz=args.status_rate)
+        node = VcuNode(core, session, bus, keys, event_frames=args.event_frames, status_rate_hz=args.status_rate,
+                       latch=latch)
         token = None
         try:
             node.start()
@@ -468,6 +492,7 @@ def run(args: argparse.Namespace) -> int:
                     log.debug("undeclare token: %s", exc)
             bus.shutdown()
             node.join_reader()
+            latch.close()
             c = node.counters
             log.info("stopped after %d cycles (%d overruns, %d tx errors)", c.cycles, c.overruns, c.tx_errors)
     return 0
