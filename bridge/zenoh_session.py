@@ -2,8 +2,15 @@
 
 Every process of the stack is a zenoh *client* of the stack's own router on
 ``tcp/127.0.0.1:<port>`` (default 7447) with multicast scouting off, so nothing is ever sent
-beyond loopback. A standard ``ZENOH_CONFIG`` file, when set, replaces these defaults entirely
-(multi-host deployments, TLS, access control are the user's choice then).
+beyond loopback. A standard ``ZENOH_CONFIG`` file, when set, is merged *over* these hardened
+defaults: only the keys the file sets (those that differ from zenoh's own defaults) change, so a
+minimal file cannot silently bring back zenoh's ``tcp/[::]:7447`` listener or multicast scouting.
+A file that explicitly opens the stack up — a listen endpoint off loopback, multicast scouting on
+— is refused with one line. ``CAWS_ZENOH_OPEN=1`` is the explicit opt-out: the file then replaces
+the defaults as it stands (zenoh's own defaults fill the rest, as for any zenoh program), for
+multi-host deployments; TLS and access control are the user's choice then. (A key set to exactly
+zenoh's default value cannot be told from an unset one; without the opt-out it keeps the
+hardened value, the safe direction.)
 
 Zenoh sessions are not fork-safe: open them only in processes started with ``subprocess`` or the
 ``spawn`` start method, and always close them (``with open_session() as s:``).
@@ -28,7 +35,10 @@ DEFAULT_PORT = 7447
 PORT_ENV = "CAWS_ZENOH_PORT"
 #: Standard zenoh environment variable naming a config file that overrides the defaults.
 CONFIG_ENV = "ZENOH_CONFIG"
+#: Set to 1 to let a ZENOH_CONFIG file listen beyond loopback or turn multicast scouting on.
+OPEN_ENV = "CAWS_ZENOH_OPEN"
 LOOPBACK = "127.0.0.1"
+_LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 
 def resolve_port(port: int | None = None) -> int:
@@ -65,43 +75,173 @@ def _loopback_only(cfg: zenoh.Config) -> None:
     _insert(cfg, "plugins_loading/enabled", False)
 
 
-def _from_env_file() -> zenoh.Config | None:
-    path = os.environ.get(CONFIG_ENV)
-    if not path:
-        return None
+def _leaf_diff(user: Any, base: Any, path: str = "") -> list[tuple[str, Any]]:
+    """``(path, value)`` of every leaf where ``user`` differs from ``base`` (lists are leaves)."""
+    if isinstance(user, dict) and isinstance(base, dict):
+        out: list[tuple[str, Any]] = []
+        for key, value in user.items():
+            out += _leaf_diff(value, base.get(key), f"{path}/{key}" if path else key)
+        return out
+    if user == base or user is None:
+        return []
+    return [(path, user)]
+
+
+def _endpoint_host(ep: str) -> str:
+    """``tcp/127.0.0.1:7447#x`` → ``127.0.0.1``; ``tcp/[::1]:1`` → ``::1``; ``unixsock-stream/p`` → ``""``."""
+    locator = ep.split("#", 1)[0].split("?", 1)[0]
+    proto, _, address = locator.partition("/")
+    if proto.startswith("unixsock") or proto == "vsock":
+        return ""  # local by construction
+    return address.rsplit(":", 1)[0].strip("[]")
+
+
+def _all_endpoints(value: Any) -> list[str]:
+    """Endpoints of a list or of a per-mode dict ``{router: [...], peer: [...]}``."""
+    if isinstance(value, dict):
+        return [e for v in value.values() for e in (v or []) if isinstance(e, str)]
+    return [e for e in (value or []) if isinstance(e, str)]
+
+
+def _user_settings(path: str) -> list[tuple[str, Any]]:
+    """The keys a ``ZENOH_CONFIG`` file sets: its effective config minus zenoh's defaults."""
     try:
-        log.info("zenoh config from %s=%s (overrides the stack's loopback defaults)", CONFIG_ENV, path)
-        return zenoh.Config.from_file(path)
+        user = zenoh.Config.from_file(path)
     except Exception as exc:  # zenoh raises ZError with the parser's message
         raise ConfigError(f"cannot load zenoh config: {exc}", source=path, field=CONFIG_ENV) from None
+    return _leaf_diff(json.loads(str(user)), json.loads(str(zenoh.Config())))
+
+
+def _check_opening(path: str, settings: list[tuple[str, Any]]) -> None:
+    """Refuse settings that leave loopback (the caller handles ``CAWS_ZENOH_OPEN=1``)."""
+    for key, value in settings:
+        if key == "scouting/multicast/enabled" and value is True:
+            raise ConfigError(
+                f"it turns multicast scouting on, which announces this host on the LAN; "
+                f"remove it or set {OPEN_ENV}=1 to allow it", source=path, field=CONFIG_ENV,
+            )
+        if key.startswith("listen/endpoints"):
+            off = [e for e in _all_endpoints(value) if _endpoint_host(e) not in ("", *_LOOPBACK_HOSTS)]
+            if off:
+                raise ConfigError(
+                    f"it listens beyond loopback ({', '.join(off)}); use tcp/127.0.0.1:<port> or "
+                    f"set {OPEN_ENV}=1 to allow it", source=path, field=CONFIG_ENV,
+                )
+
+
+def _merge_env_file(cfg: zenoh.Config, *, router: bool, own_endpoint: str) -> zenoh.Config:
+    """Apply the keys of ``$ZENOH_CONFIG`` (if set) over the hardened ``cfg``."""
+    path = os.environ.get(CONFIG_ENV)
+    if not path:
+        return cfg
+    if os.environ.get(OPEN_ENV, "") == "1":
+        log.warning("zenoh config: %s=%s replaces the loopback defaults (%s=1)", CONFIG_ENV, path, OPEN_ENV)
+        try:
+            user = zenoh.Config.from_file(path)
+        except Exception as exc:
+            raise ConfigError(f"cannot load zenoh config: {exc}", source=path, field=CONFIG_ENV) from None
+        if router:
+            _insert(user, "mode", "router")
+        return user
+    settings = _user_settings(path)
+    _check_opening(path, settings)
+    applied = []
+    for key, value in settings:
+        if router and key == "mode":
+            continue  # hosting the router means router mode
+        if router and key.startswith("connect/endpoints"):
+            # a client file names the stack's router: the router must not dial itself
+            value = [e for e in _all_endpoints(value) if e != own_endpoint]
+        try:
+            _insert(cfg, key, value)
+        except Exception as exc:
+            raise ConfigError(f"cannot apply {key}={value!r}: {exc}", source=path, field=CONFIG_ENV) from None
+        applied.append(key)
+    log.info("zenoh config: %s=%s merged over the loopback defaults (%s)", CONFIG_ENV, path,
+             ", ".join(applied) or "nothing changed")
+    return cfg
 
 
 def client_config(port: int | None = None) -> zenoh.Config:
-    """Config of a stack process: client of the router on ``tcp/127.0.0.1:<port>``."""
-    cfg = _from_env_file()
-    if cfg is not None:
-        return cfg
+    """Config of a stack process: client of the router on ``tcp/127.0.0.1:<port>``.
+
+    :raises ConfigError: a bad port, or a ``ZENOH_CONFIG`` file that cannot be loaded or opens
+        the stack beyond loopback without ``CAWS_ZENOH_OPEN=1``.
+    """
     cfg = zenoh.Config()
     _insert(cfg, "mode", "client")
     _insert(cfg, "connect/endpoints", [endpoint(port)])
     # A client listens nowhere; the default would bind tcp/[::]:0 on every interface.
     _insert(cfg, "listen/endpoints", [])
     _loopback_only(cfg)
-    return cfg
+    return _merge_env_file(cfg, router=False, own_endpoint=endpoint(port))
 
 
 def router_config(port: int | None = None) -> zenoh.Config:
-    """Config of the stack's router: listens on ``tcp/127.0.0.1:<port>`` only."""
-    cfg = _from_env_file()
-    if cfg is not None:
-        _insert(cfg, "mode", "router")
-        return cfg
+    """Config of the stack's router: listens on ``tcp/127.0.0.1:<port>`` only (see :func:`client_config`)."""
     cfg = zenoh.Config()
     _insert(cfg, "mode", "router")
     _insert(cfg, "listen/endpoints", [endpoint(port)])
     _insert(cfg, "connect/endpoints", [])
     _loopback_only(cfg)
-    return cfg
+    return _merge_env_file(cfg, router=True, own_endpoint=endpoint(port))
+
+
+def listen_endpoints(cfg: zenoh.Config) -> list[str]:
+    """The endpoints a config makes a router listen on (read back from the effective config)."""
+    eff = effective_config(cfg)
+    eps = eff.get("listen", {}).get("endpoints")
+    if isinstance(eps, dict):
+        mode = eff.get("mode") or "peer"
+        return list(eps.get(mode) or [])
+    return list(eps or [])
+
+
+def parse_proc_listeners(table: str, inodes: set[str], v6: bool = False) -> list[str]:
+    """``tcp/<host>:<port>`` of the LISTEN sockets in a /proc/net/tcp{,6} text owned by ``inodes``."""
+    import ipaddress
+
+    out = []
+    for line in table.splitlines()[1:]:
+        f = line.split()
+        if len(f) <= 9 or f[3] != "0A" or f[9] not in inodes:
+            continue
+        host_hex, port_hex = f[1].split(":")
+        raw = bytes.fromhex(host_hex)
+        if v6:
+            words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
+            host = f"[{ipaddress.IPv6Address(b''.join(words))}]"
+        else:
+            host = str(ipaddress.IPv4Address(raw[::-1]))
+        out.append(f"tcp/{host}:{int(port_hex, 16)}")
+    return out
+
+
+def bound_tcp_listeners() -> list[str] | None:
+    """The TCP sockets this process listens on, read from the kernel (None where /proc is absent).
+
+    Why: what a router really bound is the kernel's word, not the config's (a merged or
+    mistaken config would otherwise be reported as what it was meant to be).
+    """
+    try:
+        inodes = set()
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                target = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+        found: list[str] = []
+        for name, v6 in (("tcp", False), ("tcp6", True)):
+            try:
+                with open(f"/proc/self/net/{name}", encoding="ascii") as fh:
+                    found += parse_proc_listeners(fh.read(), inodes, v6)
+            except FileNotFoundError:
+                continue
+        return found
+    except OSError:
+        return None
 
 
 def effective_config(cfg: zenoh.Config) -> dict[str, Any]:
@@ -145,8 +285,9 @@ def host_router(port: int | None = None) -> zenoh.Session:
     :raises ConfigError: the port is taken or cannot be bound.
     """
     _init_zenoh_logging()
+    cfg = router_config(port)
     try:
-        return zenoh.open(router_config(port))
+        return zenoh.open(cfg)
     except Exception as exc:
         raise ConfigError(
             f"cannot host the zenoh router on {endpoint(port)} ({exc}); is another stack running? "

@@ -210,3 +210,101 @@ def test_live_sessions_use_loopback_sockets_only(router_port: int) -> None:
         assert not ipaddress.ip_address(local_host).is_multicast, f"multicast socket: {s}"
         assert s.table in ("tcp", "udp") or local_host == "::ffff:127.0.0.1", f"IPv6 socket: {s}"
     assert not [s for s in sockets if s.table.startswith("udp")], "zenoh opened a UDP socket (scouting?)"
+
+
+# -- a ZENOH_CONFIG file is merged over the hardened defaults (issue 10, item 11) -------------
+
+MINIMAL_CLIENT = '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:%d"] } }'
+
+
+def test_minimal_zenoh_config_keeps_the_loopback_hardening(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "minimal.json5"
+    path.write_text(MINIMAL_CLIENT % 7447)
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    monkeypatch.delenv("CAWS_ZENOH_OPEN", raising=False)
+    router = effective_config(router_config(7447))
+    assert router["mode"] == "router"
+    assert _endpoints(router["listen"]) == ["tcp/127.0.0.1:7447"]  # not zenoh's tcp/[::]:7447
+    assert _endpoints(router["connect"]) == []  # the router does not dial itself
+    assert router["scouting"]["gossip"]["enabled"] is False
+    _assert_loopback_only(router)
+    client = effective_config(client_config(7447))
+    assert client["mode"] == "client" and _endpoints(client["listen"]) == []
+    _assert_loopback_only(client)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{ listen: { endpoints: ["tcp/0.0.0.0:7447"] } }',
+        '{ listen: { endpoints: { router: ["tcp/192.168.1.5:7447"] } } }',
+        "{ scouting: { multicast: { enabled: true } } }",
+    ],
+)
+def test_opening_up_needs_the_explicit_opt_out(
+    text: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "open.json5"
+    path.write_text(text)
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    monkeypatch.delenv("CAWS_ZENOH_OPEN", raising=False)
+    with pytest.raises(ConfigError, match="CAWS_ZENOH_OPEN=1") as info:
+        router_config(7447)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+    monkeypatch.setenv("CAWS_ZENOH_OPEN", "1")
+    cfg = effective_config(router_config(7447))
+    opened = cfg["scouting"]["multicast"]["enabled"] is True or any(
+        _host(e) != LOOPBACK for e in _endpoints(cfg["listen"])
+    )
+    assert opened  # with the opt-out the file's choice is applied
+
+
+def test_restating_zenohs_default_listener_keeps_loopback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # equal to zenoh's default, so indistinguishable from unset: the safe, hardened value stays
+    path = tmp_path / "default.json5"
+    path.write_text('{ listen: { endpoints: { router: ["tcp/[::]:7447"] } } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    monkeypatch.delenv("CAWS_ZENOH_OPEN", raising=False)
+    assert _endpoints(effective_config(router_config(7447))["listen"]) == ["tcp/127.0.0.1:7447"]
+
+
+def test_user_keys_beyond_the_hardening_are_applied(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "tuned.json5"
+    path.write_text('{ queries_default_timeout: 1234, adminspace: { enabled: true } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    cfg = effective_config(client_config(7447))
+    assert cfg["queries_default_timeout"] == 1234 and cfg["adminspace"]["enabled"] is True
+    assert _endpoints(cfg["connect"]) == ["tcp/127.0.0.1:7447"]
+    _assert_loopback_only(cfg)
+
+
+def test_proc_listener_parser() -> None:
+    from bridge.zenoh_session import parse_proc_listeners
+
+    table = (
+        "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode\n"
+        "   0: 0100007F:1D17 00000000:0000 0A 00000000:00000000 00:00000000 00000000     0        0 111\n"
+        "   1: 00000000:1D17 00000000:0000 0A 00000000:00000000 00:00000000 00000000     0        0 222\n"
+        "   2: 0100007F:1D18 0100007F:9C40 01 00000000:00000000 00:00000000 00000000     0        0 111\n"
+    )
+    assert parse_proc_listeners(table, {"111"}) == ["tcp/127.0.0.1:7447"]
+    assert parse_proc_listeners(table, {"111", "222"}) == ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447"]
+
+
+@pytest.mark.integration
+def test_router_with_a_minimal_zenoh_config_binds_loopback_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bridge.pytest_plugin import free_loopback_port
+    from bridge.zenoh_session import bound_tcp_listeners, host_router
+
+    port = free_loopback_port()
+    path = tmp_path / "minimal.json5"
+    path.write_text(MINIMAL_CLIENT % port)
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    with host_router(port), open_session(port) as session:
+        session.put("caws/robot0/test/ping", b"x")
+        assert bound_tcp_listeners() == [f"tcp/127.0.0.1:{port}"]
+        sockets = own_inet_sockets()
+    assert not [s for s in sockets if s.table.startswith("udp")], "multicast scouting came back"
+    assert [s.local for s in sockets if s.state == "LISTEN"] == [(LOOPBACK, port)]
