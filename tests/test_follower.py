@@ -12,10 +12,15 @@ import pytest
 from bridge.kinematics import wheel_states, wheel_velocity
 from bridge.vehicle import load_vehicle
 from planner.follower import FollowerCore, FollowerParams, PoseSample
-from planner.mpc import MpcSolution
+from planner.mpc import MpcParams, MpcSolution
 from planner.path import Trajectory
 
 V = load_vehicle("baggage_carrier")
+#: The follower's parameters in these tests: IPOPT's wall-time limit far beyond any solve, so a real
+#: solve is bounded by its iteration limit alone and never ends "late" or "Maximum_WallTime_Exceeded"
+#: because the machine is loaded (a default-params test once failed that way on 2 busy cores). Late
+#: and failed solves are injected with :func:`patch_solve` instead.
+P = FollowerParams(mpc=MpcParams(max_wall_s=60.0))
 
 
 def crab_arc_trajectory(duration: float = 5.0, heading: float = 0.5, dt: float = 0.05) -> Trajectory:
@@ -64,7 +69,7 @@ def run_ideal(core: FollowerCore, traj: Trajectory, start: tuple[float, float, f
 
 def test_tracks_by_time_and_arrives() -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
     outs, st = run_ideal(core, traj, (0.0, 0.0, 0.0))
     assert outs[-1].state == "arrived"
     errs = [o.tracking_error_m for o in outs if o.tracking_error_m is not None]
@@ -83,7 +88,7 @@ def test_tracks_by_time_and_arrives() -> None:
 
 def test_recovers_from_a_perturbed_start() -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
     outs, _ = run_ideal(core, traj, (0.3, -0.25, 0.1))
     assert outs[-1].state == "arrived"
     errs = [o.tracking_error_m for o in outs if o.tracking_error_m is not None]
@@ -106,7 +111,7 @@ def patch_solve(monkeypatch: pytest.MonkeyPatch, core: FollowerCore,
 
 def test_missed_deadline_uses_the_shifted_plan(monkeypatch: pytest.MonkeyPatch) -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
 
     def slow_every_third(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
         sol = solve()
@@ -127,7 +132,7 @@ def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytes
     at rest, so the follower holds it — repeating the start's align command, so the wheels keep
     turning to the first move's angles — and tries again next period."""
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
 
     def first_two_late(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
         if n <= 2:  # out of time: nothing stored to shift
@@ -149,7 +154,7 @@ def test_a_late_first_solve_at_rest_holds_the_robot_then_goes(monkeypatch: pytes
 
 def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
 
     def failing_after_ten(n: int, solve: Callable[[], MpcSolution]) -> MpcSolution:
         sol = solve()
@@ -164,7 +169,7 @@ def test_repeated_failures_stop_the_robot(monkeypatch: pytest.MonkeyPatch) -> No
 
 def test_pose_stream_stops_means_stop() -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V, FollowerParams())
+    core = FollowerCore(V, P)
     outs, _ = run_ideal(core, traj, (0.0, 0.0, 0.0), pose_until=1.5)
     assert outs[-1].state == "failed" and "pose" in outs[-1].reason
     assert outs[-1].twist == (0.0, 0.0, 0.0)
@@ -174,7 +179,7 @@ def test_pose_stream_stops_means_stop() -> None:
 
 def test_leaving_the_tube_stops() -> None:
     traj = crab_arc_trajectory()
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
     core.start(traj, 0.0)
     out = core.step(0.0, PoseSample(3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
     assert out.state == "failed" and "tube" in out.reason and out.twist == (0.0, 0.0, 0.0)
@@ -184,7 +189,7 @@ def test_waits_briefly_for_the_first_pose_then_stops() -> None:
     """A trajectory that arrives just before the first pose is not a failure (the real-time test
     once failed that way); no pose within the pose timeout is."""
     traj = crab_arc_trajectory()
-    p = FollowerParams()
+    p = P
     core = FollowerCore(V, p)
     core.start(traj, 10.0)
     early = core.step(10.0 + 0.5 * p.pose_timeout_s, None)
@@ -198,7 +203,7 @@ def test_waits_briefly_for_the_first_pose_then_stops() -> None:
 
 
 def test_idle_without_trajectory() -> None:
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
     out = core.step(0.0, PoseSample(0, 0, 0, 0, 0, 0, 0.0))
     assert out.state == "idle" and out.twist is None
 
@@ -217,7 +222,7 @@ def test_wheels_are_turned_before_a_move_from_rest() -> None:
 
     ref = search_like(V, [(1.5, 0.0, 0.0, 2.0), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.5, 2.0)])
     traj = optimize(ref, V)
-    params = FollowerParams()
+    params = P
     core = FollowerCore(V, params)
     core.start(traj, 0.0)
     first_turn = np.max(np.abs(traj.steer[0] - np.mean(V.steer_limits, axis=1))) / V.max_steer_rate
@@ -257,7 +262,7 @@ def test_at_the_goal_while_still_rolling_it_commands_zero_not_corrections() -> N
     solve (small corrections would swing the rolling wheels); at rest there: arrived. Outside the
     tolerance the MPC corrects as before."""
     traj = crab_arc_trajectory()
-    core = FollowerCore(V, FollowerParams())
+    core = FollowerCore(V, P)
     core.start(traj, 0.0)
     gx, gy, gyaw = traj.pose[-1]
     now = core.t_start + traj.duration + 0.1
@@ -276,7 +281,7 @@ def test_mpc_turns_the_rolling_lines_no_faster_than_the_steering_rate() -> None:
     crabs sideways, each wheel's velocity at knot k stays inside the cone of half-angle
     ω·(t_k − lead) about its commanded line (closed-form bound; the rows are soft, so what sticks
     out is measured as lateral speed), while without the rows knot 2 already rolls sideways."""
-    from planner.mpc import Mpc, MpcParams
+    from planner.mpc import Mpc
 
     ref = np.zeros((6, 11))
     ref[1] = 0.5 * 0.1 * np.arange(11)  # y = 0.5 m/s · t
@@ -319,7 +324,7 @@ def test_align_aims_at_the_direction_the_plan_leaves_the_rest_with() -> None:
 
     traj = optimize(search_like(V, [(1.0, 0.6, 0.45, 3.0)]), V)  # crab and turn from rest
     assert np.all(np.abs(traj.twist[0]) < 1e-9) and np.any(np.abs(traj.twist[1]) > 1e-3)
-    core = FollowerCore(V)
+    core = FollowerCore(V, P)
     core.start(traj, 0.0)
     out = core.step(-0.05 + core.t_start, PoseSample(*traj.pose[0], 0.0, 0.0, 0.0, core.t_start - 0.05))
     assert out.align
