@@ -7,6 +7,12 @@ its output is prefixed with the node name, and it counts as *ready* once its liv
 says otherwise the launcher then stops the rest and exits non-zero. On SIGINT/SIGTERM every child
 gets SIGINT, then SIGTERM, then SIGKILL (each after a grace period): no orphans, no hang.
 
+When the launcher itself dies (``kill -9``) its children follow (see :mod:`bridge.node`): they get
+``CAWS_LAUNCHER_PID`` and watch the launcher's liveliness token ``caws/<robot>/alive/launcher``.
+Children are forked from one long-lived thread, since the kernel's parent-death signal fires when
+the forking *thread* ends. A launcher refuses to start while nodes of the same robot and port
+are alive (orphans of an older launcher, or a second launch), naming their pids.
+
 :class:`Launcher` is the reusable core of ``caws launch``, ``caws demo`` and the pytest fixtures.
 """
 
@@ -22,12 +28,21 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import IO, Any
 
 from bridge.errors import ConfigError, StackError
-from bridge.topics import Keys
-from bridge.zenoh_session import PORT_ENV, host_router, resolve_port
+from bridge.node import LAUNCHER_NODE, LAUNCHER_PID_ENV
+from bridge.topics import ROBOT_ENV, Keys
+from bridge.zenoh_session import (
+    PORT_ENV,
+    bound_tcp_listeners,
+    host_router,
+    listen_endpoints,
+    resolve_port,
+    router_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +167,12 @@ class Launcher:
         self._out_lock = threading.Lock()
         self.failures: list[str] = []
         self._stopping = False
+        self._token: Any = None
+        #: The endpoints the router listens on (read back from the kernel where possible).
+        self.endpoints: list[str] = []
+        # Every child is forked from this one thread: PR_SET_PDEATHSIG fires when the forking
+        # thread exits, so a short-lived caller thread must not be the children's "parent".
+        self._spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="caws-spawn")
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -168,18 +189,49 @@ class Launcher:
         return self._router
 
     def start_router(self) -> None:
+        """Host (or join) the router; refuse when nodes of this robot are alive already.
+
+        :raises StackError: nodes of the same robot are running (one line with their pids).
+        """
         if self._router is not None:
             return
+        stray = find_launched_nodes(self.keys.robot, self.port)
+        if stray:
+            raise StackError(_refusal(self.keys.robot, self.port, stray))
         if self._host:
+            before = set(bound_tcp_listeners() or [])
             self._router = host_router(self.port)
+            bound = bound_tcp_listeners()
+            new = [e for e in bound if e not in before] if bound is not None else []
+            self.endpoints = new or listen_endpoints(router_config(self.port))
         else:
             from bridge.zenoh_session import open_session
 
             self._router = open_session(self.port)
-        self._liveliness_sub = self._router.liveliness().declare_subscriber(
-            self.keys.alive_all, self._on_liveliness, history=True
-        )
-        log.info("zenoh router on tcp/127.0.0.1:%d", self.port)
+        try:
+            present = self._alive_now()
+            if present:
+                raise StackError(_refusal(self.keys.robot, self.port, [(0, n) for n in sorted(present)]))
+            self._liveliness_sub = self._router.liveliness().declare_subscriber(
+                self.keys.alive_all, self._on_liveliness, history=True
+            )
+            self._token = self._router.liveliness().declare_token(self.keys.alive(LAUNCHER_NODE))
+        except BaseException:
+            self._router.close()
+            self._router = None
+            raise
+        log.info("zenoh router on %s", ", ".join(self.endpoints) or f"port {self.port}")
+
+    def _alive_now(self, timeout: float = 1.0) -> set[str]:
+        """Liveliness tokens of this robot present right now (another launch, or its orphans)."""
+        names = set()
+        try:
+            for reply in self._router.liveliness().get(self.keys.alive_all, timeout=timeout):
+                if reply.ok is not None:
+                    names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        except Exception as exc:  # a failed query must not block a launch: the /proc scan ran
+            log.debug("liveliness query failed: %s", exc)
+        return names
 
     def _on_liveliness(self, sample: Any) -> None:
         node = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -213,13 +265,14 @@ class Launcher:
         env = dict(os.environ)
         env.update(self.config.env)
         env[PORT_ENV] = str(self.port)
-        env["CAWS_ROBOT"] = self.config.robot
+        env[ROBOT_ENV] = self.config.robot
+        env[LAUNCHER_PID_ENV] = str(os.getpid())
         env.setdefault("PYTHONUNBUFFERED", "1")
         log.debug("starting %s: %s", spec.name, " ".join(argv))
-        proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            env=env, start_new_session=True,
-        )
+        proc = self._spawner.submit(
+            subprocess.Popen, argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        ).result()
         child = Child(spec, argv, proc, time.monotonic())
         prev = self.children.get(spec.name)
         if prev is not None:
@@ -331,6 +384,11 @@ class Launcher:
             if c.proc.stdout is not None:
                 c.proc.stdout.close()
         self.children.clear()
+        self._spawner.shutdown(wait=True)
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+            self._token = None
         if self._liveliness_sub is not None:
             with contextlib.suppress(Exception):
                 self._liveliness_sub.undeclare()
@@ -338,3 +396,66 @@ class Launcher:
         if self._router is not None:
             self._router.close()
             self._router = None
+
+
+def _read_environ(pid: int) -> dict[str, str]:
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as fh:
+            raw = fh.read()
+    except OSError:
+        return {}
+    out = {}
+    for item in raw.split(b"\0"):
+        key, sep, value = item.partition(b"=")
+        if sep:
+            out[key.decode("utf-8", "replace")] = value.decode("utf-8", "replace")
+    return out
+
+
+def _node_name(pid: int) -> str:
+    """``vcu`` for ``python -m vcu ...`` (from /proc/<pid>/cmdline), else the executable name."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            argv = [a.decode("utf-8", "replace") for a in fh.read().split(b"\0") if a]
+    except OSError:
+        return "?"
+    if "-m" in argv[:-1]:
+        return argv[argv.index("-m") + 1]
+    return os.path.basename(argv[0]) if argv else "?"
+
+
+def find_launched_nodes(robot: str, port: int, exclude: Iterable[int] = ()) -> list[tuple[int, str]]:
+    """``(pid, module)`` of live processes a launcher started for ``robot`` on ``port`` (Linux /proc).
+
+    They are recognised by the environment the launcher gave them (``CAWS_LAUNCHER_PID``,
+    ``CAWS_ROBOT``, ``CAWS_ZENOH_PORT``), which /proc keeps as it was at exec. Empty where /proc
+    is not readable (the liveliness query still applies).
+    """
+    skip = {os.getpid(), *exclude}
+    found = []
+    try:
+        pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return []
+    for pid in pids:
+        if pid in skip:
+            continue
+        env = _read_environ(pid)
+        if LAUNCHER_PID_ENV not in env or env.get(ROBOT_ENV) != robot or env.get(PORT_ENV) != str(port):
+            continue
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
+                if fh.read().rsplit(")", 1)[-1].split()[0] == "Z":
+                    continue  # a zombie waits for its parent to reap it: not running
+        except OSError:
+            continue
+        found.append((pid, _node_name(pid)))
+    return found
+
+
+def _refusal(robot: str, port: int, stray: Sequence[tuple[int, str]]) -> str:
+    what = ", ".join(f"{name} (pid {pid})" if pid else name for pid, name in stray)
+    pids = " ".join(str(pid) for pid, _ in stray if pid)
+    fix = f"stop them (kill {pids})" if pids else "stop them"
+    return (f"nodes of robot {robot!r} on port {port} are already running: {what}; {fix}, "
+            f"or use another --robot or --zenoh-port")

@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         zenoh_port=args.zenoh_port, restart=args.restart,
     )
     with Launcher(cfg) as launcher:
-        print(f"caws launch: router on tcp/127.0.0.1:{launcher.port}, bus {args.can}, "
+        where = ", ".join(launcher.endpoints) or f"port {launcher.port}"
+        print(f"caws launch: router on {where}, bus {args.can}, "
               f"nodes {', '.join(n.name for n in nodes)}", file=sys.stderr, flush=True)
         launcher.start_all()
         try:

@@ -5,6 +5,14 @@ with :func:`bridge.zenoh_session.open_session`, does its set-up, then declares i
 ``caws/<robot>/alive/<node>`` (:func:`declare_alive`) — the launcher treats the token as "ready".
 SIGINT and SIGTERM set a stop event (:func:`stop_event`) so the node leaves its loop, closes its
 bus and session, and exits 0.
+
+A node started by a launcher dies with it (issue 10: orphans reconnected to the next router and
+drove a second VCU on the same bus). The launcher passes its pid in ``CAWS_LAUNCHER_PID``; then
+:func:`node_main` asks the kernel for SIGTERM when the parent dies (``prctl(PR_SET_PDEATHSIG)``,
+Linux) and re-checks ``getppid()`` to close the race with a launcher that died before that call,
+and :func:`declare_alive` also watches the launcher's liveliness token ``caws/<robot>/alive/launcher``
+(where prctl is unavailable, or the parent is not the launcher) and stops the node when it goes
+away or never shows up. Both paths end in the ordinary SIGTERM stop.
 """
 
 from __future__ import annotations
@@ -23,6 +31,88 @@ from bridge.topics import Keys, resolve_robot
 from bridge.zenoh_session import PORT_ENV, resolve_port
 
 log = logging.getLogger(__name__)
+
+#: Set by the launcher for its children: the launcher's pid.
+LAUNCHER_PID_ENV = "CAWS_LAUNCHER_PID"
+#: Node name of the launcher's own liveliness token (``caws/<robot>/alive/launcher``).
+LAUNCHER_NODE = "launcher"
+#: How long a launched node waits for the launcher's token before it takes the launcher for gone.
+LAUNCHER_TOKEN_WAIT_S = 20.0
+_PR_SET_PDEATHSIG = 1
+
+#: Whether this process was started by a launcher it must not outlive (set by node_main).
+_launched_by: int | None = None
+
+
+def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent *thread* dies (Linux).
+
+    :returns: False where prctl is unavailable (not Linux, no libc): the liveliness watch remains.
+    """
+    import ctypes
+    import ctypes.util
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            log.debug("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+            return False
+    except (OSError, AttributeError) as exc:
+        log.debug("prctl unavailable: %s", exc)
+        return False
+    return True
+
+
+def guard_launcher(environ: dict[str, str] | None = None) -> bool:
+    """Tie this process to the launcher named in ``CAWS_LAUNCHER_PID``; False if it is gone already.
+
+    The variable is removed from the environment so that processes this node starts are not
+    taken for launched nodes themselves.
+    """
+    global _launched_by
+    env = os.environ if environ is None else environ
+    raw = env.pop(LAUNCHER_PID_ENV, None)
+    if not raw:
+        return True
+    try:
+        launcher = int(raw)
+    except ValueError:
+        log.warning("ignoring %s=%r (not a pid)", LAUNCHER_PID_ENV, raw)
+        return True
+    _launched_by = launcher
+    if os.getppid() != launcher:  # the parent is not (any longer) the launcher: do not start
+        return False
+    set_parent_death_signal(signal.SIGTERM)
+    # The launcher may have died between fork and prctl; then we were re-parented already.
+    return os.getppid() == launcher
+
+
+def _stop_self(why: str) -> None:
+    """Stop this node the way a launcher would: SIGTERM to itself (the stop handler runs)."""
+    log.error("%s; stopping", why)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+class AliveHandle:
+    """The node's liveliness token plus, for a launched node, the watch of its launcher's token."""
+
+    def __init__(self, token: Any, watch: Any = None, timer: threading.Timer | None = None) -> None:
+        self.token = token
+        self.watch = watch
+        self.timer = timer
+
+    def undeclare(self) -> None:
+        if self.timer is not None:
+            self.timer.cancel()
+        if self.watch is not None:
+            try:
+                self.watch.undeclare()
+            except Exception as exc:  # best effort at shutdown
+                log.debug("undeclare launcher watch: %s", exc)
+        self.token.undeclare()
 
 
 def add_common_arguments(parser: argparse.ArgumentParser, *, can: bool = True) -> None:
@@ -67,11 +157,36 @@ def stop_event() -> threading.Event:
     return ev
 
 
-def declare_alive(session: Any, keys: Keys, node: str) -> Any:
-    """Declare the node's liveliness token; keep the returned object alive while the node runs."""
+def declare_alive(session: Any, keys: Keys, node: str) -> AliveHandle:
+    """Declare the node's liveliness token; keep the returned object alive while the node runs.
+
+    In a process started by a launcher this also watches the launcher's token: when it goes away
+    (the launcher died, and with it the router) or has not appeared within
+    :data:`LAUNCHER_TOKEN_WAIT_S`, the node stops itself. Call ``undeclare()`` on the result.
+    """
+    watch = timer = None
+    if _launched_by is not None:
+        seen = threading.Event()
+        gone = threading.Event()
+
+        def on_launcher(sample: Any) -> None:
+            if str(sample.kind).endswith("PUT"):
+                seen.set()
+            elif seen.is_set() and not gone.is_set():
+                gone.set()
+                _stop_self(f"launcher (pid {_launched_by}) is gone: its token {sample.key_expr} left")
+
+        def never_seen() -> None:
+            if not seen.is_set():
+                _stop_self(f"launcher (pid {_launched_by}) token not seen within {LAUNCHER_TOKEN_WAIT_S:g} s")
+
+        watch = session.liveliness().declare_subscriber(keys.alive(LAUNCHER_NODE), on_launcher, history=True)
+        timer = threading.Timer(LAUNCHER_TOKEN_WAIT_S, never_seen)
+        timer.daemon = True
+        timer.start()
     token = session.liveliness().declare_token(keys.alive(node))
     log.info("ready: %s", keys.alive(node))
-    return token
+    return AliveHandle(token, watch, timer)
 
 
 @dataclass
@@ -149,6 +264,9 @@ def node_main(
     add_arguments(parser)
     args = parser.parse_args(argv)
     setup_node_logging(node.rsplit(".", 1)[-1], args.verbose)
+    if not guard_launcher():
+        log.error("the launcher (pid %s) that started this node is gone; not starting", _launched_by)
+        return 1
     try:
         return int(run(args) or 0)
     except KeyboardInterrupt:
