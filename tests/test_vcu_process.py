@@ -451,13 +451,27 @@ def test_bad_frames_and_payloads_are_counted_ignored_and_the_cycle_kept(vcu: Rig
     n_bad = 25
     injected = {"crc": 0, "repeat": 0, "dlc": 0, "unknown": 0, "estop_crc": 0}
 
+    cmd_ids = {codec.message_id(f"WHEEL_CMD_{w}"): w for w in WHEELS}
+
+    def commanded() -> dict[str, tuple[float, float]]:
+        """The last WHEEL_CMD of each wheel (ideal modules do what they are told: the VCU checks)."""
+        out: dict[str, tuple[float, float]] = {}
+        for m, _t in reversed(vcu.rec.snapshot(time.monotonic() - 0.5)):
+            w = cmd_ids.get(m.arbitration_id)
+            if w is not None and w not in out:
+                sig = codec.decode(m)
+                out[w] = (float(sig["STEER_ANGLE"]), float(sig["WHEEL_SPEED"]))
+        return out
+
     def wheel_modules() -> None:
         """Valid feedback at 50 Hz, with one bad frame of each kind now and then."""
         k = 0
         last: dict[str, can.Message] = {}
         while not stop.wait(0.02):
+            cmd = commanded()
             for w in WHEELS:
-                msg = codec.encode(WHEEL_FB[w], {"STEER_ANGLE": 0.0, "WHEEL_SPEED": 0.0, "FAULT": "NONE"})
+                angle, speed = cmd.get(w, (0.0, 0.0))
+                msg = codec.encode(WHEEL_FB[w], {"STEER_ANGLE": angle, "WHEEL_SPEED": speed, "FAULT": "NONE"})
                 bus.send(msg)
                 last[w] = msg
             k += 1

@@ -33,6 +33,7 @@ from typing import Any
 import can
 
 from bridge.errors import ConfigError
+from bridge.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 from bridge.messages import Inbox, Outbox
 from bridge.topics import Keys
 from vcu.core import (
@@ -50,7 +51,6 @@ from vcu.core import (
     VcuConfig,
     VcuCore,
 )
-from bridge.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 
 log = logging.getLogger(__name__)
 
