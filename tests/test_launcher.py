@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.errors import ConfigError
+from bridge.errors import ConfigError, StackError
 from bridge.launch import NODES, LaunchConfig, Launcher, select_nodes
 
 BRIDGE_ARGS = {"bridge": ["--channel", "mirror0"]}
@@ -145,3 +145,93 @@ def test_launch_refuses_missing_socketcan_with_the_fix() -> None:
     assert out.returncode == 2
     assert "modprobe vcan" in out.stderr and "zenoh:vcan0" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+# -- nodes die with their launcher; a launch refuses while nodes of the robot live (issue 10) --
+
+def test_guard_launcher_refuses_when_the_parent_is_not_the_launcher() -> None:
+    from bridge.node import guard_launcher
+
+    env = {"CAWS_LAUNCHER_PID": str(os.getppid() + 999_999)}  # not our parent: the launcher is gone
+    assert guard_launcher(env) is False
+    assert "CAWS_LAUNCHER_PID" not in env  # never inherited by what the node starts
+    env = {"CAWS_LAUNCHER_PID": str(os.getppid())}
+    assert guard_launcher(env) is True
+    assert guard_launcher({}) is True  # started by hand: nothing to watch
+
+
+def test_a_node_whose_launcher_is_gone_does_not_start() -> None:
+    env = dict(os.environ, CAWS_LAUNCHER_PID="1", CAWS_ZENOH_PORT="9")  # pid 1 is never our parent
+    proc = subprocess.run(
+        [sys.executable, "-m", "bridge", "--can", "zenoh:vcan0", "--channel", "m0"],
+        env=env, capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert "launcher (pid 1)" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_find_launched_nodes_sees_a_process_with_the_launchers_environment() -> None:
+    from bridge.launch import _refusal, find_launched_nodes
+    from tests.conftest import free_port
+
+    port = free_port()
+    env = dict(os.environ, CAWS_LAUNCHER_PID="1", CAWS_ROBOT="scan-test", CAWS_ZENOH_PORT=str(port))
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env=env)
+    try:
+        found = find_launched_nodes("scan-test", port)
+        assert [p for p, _ in found] == [proc.pid]
+        assert find_launched_nodes("other-robot", port) == []
+        assert find_launched_nodes("scan-test", port + 1) == []
+        line = _refusal("scan-test", port, found)
+        assert str(proc.pid) in line and "\n" not in line and "--zenoh-port" in line
+    finally:
+        proc.kill()
+        proc.wait()
+    assert find_launched_nodes("scan-test", port) == []
+
+
+@pytest.mark.integration
+def test_launched_node_stops_when_the_launcher_token_goes(caws_router: int) -> None:
+    """The liveliness watch alone (the parent, this test, stays alive, so no parent-death signal)."""
+    from bridge.zenoh_session import open_session
+
+    with open_session(caws_router) as session:
+        token = session.liveliness().declare_token("caws/robot0/alive/launcher")
+        env = dict(os.environ, CAWS_LAUNCHER_PID=str(os.getpid()), CAWS_ROBOT="robot0")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "bridge", "--can", "zenoh:vcan0", "--channel", "m1",
+             "--zenoh-port", str(caws_router)],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        )
+        try:
+            seen: list[str] = []
+            sub = session.liveliness().declare_subscriber(
+                "caws/robot0/alive/bridge", lambda s: seen.append(str(s.kind)), history=True
+            )
+            deadline = time.monotonic() + 60
+            while not any(k.endswith("PUT") for k in seen) and time.monotonic() < deadline:
+                assert proc.poll() is None, proc.communicate()[0]
+                time.sleep(0.1)
+            assert any(k.endswith("PUT") for k in seen), "the node never became ready"
+            token.undeclare()
+            out, _ = proc.communicate(timeout=30)
+            assert proc.returncode == 0, out
+            assert "launcher" in out and "gone" in out
+            sub.undeclare()
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+
+@pytest.mark.integration
+def test_second_launcher_on_the_same_router_refuses(caws_router: int) -> None:
+    cfg = LaunchConfig(nodes=[NODES["bridge"]], can="zenoh:vcan0", zenoh_port=caws_router, node_args=BRIDGE_ARGS)
+    with Launcher(cfg, host_router_here=False) as first:
+        first.start_all()
+        first.wait_ready(60)
+        second = Launcher(cfg, host_router_here=False)
+        with pytest.raises(StackError, match="already running") as info:
+            second.start_router()
+        assert str(first.children["bridge"].pid) in str(info.value)  # found in /proc by its env
+        assert second.session is None  # nothing left open
