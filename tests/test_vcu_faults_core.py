@@ -232,4 +232,5 @@ def test_the_limits_count_from_when_the_last_frame_actually_left(late_s: float) 
     for (a0, v0), (a1, v1) in zip(before, after, strict=True):
         assert abs(a1 - a0) <= math.floor(STEP_A * gap / DT + 1e-9)
         assert abs(v1 - v0) <= math.floor(STEP_V * gap / DT + 1e-9)
-    assert any(abs(a1 - a0) == math.floor(STEP_A * gap / DT + 1e-9) for (a0, _), (a1, _) in zip(before, after, strict=True))
+    allowed = math.floor(STEP_A * gap / DT + 1e-9)
+    assert any(abs(a1 - a0) == allowed for (a0, _), (a1, _) in zip(before, after, strict=True))  # and uses it
