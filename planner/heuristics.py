@@ -10,7 +10,9 @@
   (clearance ≥ the footprint's inscribed radius about the control centre, relaxed by half a cell
   diagonal so the discretisation cannot cut a real passage). The grid graph depends only on
   (map, resolution, radius) and is cached on the map; the distances are cached per goal cell, so
-  replanning to the same goal costs nothing (Nav2 Smac's ``cache_obstacle_heuristic``). A start
+  replanning to the same goal costs nothing (Nav2 Smac's ``cache_obstacle_heuristic``). Both live in
+  the map's bounded LRU memo (:func:`planner.cache.map_memo`: per goal cell 3 tables of 0.13 MB on the
+  car park, evicted least recently used first), so a service meeting ever new goals stays bounded. A start
   the goal's Dijkstra never reaches is proof that no path exists, which turns dead ends into an
   immediate :class:`~planner.errors.NoPathFound`.
 
@@ -42,6 +44,7 @@ import numpy as np
 from bridge.kinematics import wrap_angle
 from bridge.maps import OccupancyMap
 from bridge.vehicle import Vehicle
+from planner.cache import map_memo
 
 _OCTILE_INV = 1.0 / math.sqrt(4.0 - 2.0 * math.sqrt(2.0))
 
@@ -97,7 +100,7 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
     weighted = clearance_weight > 0.0 and clearance_desired > 0.0
     key = ("heuristic-graph", resolution, round(radius, 9), field_spacing,
            (clearance_desired, clearance_weight) if weighted else None)
-    cache = grid.cache()
+    cache = map_memo(grid)
     if key in cache:
         return cache[key]  # type: ignore[no-any-return]
     from scipy.sparse import csr_matrix
@@ -170,7 +173,7 @@ class ObstacleHeuristic:
         u, v = grid.world_to_map(goal[0], goal[1])
         gr = int(min(max(math.floor(float(v) / resolution), 0), gg.rows - 1))
         gc = int(min(max(math.floor(float(u) / resolution), 0), gg.cols - 1))
-        cache = grid.cache()
+        cache = map_memo(grid)
 
         def run(graph: object, tag: object) -> np.ndarray:
             key = ("heuristic-dist", resolution, round(radius, 9), field_spacing, tag, gr, gc)

@@ -115,7 +115,7 @@ def plan_detailed(
         trajectory = run_optimizer(
             trajectory, variant, start_state=start_state,
             distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=method,
-            params=optimizer_params(method),
+            params=optimizer_params(method), should_cancel=should_cancel,
         )
         optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
     timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s)
@@ -149,6 +149,7 @@ def plan(
         body-frame twist; the robot may be moving). None: at rest at ``start``.
     :param optimize: False: return the search path of the method's vehicle variant (the search
         alone, e.g. for tests and search benchmarks).
+    :param should_cancel: polled by the search and before every optimizer attempt.
     :raises planner.errors.SearchFailed: no trajectory (NoPathFound, PlannerTimedOut, PlannerCancelled).
     :raises bridge.errors.SolverError: the optimizer found no trajectory that passes verification.
     """

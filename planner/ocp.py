@@ -78,7 +78,9 @@ costs milliseconds to build instead of the seconds of an expanded SX graph. Ever
 differs between problems of one shape is a solver input: start, goal, rest knots and dt ranges are
 variable bounds, limits, margins and box edges constraint bounds, reference poses, κ, λ, dwell and
 direction flags, box orientations and steering margins parameters — so an NLP is built once per
-``(vehicle, horizon, model, solver options)`` and cached (:func:`get_ocp`).
+``(vehicle, horizon, model, solver options)`` and cached (:func:`get_ocp`) in a bounded LRU
+(:data:`NLP_CACHE_ENTRIES` entries, :data:`NLP_CACHE_BYTES` estimated by :func:`nlp_bytes`; unbounded,
+a service grew by ~24 MB per new horizon).
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ import numpy as np
 
 from bridge.kinematics import limit_product, wheel_velocity
 from bridge.vehicle import Vehicle
+from planner.cache import MB, BoundedLru, release_memory
 
 log = logging.getLogger(__name__)
 
@@ -554,7 +557,12 @@ def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> list[ca.Function
     return [ca.external(fn.name(), str(out)) for fn in fns]
 
 
-_STAGE_CACHE: dict[tuple[Any, ...], StageFunctions] = {}
+#: Stage functions per (vehicle variant, model variant, compile settings): 4 model variants
+#: (obstacles × dwell) per vehicle variant; measured ≈ 6 MB of RSS per entry (CasADi expression
+#: graphs plus the loaded library). Bounded at 24 entries / 192 MB estimated (8 MB each).
+STAGE_BYTES = 8 * MB
+_STAGE_CACHE = BoundedLru(24, 24 * STAGE_BYTES, sizer=lambda key, sf: STAGE_BYTES, name="stage functions",
+                          on_evict=release_memory)
 
 
 def get_stage_functions(vehicle: Vehicle, model: ModelOptions, options: SolverOptions) -> StageFunctions:
@@ -825,8 +833,36 @@ def bucket_horizon(h: int, buckets: tuple[int, ...] | None) -> int:
     return int(h)
 
 
-_CACHE: dict[tuple[Any, ...], Ocp] = {}
+def nlp_bytes(horizon: int) -> int:
+    """Estimated resident bytes of one built *and solved* NLP of ``horizon`` intervals.
+
+    Measured on the car park (baggage carrier, fatrop, RSS growth per new horizon in a long-running
+    planner, 30 plans): 0.5–0.7 MB per interval (H = 68: +41 MB, H = 106: +46 MB, H = 127: +70 MB);
+    the build alone is small (H = 160: +18 MB), the solver's work memory comes with the first solve.
+    Modelled conservatively as 2 MB + 0.7 MB per interval.
+    """
+    return int(2 * MB + 0.7 * MB * max(int(horizon), 0))
+
+
+#: Bounds of the NLP cache (one entry per vehicle, horizon, model variant and solver options).
+#: 16 entries / 160 MB estimated: ≈ 12 car-park NLPs of a typical 80–100 intervals. A miss costs a
+#: build of 25 ms (H = 40) to 240 ms (H = 150); :func:`configure_cache` changes the bounds.
+NLP_CACHE_ENTRIES = 16
+NLP_CACHE_BYTES = 160 * MB
+
+_CACHE = BoundedLru(NLP_CACHE_ENTRIES, NLP_CACHE_BYTES, sizer=lambda key, ocp: nlp_bytes(key[1]),
+                    name="NLP cache", on_evict=release_memory)
 _CACHE_LOCK = threading.RLock()
+
+
+def configure_cache(max_entries: int | None = None, max_bytes: int | None = None) -> None:
+    """Set the NLP cache's bounds (count, estimated bytes), e.g. from a service's flags."""
+    _CACHE.resize(max_entries, max_bytes)
+
+
+def cache_stats() -> dict[str, Any]:
+    """The NLP and stage-function caches' entries, estimated bytes, hits and evictions."""
+    return {"nlp": _CACHE.stats(), "stages": _STAGE_CACHE.stats()}
 
 
 def get_ocp(vehicle: Vehicle, horizon: int, model: ModelOptions, options: SolverOptions) -> tuple[Ocp, bool]:

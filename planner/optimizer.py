@@ -203,11 +203,12 @@ def optimize(
     distance_field: DistanceField | None = None,
     params: OptimizerParams | None = None,
     method: str | None = None,
+    should_cancel: Callable[[], bool] | None = None,
 ) -> Trajectory:
     """Optimize a search path into a verified trajectory. See :func:`optimize_detailed`."""
     return optimize_detailed(
         reference, vehicle, start_state=start_state, goal=goal, distance_field=distance_field,
-        params=params, method=method,
+        params=params, method=method, should_cancel=should_cancel,
     ).trajectory
 
 
@@ -220,6 +221,7 @@ def optimize_detailed(
     distance_field: DistanceField | None = None,
     params: OptimizerParams | None = None,
     method: str | None = None,
+    should_cancel: Callable[[], bool] | None = None,
 ) -> OptimizeResult:
     """Optimize ``reference`` for ``vehicle`` and verify the result.
 
@@ -234,6 +236,10 @@ def optimize_detailed(
         bound, ≤ 0 inside obstacles). None: no obstacle constraints.
     :param params: tunables.
     :param method: label written to the trajectory; None derives it from the vehicle.
+    :param should_cancel: polled before every solver attempt (a solver call itself runs to its
+        own limits): True raises :class:`~planner.errors.PlannerCancelled`, so a service whose
+        deadline passed gets its worker back after at most one more solve.
+    :raises PlannerCancelled: ``should_cancel`` returned True.
     :raises PlannerError: on inconsistent input (e.g. a start state violating the vehicle limits).
     :raises SolverError: when no attempt converged to a trajectory that passes verification.
     """
@@ -268,6 +274,13 @@ def optimize_detailed(
     guess: np.ndarray | None = None
     last: tuple[Any, ...] = ()
     for attempt, (sopts, scale, pb, bx) in enumerate(plan):
+        if should_cancel is not None and should_cancel():
+            from planner.errors import PlannerCancelled
+
+            raise PlannerCancelled(
+                f"optimization cancelled before attempt {attempt + 1}", start=(start.x, start.y, start.yaw),
+                goal=goal_pose, expansions=0, elapsed_s=time.perf_counter() - t_call,
+            )
         ocp, built_now = _ocp.get_ocp(vehicle, pb.H, model, sopts)
         if attempt > 0 and built_now:
             build_s += ocp.build_s

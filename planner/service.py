@@ -1,26 +1,40 @@
-"""The planner service: plans on request over zenoh.
+"""The planner service: plans on request over zenoh, with deadlines, a bounded queue and worker processes.
 
 Interface (keys from :class:`bridge.topics.Keys`, payloads from :mod:`bridge.messages`):
 
-* queryable ``caws/<robot>/planner/plan``: a ``caws.plan_request/1`` (start, goal, optional method and
-  vehicle preset) is answered with a ``caws.trajectory/1`` document — the trajectory, or
-  ``{"ok": false, "error": {"code", "message"}}`` for a bad request or no path;
+* queryable ``caws/<robot>/planner/plan``: a ``caws.plan_request/1`` (start, goal, optional method,
+  vehicle preset and ``deadline_s``) is answered with exactly one ``caws.trajectory/1`` document — the
+  trajectory, or ``{"ok": false, "error": {"code", "message"}}`` with a coded reason (README,
+  "Trajectory JSON": ``bad_request``, ``busy``, ``deadline``, ``unavailable``, the planner's own codes);
 * subscriber ``caws/<robot>/goal`` (``caws.goal/1``): plans from the latest ``caws/<robot>/state/pose``
   and publishes the result (trajectory or error document) on ``caws/<robot>/planner/trajectory``; a
-  newer goal cancels the one being planned;
-* liveliness token ``caws/<robot>/alive/planner`` once ready (map loaded, primitive tables built).
+  newer goal supersedes the one waiting or being planned (whose result is then not published);
+* liveliness token ``caws/<robot>/alive/planner`` once every worker is ready.
 
-Functional core / thin shell: :class:`PlannerCore` turns payloads into documents and never raises
-(a bad request is an error reply, the service never dies of one); :func:`serve` owns the session, the
-declarations and one worker thread (planning takes up to ``max_time_s``; zenoh's callback threads
-only enqueue). SIGINT/SIGTERM close everything and exit 0.
+Promises under load (issue 10): every query gets one reply within its deadline (default
+:data:`DEFAULT_DEADLINE_S`, inside zenoh's default 10 s query timeout; a request may ask for another
+with ``deadline_s``); at most ``queue`` requests wait — beyond that a request is answered ``busy`` at
+once; a request whose deadline passes is answered ``deadline`` at once and its worker is told to
+give up (and is killed and replaced if it has not within ``cancel_grace_s``); requests are planned
+earliest deadline first by ``workers`` processes (spawned, one per core by default); a payload that
+cannot be decoded for any reason (also a RecursionError of deeply nested JSON) is ``bad_request``.
+Memory: every cache is a bounded LRU (:mod:`planner.cache`); a worker whose RSS exceeds
+``worker_rss_mb`` anyway is replaced once idle.
+
+Functional core / thin shell: :func:`parse_plan_request` and :class:`Scheduler` are pure (time is
+passed in); :class:`PlannerCore` (used inside the workers) turns requests into documents and never
+raises; :func:`serve` owns the session, the declarations, the worker pool and one dispatcher thread
+(zenoh's callback threads only decode, enqueue or answer at once). SIGINT/SIGTERM answer whatever is
+pending (``unavailable``), stop the workers and exit 0.
 """
 
 from __future__ import annotations
 
 import argparse
+import heapq
+import itertools
 import logging
-import queue
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -36,16 +50,181 @@ log = logging.getLogger(__name__)
 HELP = "planner service: answers plan requests and goals over zenoh"
 NODE = "planner"
 
+#: s, a request's default deadline: inside zenoh's default query timeout (10 s) with room for the
+#: reply's way back on a loaded machine.
+DEFAULT_DEADLINE_S = 8.0
+#: s, the longest deadline a request may ask for (it must also raise its own query timeout).
+MAX_DEADLINE_S = 120.0
+#: bytes, the largest plan request accepted (a request is a few hundred bytes).
+MAX_REQUEST_BYTES = 64 * 1024
+
+
+@dataclass(frozen=True)
+class ServiceLimits:
+    """The service's load bounds (flags of ``caws planner``)."""
+
+    workers: int = 2  #: planning processes (the machine's cores)
+    queue: int = 16  #: requests that may wait for a worker; one more is answered ``busy``
+    deadline_s: float = DEFAULT_DEADLINE_S  #: default deadline of a request or goal
+    max_deadline_s: float = MAX_DEADLINE_S
+    #: s after a deadline: a worker still planning the expired job is killed and replaced
+    cancel_grace_s: float = 1.0
+    #: s, a queued request with less time left than this is answered ``deadline`` instead of started
+    min_start_s: float = 0.05
+    worker_rss_mb: float = 450.0  #: an idle worker above this RSS is replaced (a backstop for the caches)
+    max_request_bytes: int = MAX_REQUEST_BYTES
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {self.workers}")
+        if self.queue < 0:
+            raise ConfigError(f"--queue must be 0 or more, got {self.queue}")
+        if not (math.isfinite(self.deadline_s) and 0.0 < self.deadline_s <= self.max_deadline_s):
+            raise ConfigError(f"--deadline must be in (0, {self.max_deadline_s:g}] s, got {self.deadline_s!r}")
+        if not (math.isfinite(self.worker_rss_mb) and self.worker_rss_mb > 0.0):
+            raise ConfigError(f"--worker-rss-mb must be a positive number, got {self.worker_rss_mb!r}")
+
+
+class RequestRejected(Exception):
+    """A request answered without planning: ``code`` and a message for the error document."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """A decoded, validated plan request."""
+
+    start: tuple[float, float, float]
+    goal: tuple[float, float, float]
+    method: str | None
+    vehicle: str | None
+    deadline_s: float
+
+
+def parse_plan_request(payload: bytes | None, limits: ServiceLimits | None = None) -> PlanRequest:
+    """A ``caws.plan_request/1`` payload → :class:`PlanRequest`.
+
+    :raises RequestRejected: ``bad_request`` for anything that is not a valid request (empty, too
+        large, not JSON, nested too deeply for the decoder, invalid fields, unknown vehicle preset,
+        a ``deadline_s`` that is not a number in (0, max]).
+    """
+    from bridge.messages import decode
+    from bridge.vehicle import preset_names
+
+    lim = limits or ServiceLimits()
+    if payload is None or len(payload) == 0:
+        raise RequestRejected("bad_request", "empty query: send a caws.plan_request/1 document as the payload")
+    if len(payload) > lim.max_request_bytes:
+        raise RequestRejected("bad_request", f"plan request of {len(payload)} bytes exceeds {lim.max_request_bytes}")
+    try:
+        req = decode("caws.plan_request/1", payload)
+    except MessageError as exc:
+        raise RequestRejected("bad_request", f"bad plan request: {exc}") from None
+    except RecursionError:
+        raise RequestRejected("bad_request", "bad plan request: JSON nested too deeply") from None
+    except Exception as exc:  # whatever the decoder trips over, the query gets an answer
+        raise RequestRejected("bad_request", f"bad plan request: {type(exc).__name__}: {exc}") from None
+    deadline = req.get("deadline_s", lim.deadline_s)
+    if (isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not math.isfinite(deadline)
+            or not 0.0 < deadline <= lim.max_deadline_s):
+        raise RequestRejected("bad_request", f"bad plan request: deadline_s must be a number of seconds in "
+                                             f"(0, {lim.max_deadline_s:g}], got {deadline!r}")
+    vehicle = req.get("vehicle")
+    if vehicle is not None and vehicle not in preset_names():  # presets only: a request must not name files
+        raise RequestRejected("bad_request",
+                              f"unknown vehicle preset {vehicle!r}; presets: {', '.join(preset_names())}")
+    s, g = req["start"], req["goal"]
+    return PlanRequest((float(s["x"]), float(s["y"]), float(s["yaw"])), (float(g["x"]), float(g["y"]), float(g["yaw"])),
+                       req.get("method"), vehicle, float(deadline))
+
+
+# --------------------------------------------------------------------------- the pure scheduler
+
+
+@dataclass
+class Job:
+    """One request or goal on its way through the service."""
+
+    id: int
+    kind: str  #: "query" or "goal"
+    deadline: float  #: monotonic s
+    received: float  #: monotonic s
+    request: PlanRequest | None = None  #: queries
+    goal: dict[str, Any] | None = None  #: goals (the validated caws.goal/1 message)
+    answer: Callable[[dict[str, Any]], None] | None = field(default=None, repr=False)
+    answered: bool = False
+    superseded: bool = False
+
+
+class Scheduler:
+    """Bounded earliest-deadline-first queue of queries plus a one-slot goal (a newer goal replaces
+    the waiting one). Pure: every method takes the time; not thread-safe (the service locks)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self._heap: list[tuple[float, int, Job]] = []
+        self.goal: Job | None = None
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def submit(self, job: Job) -> bool:
+        """Queue a query; False (nothing queued) when ``capacity`` are already waiting."""
+        if len(self._heap) >= self.capacity:
+            return False
+        heapq.heappush(self._heap, (job.deadline, job.id, job))
+        return True
+
+    def submit_goal(self, job: Job) -> Job | None:
+        """Hold the newest goal; returns the goal it superseded, if one was waiting."""
+        old, self.goal = self.goal, job
+        return old
+
+    def expired(self, now: float, min_start_s: float = 0.0) -> list[Job]:
+        """Remove and return the waiting jobs with less than ``min_start_s`` left before their deadline."""
+        out = []
+        while self._heap and self._heap[0][0] - now < min_start_s:
+            out.append(heapq.heappop(self._heap)[2])
+        if self.goal is not None and self.goal.deadline - now < min_start_s:
+            out.append(self.goal)
+            self.goal = None
+        return out
+
+    def next(self) -> Job | None:
+        """The job to start now: the waiting goal first (it drives the robot), else the query with
+        the earliest deadline."""
+        if self.goal is not None:
+            job, self.goal = self.goal, None
+            return job
+        if self._heap:
+            return heapq.heappop(self._heap)[2]
+        return None
+
+    def drain(self) -> list[Job]:
+        """Remove and return everything waiting (shutdown)."""
+        out = [j for _, _, j in self._heap]
+        self._heap.clear()
+        if self.goal is not None:
+            out.append(self.goal)
+            self.goal = None
+        return out
+
+
+# --------------------------------------------------------------------------- the planning core
+
 
 @dataclass
 class PlannerCore:
-    """Payload in, ``caws.trajectory/1`` document out; pure apart from the latest-pose memory."""
+    """Request in, ``caws.trajectory/1`` document out; pure apart from the latest-pose memory."""
 
     grid: OccupancyMap
     vehicle: Vehicle
     method: str = "c-aws"
     params: Any = None  #: planner.search.SearchParams
-    vehicles: dict[str, Vehicle] = field(default_factory=dict)  #: presets loaded on request
+    vehicles: dict[str, Vehicle] = field(default_factory=dict)  #: presets loaded on request (bounded by the presets)
     latest_pose: tuple[float, float, float] | None = None
     counters: dict[str, int] = field(default_factory=lambda: {"requests": 0, "errors": 0, "goals": 0})
 
@@ -59,11 +238,13 @@ class PlannerCore:
         self._goal_inbox = Inbox("caws.goal/1", "goal")
         prepare(self.grid, self.vehicle, self.params)  # tables and distance field before "ready"
 
-    # ----------------------------------------------------------------- planning
-
     def plan_document(self, start: Any, goal: Any, method: str | None = None, vehicle: str | None = None,
-                      should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """Plan and return the trajectory document, or the error document (never raises)."""
+                      should_cancel: Callable[[], bool] | None = None, params: Any = None) -> dict[str, Any]:
+        """Plan and return the trajectory document, or the error document (never raises).
+
+        :param params: search parameters for this plan (e.g. a time budget cut to the deadline);
+            None: the core's.
+        """
         from bridge.vehicle import load_vehicle, preset_names
         from planner.errors import error_code
         from planner.methods import plan
@@ -75,7 +256,8 @@ class PlannerCore:
                 if vehicle not in preset_names():  # presets only: a request must not name files
                     raise ConfigError(f"unknown vehicle preset {vehicle!r}; presets: {', '.join(preset_names())}")
                 veh = self.vehicles.setdefault(vehicle, load_vehicle(vehicle))
-            traj = plan(self.grid, start, goal, veh, method or self.method, self.params, should_cancel=should_cancel)
+            traj = plan(self.grid, start, goal, veh, method or self.method, params or self.params,
+                        should_cancel=should_cancel)
             return traj.to_json()
         except StackError as exc:
             self.counters["errors"] += 1
@@ -89,22 +271,17 @@ class PlannerCore:
 
     def handle_request(self, payload: bytes | None,
                        should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """A ``caws.plan_request/1`` payload → a trajectory or error document."""
-        from bridge.messages import decode
+        """A ``caws.plan_request/1`` payload → a trajectory or error document (in-process, no deadline)."""
         from planner.path import error_document
 
         self.counters["requests"] += 1
         try:
-            if payload is None:
-                raise MessageError("empty query: send a caws.plan_request/1 document as the payload")
-            req = decode("caws.plan_request/1", payload)
-        except MessageError as exc:
+            req = parse_plan_request(payload)
+        except RequestRejected as exc:
             self.counters["errors"] += 1
             log.info("bad plan request: %s", exc)
-            return error_document("bad_request", f"bad plan request: {exc}")
-        s, g = req["start"], req["goal"]
-        return self.plan_document((s["x"], s["y"], s["yaw"]), (g["x"], g["y"], g["yaw"]), req.get("method"),
-                                  req.get("vehicle"), should_cancel)
+            return error_document(exc.code, str(exc))
+        return self.plan_document(req.start, req.goal, req.method, req.vehicle, should_cancel)
 
     def handle_pose(self, payload: bytes) -> None:
         msg = self._pose_inbox.decode(payload)
@@ -135,34 +312,304 @@ def _encode(doc: dict[str, Any], seq: int) -> bytes:
     return encode("caws.trajectory/1", {**doc, "seq": seq, "stamp": time.time()})
 
 
-def serve(core: PlannerCore, keys: Any, stop: threading.Event) -> None:
-    """Declare the interface on a session and work until ``stop`` is set."""
+class _Inputs:
+    """The latest pose and goal decoding, without the planning core (the service plans in workers)."""
+
+    def __init__(self) -> None:
+        from bridge.messages import Inbox
+
+        self.pose_inbox = Inbox("caws.pose/1", "state/pose")
+        self.goal_inbox = Inbox("caws.goal/1", "goal")
+        self.latest_pose: tuple[float, float, float] | None = None
+
+    def on_pose(self, payload: bytes) -> None:
+        msg = self.pose_inbox.decode(payload)
+        if msg is not None:
+            self.latest_pose = (msg["x"], msg["y"], msg["yaw"])
+
+
+class Service:
+    """The running service: scheduler, worker pool and answers (the dispatcher runs :meth:`run`)."""
+
+    def __init__(self, config: Any, limits: ServiceLimits, publish: Callable[[bytes], None]) -> None:
+        from planner.workers import spawn_worker
+
+        self.config = config  #: planner.workers.WorkerConfig
+        self.limits = limits
+        self._publish = publish
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self.scheduler = Scheduler(limits.queue)
+        self.inputs = _Inputs()
+        self._ids = itertools.count(1)
+        self._seq = itertools.count(1)
+        self.counters: dict[str, int] = {"queries": 0, "goals": 0, "busy": 0, "deadline": 0, "bad_request": 0,
+                                         "answered": 0, "worker_restarts": 0}
+        self._spawn = spawn_worker
+        self.workers = [spawn_worker(i, config) for i in range(limits.workers)]
+
+    # ------------------------------------------------------------------ start-up
+
+    def wait_ready(self, timeout: float = 300.0) -> None:
+        """Block until every worker reported ready.
+
+        :raises StackError: a worker failed to start (its reason), or none within ``timeout``.
+        """
+        end = time.monotonic() + timeout
+        while not all(w.ready for w in self.workers):
+            if time.monotonic() > end:
+                raise StackError(f"planner workers not ready within {timeout:g} s")
+            self._poll(0.2, starting=True)
+
+    # ------------------------------------------------------------------ inputs (zenoh threads)
+
+    def _reply_doc(self, job: Job, doc: dict[str, Any]) -> None:
+        """Answer a job exactly once (query reply, or goal publication unless superseded)."""
+        with self._lock:
+            if job.answered:
+                return
+            job.answered = True
+            self.counters["answered"] += 1
+        code = None if doc.get("ok") else doc.get("error", {}).get("code")
+        if code in ("busy", "deadline", "bad_request"):
+            with self._lock:
+                self.counters[code] += 1
+        if job.superseded:
+            return
+        try:
+            assert job.answer is not None
+            job.answer(doc)
+        except Exception:  # a reply that cannot be sent (client gone) must not stop the service
+            log.exception("could not answer %s %d", job.kind, job.id)
+
+    def submit_query(self, payload: bytes | None, answer: Callable[[dict[str, Any]], None]) -> Job:
+        """Decode and queue a query, or answer it at once (bad request, queue full)."""
+        from planner.path import error_document
+
+        now = time.monotonic()
+        job = Job(next(self._ids), "query", now + self.limits.deadline_s, now, answer=answer)
+        with self._lock:
+            self.counters["queries"] += 1
+        try:
+            job.request = parse_plan_request(payload, self.limits)
+        except RequestRejected as exc:
+            log.info("query %d rejected: %s", job.id, exc)
+            self._reply_doc(job, error_document(exc.code, str(exc)))
+            return job
+        job.deadline = now + job.request.deadline_s
+        with self._lock:
+            queued = self.scheduler.submit(job)
+            waiting, planning = len(self.scheduler), sum(w.job is not None for w in self.workers)
+        if not queued:
+            self._reply_doc(job, error_document(
+                "busy", f"planner busy: {waiting} requests waiting and {planning} being planned; retry later"))
+        self._wake.set()
+        return job
+
+    def submit_goal(self, payload: bytes) -> Job | None:
+        """Decode a goal; it supersedes the waiting or running one."""
+        from planner.path import error_document
+
+        msg = self.inputs.goal_inbox.decode(payload)
+        if msg is None:
+            return None
+        now = time.monotonic()
+        job = Job(next(self._ids), "goal", now + self.limits.deadline_s, now, goal=msg,
+                  answer=lambda doc: self._publish(_encode(doc, next(self._seq))))
+        with self._lock:
+            self.counters["goals"] += 1
+            old = self.scheduler.submit_goal(job)
+            if old is not None:
+                old.superseded = True
+                old.answered = True
+            for w in self.workers:
+                if w.job is not None and w.job.kind == "goal" and not w.job.answered:
+                    w.job.superseded = True
+                    w.job.answered = True
+                    w.cancel.value = w.job.id
+        if self.inputs.latest_pose is None:
+            with self._lock:
+                if self.scheduler.goal is job:
+                    self.scheduler.goal = None
+            self._reply_doc(job, error_document("no_pose",
+                                                "no pose received on state/pose yet: cannot plan to the goal"))
+        self._wake.set()
+        return job
+
+    # ------------------------------------------------------------------ the dispatcher
+
+    def run(self, stop: threading.Event) -> None:
+        """Dispatch, collect and enforce deadlines until ``stop`` is set; then answer what is left."""
+        try:
+            while not stop.is_set():
+                self.step()
+        finally:
+            self.shutdown()
+
+    def step(self, wait_s: float = 0.05) -> None:
+        """One dispatcher round: expire, start, collect, police the running jobs."""
+        from planner.path import error_document
+
+        now = time.monotonic()
+        with self._lock:
+            expired = self.scheduler.expired(now, self.limits.min_start_s)
+        for job in expired:
+            self._reply_doc(job, self._deadline_doc(job, now, started=False))
+        for w in self.workers:
+            if not w.idle:
+                continue
+            with self._lock:
+                job = self.scheduler.next()
+                if job is None:
+                    break
+                w.job, w.job_started = job, now
+            try:
+                self._start(w, job, now)
+            except (OSError, ValueError) as exc:  # the worker's pipe broke: it died
+                log.warning("worker %d (pid %s) unreachable: %s", w.index, w.pid, exc)
+                self._reply_doc(job, error_document("internal_error", "planner worker died; retry"))
+                self._restart(w)
+        self._poll(wait_s)
+        now = time.monotonic()
+        for w in self.workers:
+            job = w.job
+            if job is None:
+                continue
+            if now >= job.deadline and not job.answered:
+                self._reply_doc(job, self._deadline_doc(job, now, started=True))
+            if now >= job.deadline or job.superseded:
+                w.cancel.value = job.id
+            if now >= job.deadline + self.limits.cancel_grace_s:
+                log.warning("worker %d (pid %s) still planning %s %d %.1f s past its deadline: replacing it",
+                            w.index, w.pid, job.kind, job.id, now - job.deadline)
+                self._restart(w)
+
+    def _start(self, w: Any, job: Job, now: float) -> None:
+        budget = max(job.deadline - now, 1e-3)
+        if job.kind == "query":
+            req = job.request
+            assert req is not None
+            w.send_job(job.id, req.start, req.goal, req.method, req.vehicle, budget)
+        else:
+            pose = self.inputs.latest_pose
+            assert job.goal is not None and pose is not None
+            w.send_job(job.id, pose, (job.goal["x"], job.goal["y"], job.goal["yaw"]), job.goal.get("method"), None,
+                       budget)
+
+    def _deadline_doc(self, job: Job, now: float, *, started: bool) -> dict[str, Any]:
+        from planner.path import error_document
+
+        total = job.deadline - job.received
+        where = "while planning" if started else "while waiting for a worker"
+        return error_document("deadline", f"no result within the deadline of {total:.3g} s ({where}, "
+                                          f"{now - job.received:.2f} s after receipt); retry or allow more deadline_s")
+
+    def _poll(self, timeout: float, starting: bool = False) -> None:
+        """Collect worker messages (results, ready, failures); notice dead workers."""
+        from multiprocessing.connection import wait
+
+        from planner.path import error_document
+        from planner.workers import rss_bytes
+
+        conns = {w.conn: w for w in self.workers}
+        try:
+            ready = wait(list(conns), timeout=timeout)
+        except OSError:
+            ready = list(conns)
+        for conn in ready:
+            w = conns[conn]
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                job = w.job
+                log.warning("planner worker %d (pid %s) died (exit code %s)", w.index, w.pid, w.process.exitcode)
+                if starting:
+                    raise StackError(f"planner worker {w.index} exited during start-up "
+                                     f"(exit code {w.process.exitcode}); see its log above") from None
+                if job is not None:
+                    self._reply_doc(job, error_document("internal_error", "planner worker died while planning; retry"))
+                self._restart(w)
+                continue
+            if msg[0] == "ready":
+                w.ready = True
+                log.info("planner worker %d ready (pid %s, %.1f s)", w.index, msg[1], msg[2])
+            elif msg[0] == "failed":
+                raise StackError(f"planner worker could not start: {msg[1]}")
+            elif msg[0] == "done":
+                _, job_id, doc = msg
+                job = w.job
+                if job is None or job.id != job_id:  # a late result of a job already given up
+                    continue
+                w.job = None
+                w.jobs_done += 1
+                self._reply_doc(job, doc)
+                rss = rss_bytes(w.pid or 0)
+                if rss > self.limits.worker_rss_mb * 1024 * 1024:
+                    log.warning("planner worker %d RSS %.0f MB exceeds %.0f MB: replacing it", w.index,
+                                rss / 2**20, self.limits.worker_rss_mb)
+                    self._restart(w)
+
+    def _restart(self, w: Any) -> None:
+        """Kill a worker (our child, by PID) and start its replacement in the same slot."""
+        w.kill()
+        with self._lock:
+            self.counters["worker_restarts"] += 1
+        self.workers[w.index] = self._spawn(w.index, self.config)
+
+    def shutdown(self) -> None:
+        """Answer everything pending or running with ``unavailable`` and stop the workers."""
+        from planner.path import error_document
+
+        with self._lock:
+            left = self.scheduler.drain()
+        left += [w.job for w in self.workers if w.job is not None]
+        for job in left:
+            self._reply_doc(job, error_document("unavailable", "planner shutting down"))
+        for w in self.workers:
+            w.stop()
+        log.info("stopped after %s", self.counters)
+
+
+def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) -> None:
+    """Start the workers, declare the interface on a session and work until ``stop`` is set."""
     from bridge.node import declare_alive
     from bridge.zenoh_session import open_session
 
-    jobs: queue.Queue[tuple[str, Any]] = queue.Queue()
-    goal_gen = [0]  # bumped per goal: a newer goal cancels the one being planned
-    seq = [0]
-
-    def next_seq() -> int:
-        seq[0] += 1
-        return seq[0]
-
-    def on_query(query: Any) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else None
-        jobs.put(("query", (query, payload)))
-
-    def on_goal(sample: Any) -> None:
-        msg = core.decode_goal(sample.payload.to_bytes())
-        if msg is not None:
-            goal_gen[0] += 1
-            jobs.put(("goal", (goal_gen[0], msg)))
-
-    def on_pose(sample: Any) -> None:
-        core.handle_pose(sample.payload.to_bytes())
-
     with open_session() as session:
         publisher = session.declare_publisher(keys.trajectory)
+        service = Service(config, limits, publisher.put)
+        try:
+            service.wait_ready()
+        except BaseException:
+            service.shutdown()
+            raise
+
+        def on_query(query: Any) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+
+            def answer(doc: dict[str, Any], query: Any = query) -> None:
+                try:
+                    query.reply(keys.plan, _encode(doc, next(service._seq)))
+                finally:
+                    query.drop()
+
+            try:
+                service.submit_query(payload, answer)
+            except Exception:  # never leave a query without its one reply
+                log.exception("failed to take a query")
+                from planner.path import error_document
+
+                answer(error_document("internal_error", "the planner could not take this query"))
+
+        def on_goal(sample: Any) -> None:
+            try:
+                service.submit_goal(sample.payload.to_bytes())
+            except Exception:
+                log.exception("failed to take a goal")
+
+        def on_pose(sample: Any) -> None:
+            service.inputs.on_pose(sample.payload.to_bytes())
+
         declared = [
             publisher,
             session.declare_queryable(keys.plan, on_query),
@@ -170,29 +617,10 @@ def serve(core: PlannerCore, keys: Any, stop: threading.Event) -> None:
             session.declare_subscriber(keys.pose, on_pose),
         ]
         token = declare_alive(session, keys, NODE)
+        log.info("planner ready: %d workers, queue %d, default deadline %.3g s", limits.workers, limits.queue,
+                 limits.deadline_s)
         try:
-            while not stop.is_set():
-                try:
-                    kind, item = jobs.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                try:
-                    if kind == "query":
-                        query, payload = item
-                        doc = core.handle_request(payload, should_cancel=stop.is_set)
-                        query.reply(keys.plan, _encode(doc, next_seq()))
-                        query.drop()
-                    else:
-                        gen, msg = item
-
-                        def cancelled(gen: int = gen) -> bool:
-                            return stop.is_set() or goal_gen[0] != gen
-
-                        doc = core.handle_goal(msg, should_cancel=cancelled)
-                        if not cancelled() or doc.get("ok"):
-                            publisher.put(_encode(doc, next_seq()))
-                except Exception:  # the service never dies of one request
-                    log.exception("failed to answer a %s", kind)
+            service.run(stop)
         finally:
             token.undeclare()
             for d in declared:
@@ -200,34 +628,68 @@ def serve(core: PlannerCore, keys: Any, stop: threading.Event) -> None:
                     d.undeclare()
                 except Exception:  # pragma: no cover - already gone at session close
                     pass
-    log.info("stopped after %s", core.counters)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from bridge.node import add_common_arguments
     from planner.methods import DEFAULT_METHOD, METHODS
 
+    d = ServiceLimits()
     add_common_arguments(parser, can=False)
     parser.add_argument("--map", metavar="MAP.yaml", default=None, help="map (default: the shipped car park)")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help=f"method when a request names none (default: {DEFAULT_METHOD})")
     parser.add_argument("--max-time", type=float, default=None, metavar="S", help="search time budget per plan")
+    parser.add_argument("--workers", type=int, default=d.workers, help=f"planning processes (default {d.workers})")
+    parser.add_argument("--queue", type=int, default=d.queue,
+                        help=f"requests that may wait; more are answered 'busy' (default {d.queue})")
+    parser.add_argument("--deadline", type=float, default=d.deadline_s, metavar="S",
+                        help=f"default deadline per request and goal (default {d.deadline_s:g} s)")
+    parser.add_argument("--cancel-grace", type=float, default=d.cancel_grace_s, metavar="S",
+                        help="a worker still busy this long past a deadline is replaced "
+                             f"(default {d.cancel_grace_s:g} s)")
+    parser.add_argument("--worker-rss-mb", type=float, default=d.worker_rss_mb, metavar="MB",
+                        help=f"an idle worker above this RSS is replaced (default {d.worker_rss_mb:g})")
+    parser.add_argument("--nlp-cache", type=int, default=None, metavar="N",
+                        help="NLPs cached per worker (default planner.ocp.NLP_CACHE_ENTRIES)")
+    parser.add_argument("--nlp-cache-mb", type=float, default=None, metavar="MB",
+                        help="estimated MB of NLPs cached per worker (default planner.ocp.NLP_CACHE_BYTES)")
+    parser.add_argument("--map-memo", type=int, default=None, metavar="N",
+                        help="entries of the map's memo per worker (default planner.cache.MAP_MEMO_ENTRIES)")
+
+
+def _positive(value: float | None, flag: str) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{flag} must be a positive number, got {value!r}")
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging as _logging
+
     from bridge.maps import load_map, parking_lot_map_path
     from bridge.node import apply_common, stop_event
     from bridge.vehicle import load_vehicle
-    from planner.search import SearchParams
+    from planner.workers import WorkerConfig
 
     keys = apply_common(args)
     stop = stop_event()
-    grid = load_map(args.map or parking_lot_map_path())
+    for value, flag in ((args.max_time, "--max-time"), (args.nlp_cache_mb, "--nlp-cache-mb"),
+                        (args.cancel_grace, "--cancel-grace"), (args.nlp_cache, "--nlp-cache"),
+                        (args.map_memo, "--map-memo")):
+        _positive(value, flag)
+    limits = ServiceLimits(workers=args.workers, queue=args.queue, deadline_s=args.deadline,
+                           cancel_grace_s=args.cancel_grace, worker_rss_mb=args.worker_rss_mb)
+    map_path = str(args.map or parking_lot_map_path())
+    grid = load_map(map_path)  # bad input: one line here, before any worker starts
     vehicle = load_vehicle(args.vehicle)
-    params = SearchParams(max_time_s=args.max_time) if args.max_time is not None else SearchParams()
-    core = PlannerCore(grid, vehicle, args.method, params)
+    config = WorkerConfig(
+        map_path=map_path, vehicle=args.vehicle or vehicle.name, method=args.method, max_time_s=args.max_time,
+        nlp_cache_entries=args.nlp_cache,
+        nlp_cache_bytes=int(args.nlp_cache_mb * 2**20) if args.nlp_cache_mb is not None else None,
+        map_memo_entries=args.map_memo, log_level=_logging.getLogger().getEffectiveLevel(),
+    )
     log.info("planner on %s with %s, default method %s", grid.source, vehicle.name, args.method)
-    serve(core, keys, stop)
+    serve(config, limits, keys, stop)
     return 0
 
 
@@ -236,4 +698,3 @@ def main(argv: list[str] | None = None) -> int:
     from bridge.node import node_main
 
     return node_main("planner", HELP, add_arguments, run, argv)
-
