@@ -1,0 +1,104 @@
+#!/bin/sh
+# The vcan VM's guest-side runner (busybox sh, in the chroot set up by .ci/vm/init).
+#
+# Stages, each timed into OUT/timings.txt and its output into OUT:
+#   ready     vcan0 created, the stack's imports warm (boot-to-ready is measured up to here)
+#   pytest    `python -m pytest -m socketcan` (the project's SocketCAN tests)  -> pytest.txt
+#   scenario  README's user scenario: `caws launch --can socketcan:vcan0 --only vcu,sim`, real
+#             `candump -L vcan0` while `caws twist 0.5 0.2 0.1 --for 4` drives, then `caws estop`,
+#             and `candump vcan0 | python -m cantools decode dbc/caws.dbc` at the same time
+#             -> candump.log, decoded.txt, launch.txt; then the independent frame check
+#             -> candump_check.txt
+# CAWS_VM_STAGES (kernel command line caws.stages=a,b) selects stages; default all.
+# Exit status: 0 when every selected stage passed; the failures are listed in OUT/failures.txt.
+set -u
+OUT=$1
+cd "$CHECKOUT" || exit 90
+export PATH="$VENV/bin:/usr/sbin:/usr/bin:/sbin:/bin" HOME=/root LANG=C.UTF-8
+export CAWS_STATE_DIR
+CAWS_STATE_DIR=$(mktemp -d /tmp/caws-state.XXXXXX)   # a fresh latch store: `caws estop` latches
+export TEST_SOCKETCAN=1      # a missing vcan0 fails the SocketCAN tests instead of skipping them
+stages=${CAWS_VM_STAGES:-ready,pytest,scenario}
+for arg in $(cat /proc/cmdline); do case "$arg" in caws.stages=*) stages=${arg#caws.stages=} ;; esac; done
+: > "$OUT/failures.txt"
+: > "$OUT/timings.txt"
+uptime_s() { cut -d' ' -f1 /proc/uptime; }
+fail() { echo "$*" >> "$OUT/failures.txt"; echo "caws-vm: FAIL: $*"; }
+has() { case ",$stages," in *",$1,"*) return 0 ;; esac; return 1; }
+stage_begin() { echo "caws-vm: stage $1 begins at $(uptime_s) s"; _t0=$(uptime_s); }
+stage_end() {
+  _t1=$(uptime_s)
+  echo "$1 $(awk -v a="$_t0" -v b="$_t1" 'BEGIN{printf "%.1f", b-a}') s (ended at ${_t1} s after boot)" >> "$OUT/timings.txt"
+  echo "caws-vm: stage $1 ended at ${_t1} s"
+}
+# wait_for SECONDS COMMAND...: poll a condition every 0.5 s
+wait_for() {
+  _n=$(( $1 * 2 )); shift
+  while [ $_n -gt 0 ]; do "$@" && return 0; sleep 0.5; _n=$((_n - 1)); done
+  return 1
+}
+
+echo "caws-vm: python $("$VENV/bin/python" -c 'import sys; print(sys.version.split()[0])'), nproc $(nproc)"
+grep -m1 -E 'model name' /proc/cpuinfo
+/usr/sbin/ip link set lo up
+/usr/sbin/ip link add dev vcan0 type vcan && /usr/sbin/ip link set up vcan0 || fail "ready: cannot create vcan0"
+/usr/sbin/ip -details link show vcan0; /usr/sbin/tc qdisc show dev vcan0
+
+if has ready; then
+  stage_begin ready
+  python -c 'import numpy, can, cantools, zenoh, bridge.canbus, bridge.can_codec, vcu.core' \
+    || fail "ready: the stack's imports failed"
+  python -c 'from bridge.canbus import socketcan_available as a; ok, why = a("vcan0"); print(why); raise SystemExit(0 if ok else 1)' \
+    || fail "ready: socketcan_available(vcan0) is false"
+  stage_end ready
+  echo "boot-to-ready $(uptime_s) s" >> "$OUT/timings.txt"
+fi
+
+if has pytest; then
+  stage_begin pytest
+  python -m pytest -m socketcan -p no:cacheprovider -v -rA --timeout=600 > "$OUT/pytest.txt" 2>&1
+  rc=$?
+  tail -n 5 "$OUT/pytest.txt"
+  [ $rc -eq 0 ] || fail "pytest -m socketcan exited $rc (see pytest.txt)"
+  stage_end pytest
+fi
+
+if has scenario; then
+  stage_begin scenario
+  log="$OUT/launch.txt"
+  setsid caws launch --can socketcan:vcan0 --only vcu,sim > "$log" 2>&1 &
+  lpid=$!
+  if wait_for 300 grep -q "caws launch: ready" "$log"; then
+    candump -L vcan0 > "$OUT/candump.log" &
+    cpid=$!
+    ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
+    dpid=$!
+    sleep 1   # both sniffers attached before the first command (not an assertion)
+    caws twist 0.5 0.2 0.1 --for 4 > "$OUT/twist.txt" 2>&1 || fail "scenario: caws twist exited $?"
+    caws estop > "$OUT/estop.txt" 2>&1 || fail "scenario: caws estop exited $?"
+    # let the ramp to zero reach the bus: wait until VCU_STATUS reports ESTOP (MODE=3) is decoded
+    # on the log, bounded; the check below judges what was recorded
+    wait_for 30 sh -c "grep -q '^ *([0-9.]*) vcan0 120#' '$OUT/candump.log'" || true
+    sleep 2
+    kill -INT $cpid "$(cat /tmp/candump2.pid)" 2>/dev/null
+    wait $cpid 2>/dev/null
+    i=0; while kill -0 $dpid 2>/dev/null && [ $i -lt 240 ]; do sleep 0.5; i=$((i + 1)); done
+    kill $dpid 2>/dev/null
+  else
+    fail "scenario: caws launch not ready within 300 s (see launch.txt)"
+  fi
+  kill -INT -$lpid 2>/dev/null || kill -INT $lpid 2>/dev/null
+  i=0; while kill -0 $lpid 2>/dev/null && [ $i -lt 60 ]; do sleep 0.5; i=$((i + 1)); done
+  kill -KILL -$lpid 2>/dev/null
+  wait $lpid 2>/dev/null
+  stage_end scenario
+  stage_begin check
+  python "$CHECKOUT/.ci/vm/check_candump.py" "$OUT/candump.log" "$OUT/decoded.txt" > "$OUT/candump_check.txt" 2>&1 \
+    || fail "candump check: $(tail -n 1 "$OUT/candump_check.txt")"
+  cat "$OUT/candump_check.txt"
+  stage_end check
+fi
+echo "total $(uptime_s) s after boot" >> "$OUT/timings.txt"
+cat "$OUT/timings.txt"
+[ -s "$OUT/failures.txt" ] && exit 1
+exit 0
