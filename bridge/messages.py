@@ -404,8 +404,10 @@ class Inbox:
     ``last_reason`` (the full text of the latest rejection).
 
     Seq memory: the last accepted ``seq`` per publisher is forgotten after ``seq_memory_s`` of
-    silence (default: the stamp window plus 1 s), so an anonymous publisher that restarts from 0
-    is accepted again — a replay of its old messages is stale by then.
+    silence from it (default: the stamp window plus 1 s; replays heard count as not silent), so
+    an anonymous publisher that restarts from 0 is accepted again — a replay of its old messages
+    is stale by then. (A sender that forges a fresh stamp and a new ``src`` is not a replay this
+    can catch: that needs authentication, e.g. zenoh's TLS and access control.)
     """
 
     schema: str
@@ -494,6 +496,8 @@ class Inbox:
             if last is not None and now - last[1] > (self.seq_memory_s or 0.0):
                 last = None  # forgotten: anything it could replay is stale by now
             if last is not None and seq <= last[0]:
+                # a publisher heard replaying is not silent: keep remembering its last seq
+                self._seen[src] = (last[0], now)
                 if enforce:
                     raise Rejected("replay", f"seq {seq} is not above {last[0]}, the last one from "
                                              f"publisher {src or '(anonymous)'}")

@@ -319,3 +319,13 @@ def test_outbox_messages_pass_a_live_inbox() -> None:
         out, inbox = Outbox(schema), Inbox(schema)
         for _ in range(20):
             assert inbox.decode(out.make(**fields)) is not None, inbox.last_reason
+
+
+def test_replays_keep_a_publisher_remembered() -> None:
+    inbox, wall, mono = _rig()
+    assert inbox.decode(_twist_at(wall.t, 50)) is not None
+    for _ in range(10):  # replays for longer than the memory: each one refreshes it
+        mono.t += 1.0
+        wall.t += 1.0
+        assert inbox.decode(_twist_at(wall.t, 49)) is None
+    assert inbox.reasons == {"replay": 10}
