@@ -3,7 +3,7 @@
 kill -9 of the VCU under ``--restart on-failure`` with the E-stop latched and mid-crab, a relaunch
 of the whole set, a synchronised spoofer on WHEEL_CMD_FL, and a second VCU on the same bus. Every
 test runs on its own router port, robot name and state dir; the harness kills what it started by
-PID (:mod:`tests.helpers.stack_under_test`). Bounds are generous (a loaded 2-core machine), and
+PID (:mod:`sim.stack_probe`). Bounds are generous (a loaded 2-core machine), and
 each is a promise of the README's safety section.
 """
 
@@ -21,7 +21,7 @@ import pytest
 
 from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS
 from bridge.pytest_plugin import free_loopback_port
-from tests.helpers.stack_under_test import LaunchedStack, alive, poll
+from sim.stack_probe import LaunchedStack, alive, poll
 
 pytestmark = [pytest.mark.faults, pytest.mark.integration]
 

@@ -1,4 +1,7 @@
-"""A real ``caws launch`` for fault-injection tests, with eyes on the bus and the VCU status.
+"""A real ``caws launch`` to break things against, with eyes on the bus and the VCU status.
+
+Used by the fault-injection tests (``tests/test_faults_*.py``) and ``benchmarks/faults_bench.py``:
+one implementation of "run the stack as a user does, then measure what it puts on the bus".
 
 :class:`LaunchedStack` starts ``python -m bridge.cli launch`` as a subprocess (own session, own
 router port, own robot name and state dir), opens a zenoh client session and a zenoh-bus
