@@ -1,32 +1,281 @@
-"""A real SocketCAN round trip through open_bus("socketcan:vcan0").
+"""The kernel SocketCAN path: python-can and the stack on a real vcan (``socketcan:vcan0``).
 
-Runs only where vcan0 exists and is up. Elsewhere it skips with the reason: the dev and CI
-machines have no CAN in the kernel (socket(AF_CAN) fails with errno 97). With ``TEST_SOCKETCAN=1``
-(python-can's convention for "this host has vcan") a missing vcan0 fails instead of skipping.
-Create vcan0 to run it: ``sudo modprobe vcan; sudo ip link add dev vcan0 type vcan;
-sudo ip link set up vcan0``.
+Runs only where vcan0 exists and is up; elsewhere every test skips with the reason (the dev and
+CI machines have no CAN in the kernel: socket(AF_CAN) fails with errno 97). ``bash .ci/vcan-vm
+OUT`` runs them in a qemu VM with Debian's kernel, with ``TEST_SOCKETCAN=1`` (python-can's
+convention for "this host has vcan"): there a missing vcan0 fails instead of skipping. Create vcan0
+to run them here: ``sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0``.
+
+The frames are read back independently of the stack where it matters: a raw ``AF_CAN`` socket
+(``struct can_frame`` unpacked here), can-utils' ``candump``, and cantools on the DBC file.
+Tests that change an interface (down, deleted, a qdisc) make their own private vcan and need root.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
+import re
+import shutil
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
 
 import pytest
 
-from bridge.canbus import open_bus, socketcan_available
+from bridge.canbus import BusUnavailableError, open_bus, socketcan_available
 
 pytestmark = pytest.mark.socketcan
 
+REPO = Path(__file__).resolve().parents[1]
+DBC = REPO / "dbc" / "caws.dbc"
 _OK, _REASON = socketcan_available("vcan0")
+_STRICT = os.environ.get("TEST_SOCKETCAN", "").lower() in ("1", "true", "yes")
+CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: id, dlc, pad, data
+CAN_EFF_FLAG = 0x80000000
+WHEEL_CMD_IDS = {0x100: "FL", 0x101: "FR", 0x102: "RL", 0x103: "RR"}
+VCU_STATUS_ID = 0x120
+#: Bounds for conditions on a loaded 2-core host, or an emulated guest ~12x slower: generous.
+SLOW = 120.0
+
+
+def _unavailable(reason: str) -> None:
+    if _STRICT:
+        pytest.fail(f"TEST_SOCKETCAN is set but {reason}")  # a vcan CI host must not skip
+    pytest.skip(f"{reason}; create vcan0 to run")
 
 
 @pytest.fixture
 def vcan0() -> str:
     if not _OK:
-        if os.environ.get("TEST_SOCKETCAN", "").lower() in ("1", "true", "yes"):
-            pytest.fail(f"TEST_SOCKETCAN is set but {_REASON}")  # a vcan CI host must not skip
-        pytest.skip(f"{_REASON}; create vcan0 to run")
+        _unavailable(_REASON)
     return "socketcan:vcan0"
+
+
+def poll(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
+    """Wait until ``cond()`` is truthy and return it; fail naming ``what`` on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(interval)
+
+
+# ---- a raw AF_CAN socket, independent of python-can ---------------------------------------------
+
+class RawCan:
+    """A raw CAN socket bound to one interface, frames unpacked with ``struct`` (no python-can)."""
+
+    def __init__(self, ifname: str) -> None:
+        self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        self.sock.bind((ifname,))
+        self.sock.settimeout(0.2)
+
+    def recv(self) -> tuple[int, bytes] | None:
+        try:
+            raw = self.sock.recv(CAN_FRAME.size)
+        except TimeoutError:
+            return None
+        can_id, dlc, data = CAN_FRAME.unpack(raw)
+        return can_id, data[:dlc]
+
+    def send(self, can_id: int, data: bytes) -> None:
+        self.sock.send(CAN_FRAME.pack(can_id, len(data), data.ljust(8, b"\x00")))
+
+    def collect(self, until: Callable[[list[tuple[int, bytes]]], bool], timeout: float, what: str
+                ) -> list[tuple[int, bytes]]:
+        frames: list[tuple[int, bytes]] = []
+
+        def step() -> bool:
+            got = self.recv()
+            if got is not None:
+                frames.append(got)
+            return until(frames)
+
+        poll(step, timeout, what, interval=0.0)
+        return frames
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@contextlib.contextmanager
+def raw_can(ifname: str) -> Iterator[RawCan]:
+    sock = RawCan(ifname)
+    try:
+        yield sock
+    finally:
+        sock.close()
+
+
+def dbc() -> Any:
+    import cantools
+
+    return cantools.database.load_file(str(DBC), strict=True)
+
+
+# ---- private interfaces (tests that break one must not break vcan0) ---------------------------
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=check)
+
+
+def tc(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["tc", *args], capture_output=True, text=True, timeout=30, check=True)
+
+
+@pytest.fixture
+def private_vcan(vcan0: str) -> Iterator[str]:
+    """A fresh vcan interface of this test only (created, up; deleted at teardown). Needs root."""
+    name = f"vct{uuid.uuid4().hex[:6]}"
+    if shutil.which("ip") is None:
+        _unavailable("iproute2's ip is not installed")
+    made = subprocess.run(["ip", "link", "add", "dev", name, "type", "vcan"], capture_output=True, text=True)
+    if made.returncode != 0:
+        _unavailable(f"cannot create a vcan interface ({made.stderr.strip()}): needs root and the vcan module")
+    try:
+        ip("link", "set", "up", name)
+        yield name
+    finally:
+        ip("link", "del", name, check=False)
+
+
+# ---- processes ------------------------------------------------------------------------------
+
+class Output:
+    """Thread-safe line sink for the launcher's prefixed child output."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._parts: list[str] = []
+
+    def write(self, text: str) -> int:
+        with self._lock:
+            self._parts.append(text)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+    def text(self) -> str:
+        with self._lock:
+            return "".join(self._parts)
+
+
+class StatusWatch:
+    """The latest ``caws/<robot>/vcu/status`` messages, decoded."""
+
+    def __init__(self, session: Any, key: str) -> None:
+        self._lock = threading.Lock()
+        self.messages: list[dict[str, Any]] = []
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: Any) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.messages.append(msg)
+
+    def latest(self) -> dict[str, Any] | None:
+        with self._lock:
+            return self.messages[-1] if self.messages else None
+
+    def counter(self, name: str) -> int:
+        last = self.latest()
+        return int(last["counters"].get(name, 0)) if last else -1
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+
+class Rig:
+    """A launcher with its router in this process, nodes as real processes, their output kept."""
+
+    def __init__(self, launcher: Any, output: Output) -> None:
+        self.launcher = launcher
+        self.output = output
+        self.status = StatusWatch(launcher.session, launcher.keys.vcu_status)
+        self._twist: tuple[float, float, float] | None = None
+        self._stop = threading.Event()
+        self._pump: threading.Thread | None = None
+
+    def drive(self, vx: float, vy: float = 0.0, wz: float = 0.0) -> None:
+        """Publish this twist at 10 Hz from now on (like a follower)."""
+        from bridge.messages import Outbox
+
+        self._twist = (vx, vy, wz)
+        if self._pump is None:
+            box = Outbox("caws.body_twist/1")
+
+            def pump() -> None:
+                while not self._stop.is_set():
+                    if self._twist is not None:
+                        vx_, vy_, wz_ = self._twist
+                        self.launcher.session.put(self.launcher.keys.body_twist, box.make(vx=vx_, vy=vy_, wz=wz_))
+                    self._stop.wait(0.1)
+
+            self._pump = threading.Thread(target=pump, daemon=True)
+            self._pump.start()
+
+    def alive(self, node: str) -> bool:
+        child = self.launcher.children.get(node)
+        return child is not None and child.proc.poll() is None
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._pump is not None:
+            self._pump.join(timeout=2.0)
+        self.status.close()
+        self.launcher.stop()
+
+
+@contextlib.contextmanager
+def launched(nodes: Sequence[str], can: str, node_args: dict[str, list[str]] | None = None,
+             ready_timeout: float = 240.0) -> Iterator[Rig]:
+    """Router + nodes on ``can``, each on a fresh loopback port; every child stopped at the end."""
+    from bridge.launch import NODES, LaunchConfig, Launcher
+    from bridge.pytest_plugin import free_loopback_port
+
+    output = Output()
+    cfg = LaunchConfig(nodes=[NODES[n] for n in nodes], can=can, zenoh_port=free_loopback_port(),
+                       node_args=node_args or {}, output=output)  # type: ignore[arg-type]
+    launcher = Launcher(cfg)
+    rig: Rig | None = None
+    try:
+        launcher.start_router()
+        rig = Rig(launcher, output)
+        launcher.start_all()
+        launcher.wait_ready(ready_timeout)
+        yield rig
+    except BaseException:
+        sys.stderr.write(f"---- node output ----\n{output.text()[-4000:]}\n")
+        raise
+    finally:
+        if rig is not None:
+            rig.close()
+        else:
+            launcher.stop()
+
+
+def assert_clean_log(text: str) -> None:
+    """No traceback and no ERROR line in a node's output."""
+    assert "Traceback" not in text, text[-3000:]
+    assert not re.search(r"^\[\w+\] E ", text, re.M), text[-3000:]
+
+
+# ================================================================================================
+# python-can on the kernel bus
 
 
 def test_socketcan_round_trip(vcan0: str) -> None:
@@ -53,3 +302,184 @@ def test_socketcan_receive_own_messages(vcan0: str) -> None:
         bus.send(can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\x01"))
         got = bus.recv(timeout=5)
         assert got is not None and got.arbitration_id == 0x1ABCDEF and got.is_extended_id
+
+
+def test_socketcan_filters_by_mask_and_id_kind(vcan0: str) -> None:
+    """Kernel filters: a mask selects a range of IDs, and 11- and 29-bit IDs stay apart."""
+    import can
+
+    with open_bus(vcan0) as tx, open_bus(vcan0, can_filters=[
+        {"can_id": 0x100, "can_mask": 0x7F0, "extended": False},  # 0x100..0x10F, standard only
+    ]) as rx:
+        for ident, ext in [(0x0FF, False), (0x100, False), (0x103, False), (0x110, False), (0x100, True),
+                           (0x10F, False)]:
+            tx.send(can.Message(arbitration_id=ident, is_extended_id=ext, data=bytes([ident & 0xFF])))
+        got = []
+        while (msg := rx.recv(timeout=1.0)) is not None:
+            got.append((msg.arbitration_id, msg.is_extended_id))
+        assert got == [(0x100, False), (0x103, False), (0x10F, False)]
+
+
+def test_python_can_frames_read_by_a_raw_af_can_socket(vcan0: str) -> None:
+    import can
+
+    with raw_can("vcan0") as raw, open_bus(vcan0) as tx:
+        tx.send(can.Message(arbitration_id=0x7E5, is_extended_id=False, data=b"\x11\x22\x33"))
+        tx.send(can.Message(arbitration_id=0x12345, is_extended_id=True, data=b""))
+        frames = raw.collect(lambda f: len(f) >= 2, 10, "two frames on the raw socket")
+    assert frames[0] == (0x7E5, b"\x11\x22\x33")
+    assert frames[1] == (0x12345 | CAN_EFF_FLAG, b"")
+
+
+def test_cansend_frames_reach_python_can(vcan0: str) -> None:
+    """can-utils' cansend writes with its own socket code; python-can reads it as sent."""
+    if shutil.which("cansend") is None:
+        _unavailable("can-utils (cansend) is not installed")
+    with open_bus(vcan0) as rx:
+        subprocess.run(["cansend", "vcan0", "123#DEADBEEF"], check=True, timeout=30)
+        subprocess.run(["cansend", "vcan0", "00ABCDEF#01"], check=True, timeout=30)
+        a, b = rx.recv(timeout=10), rx.recv(timeout=10)
+    assert a is not None and (a.arbitration_id, bytes(a.data), a.is_extended_id) == (0x123, b"\xde\xad\xbe\xef", False)
+    assert b is not None and (b.arbitration_id, bytes(b.data), b.is_extended_id) == (0xABCDEF, b"\x01", True)
+
+
+def test_missing_and_down_interfaces_are_one_clear_error(private_vcan: str) -> None:
+    with pytest.raises(BusUnavailableError) as missing:
+        open_bus("socketcan:nosuchcan9")
+    assert "no CAN interface 'nosuchcan9'" in str(missing.value) and "ip link add" in str(missing.value)
+    ip("link", "set", "down", private_vcan)
+    ok, reason = socketcan_available(private_vcan)
+    assert not ok and "is down" in reason and f"ip link set up {private_vcan}" in reason
+    with pytest.raises(BusUnavailableError, match="is down"):
+        open_bus(f"socketcan:{private_vcan}")
+
+
+# ================================================================================================
+# the stack on the kernel bus
+
+
+def _drive_until_moving(rig: Rig, raw: RawCan, speed: float = 0.45) -> dict[str, dict[str, float]]:
+    """Drive straight at 0.5 m/s until every WHEEL_CMD read on ``raw`` is above ``speed``."""
+    db = dbc()
+    latest: dict[str, dict[str, float]] = {}
+
+    def moving(frames: list[tuple[int, bytes]]) -> bool:
+        while frames:
+            ident, data = frames.pop()
+            if ident in WHEEL_CMD_IDS:
+                latest[WHEEL_CMD_IDS[ident]] = db.decode_message(ident, data)
+        return len(latest) == 4 and all(s["WHEEL_SPEED"] > speed for s in latest.values())
+
+    rig.drive(0.5)
+    raw.collect(moving, SLOW, "every WHEEL_CMD at > 0.45 m/s on the raw socket")
+    return latest
+
+
+def test_vcu_frames_on_vcan0_read_by_a_raw_socket(vcan0: str) -> None:
+    with raw_can("vcan0") as raw, launched(("vcu", "sim"), vcan0) as rig:
+        wheels = _drive_until_moving(rig, raw)
+        assert all(abs(s["STEER_ANGLE"]) < 0.02 for s in wheels.values()), wheels
+        assert_clean_log(rig.output.text())
+
+
+def test_vcu_frames_on_vcan0_read_by_candump(vcan0: str) -> None:
+    if shutil.which("candump") is None:
+        _unavailable("can-utils (candump) is not installed")
+    with launched(("vcu", "sim"), vcan0) as rig:
+        rig.drive(0.5)
+        dump = subprocess.run(["candump", "-L", "-n", "200", "vcan0"], capture_output=True, text=True, timeout=SLOW)
+    assert dump.returncode == 0, dump.stderr
+    lines = dump.stdout.splitlines()
+    assert len(lines) == 200
+    pattern = re.compile(r"^\((\d+\.\d{6})\) vcan0 ([0-9A-F]{3})#([0-9A-F]{16})$")
+    parsed = [pattern.match(line) for line in lines]
+    assert all(parsed), [line for line, m in zip(lines, parsed, strict=True) if not m][:3]
+    stamps = [float(m[1]) for m in parsed if m]
+    assert stamps == sorted(stamps)
+    ids = {int(m[2], 16) for m in parsed if m}
+    assert set(WHEEL_CMD_IDS) | {VCU_STATUS_ID} <= ids  # the VCU's frames; the sim's feedback too
+    assert {0x110, 0x111, 0x112, 0x113} <= ids
+
+
+def test_caws_dump_on_socketcan_decodes_wheel_frames(vcan0: str) -> None:
+    with launched(("vcu", "sim"), vcan0) as rig:
+        rig.drive(0.3)
+        dump = subprocess.run(
+            [sys.executable, "-m", "bridge.cli", "dump", "--can", vcan0, "--decode", "-n", "60",
+             "--timeout", str(SLOW)],
+            capture_output=True, text=True, timeout=SLOW + 60,
+        )
+    assert dump.returncode == 0, dump.stderr[-2000:]
+    frames = re.findall(r"^\(\d+\.\d+\) vcan0 ([0-9A-F]{3})#[0-9A-F]+$", dump.stdout, re.M)
+    assert len(frames) == 60
+    assert "WHEEL_CMD_FL" in dump.stdout and "STEER_ANGLE" in dump.stdout and "WHEEL_SPEED" in dump.stdout
+    assert "Traceback" not in dump.stderr
+
+
+def test_bridge_mirrors_vcan0_onto_zenoh(vcan0: str) -> None:
+    """A zenoh-side python-can tool sees the kernel bus through ``caws bridge``: the VCU's frames
+    and a frame from a sender outside the stack."""
+    with raw_can("vcan0") as raw, launched(("vcu", "bridge"), vcan0, {"vcu": ["--no-feedback"]}) as rig, \
+            open_bus("zenoh:vcan0", zenoh_port=rig.launcher.port, robot=rig.launcher.keys.robot) as zbus:
+        rig.drive(0.4)
+        seen: dict[int, bytes] = {}
+        want = set(WHEEL_CMD_IDS) | {VCU_STATUS_ID, 0x7A0}
+        deadline = time.monotonic() + SLOW
+        next_send = 0.0
+        while not want <= set(seen) and time.monotonic() < deadline:
+            if time.monotonic() >= next_send:  # until the mirror has carried one
+                raw.send(0x7A0, b"\x42\x43\x44")
+                next_send = time.monotonic() + 0.5
+            msg = zbus.recv(timeout=0.2)
+            if msg is not None:
+                seen[msg.arbitration_id] = bytes(msg.data)
+        assert want <= set(seen), f"missing on the zenoh side: {sorted(want - set(seen))}"
+        assert seen[0x7A0] == b"\x42\x43\x44"
+        assert_clean_log(rig.output.text())
+
+
+def _zenoh_write_reaches_kernel(rig: Rig, raw: RawCan, ident: int, window_s: float) -> bool:
+    """Send ``ident`` from the zenoh side repeatedly for ``window_s``; True if vcan0 showed it."""
+    import can
+
+    with open_bus("zenoh:vcan0", zenoh_port=rig.launcher.port, robot=rig.launcher.keys.robot) as zbus:
+        deadline = time.monotonic() + window_s
+        next_send = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() >= next_send:
+                zbus.send(can.Message(arbitration_id=ident, is_extended_id=False, data=bytes([1, 0, 0, 0, 0, 0, 0, 0])))
+                next_send = time.monotonic() + 0.2
+            got = raw.recv()
+            if got is not None and got[0] == ident:
+                return True
+    return False
+
+
+def test_bridge_refuses_zenoh_writes_onto_vcan0_by_default(vcan0: str) -> None:
+    with raw_can("vcan0") as raw, launched(("bridge",), vcan0) as rig:
+        # the mirror runs both ways (a kernel frame reaches zenoh), yet a zenoh ESTOP never reaches vcan0
+        with open_bus("zenoh:vcan0", zenoh_port=rig.launcher.port, robot=rig.launcher.keys.robot) as zbus:
+            poll(lambda: (raw.send(0x7A2, b"\x01"), (m := zbus.recv(timeout=0.5)) is not None
+                          and m.arbitration_id == 0x7A2)[1], SLOW, "the mirror carrying vcan0 to zenoh", interval=0.0)
+        assert not _zenoh_write_reaches_kernel(rig, raw, 0x080, window_s=10.0)
+
+
+def test_bridge_writes_only_the_allowed_messages(vcan0: str) -> None:
+    with raw_can("vcan0") as raw, launched(("bridge",), vcan0, {"bridge": ["--allow-write", "ESTOP"]}) as rig:
+        assert _zenoh_write_reaches_kernel(rig, raw, 0x080, window_s=SLOW)  # ESTOP: allowed
+        assert not _zenoh_write_reaches_kernel(rig, raw, 0x100, window_s=5.0)  # WHEEL_CMD_FL: refused
+
+
+def test_caws_demo_on_socketcan_arrives_with_a_clean_log(vcan0: str, tmp_path: Path) -> None:
+    demo = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "demo", "--can", vcan0, "--scenario", "short"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=900,
+    )
+    text = demo.stdout + demo.stderr
+    assert demo.returncode == 0, text[-4000:]
+    assert "socketcan:vcan0" in text
+    assert "Traceback" not in text and not re.search(r"^\[\w+\] E ", text, re.M), text[-4000:]
+    summary = json.loads((tmp_path / "caws-demo" / "summary.json").read_text())
+    assert summary, summary
+    log = (tmp_path / "caws-demo" / "candump.log").read_text().splitlines()
+    assert any(" vcan0 100#" in line for line in log)

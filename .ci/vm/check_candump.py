@@ -5,7 +5,8 @@ codec) and takes the limits from the paper's baggage carrier as numbers written 
 the vehicle loader), so a bug in either cannot hide itself.
 
 Checks:
-* every line is candump ``-L`` format ``(ts) vcan0 ID#DATA`` and the timestamps never decrease;
+* every line is candump ``-L`` format ``(ts) vcan0 ID#DATA``; the timestamps of one ID never
+  decrease, and across IDs never by more than REORDER_S (two senders on two CPUs);
 * WHEEL_CMD_* frames are present, some at non-zero speed (``caws twist`` drove);
 * every WHEEL_CMD frame: |steer| <= 75°, |speed| <= 2.5 m/s;
 * between consecutive frames of one wheel, on candump's timestamps: steering change <= π/3 rad/s
@@ -34,6 +35,10 @@ SPEED_MAX = 2.5
 ACCEL_MAX = 2.5
 STEER_RATE_DEGPS = math.degrees(math.pi / 3)
 JITTER_S = 0.020
+#: candump stamps each frame when the kernel receives it, per CPU: with two senders (VCU, sim) on
+#: two CPUs a frame can be delivered after one stamped up to a few µs later (measured in the guest:
+#: 16 µs). Frames of one ID (one sender) must never go back; across IDs this much is tolerated.
+REORDER_S = 0.001
 ANGLE_QUANTUM = 0.01
 SPEED_QUANTUM = 0.001
 MODE_ESTOP = 3
@@ -47,6 +52,9 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
     status_id = db.get_message_by_name("VCU_STATUS").frame_id
     problems: list[str] = []
     last_ts = -math.inf
+    last_by_id: dict[int, float] = {}
+    reorders = 0
+    worst_reorder = 0.0
     last: dict[str, tuple[float, float, float]] = {}
     n_cmd = n_moving = 0
     modes: set[int] = set()
@@ -60,8 +68,14 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
             problems.append(f"line {i} is not candump -L format: {text!r}")
             continue
         ts, _chan, ident, data = float(m[1]), m[2], int(m[3], 16), bytes.fromhex(m[4])
+        if ts < last_by_id.get(ident, -math.inf):
+            problems.append(f"line {i}: {ident:03X} timestamp {ts} before the previous {ident:03X} frame's")
+        last_by_id[ident] = ts
         if ts < last_ts:
-            problems.append(f"line {i}: timestamp {ts} before {last_ts}")
+            reorders += 1
+            worst_reorder = max(worst_reorder, last_ts - ts)
+            if last_ts - ts > REORDER_S:
+                problems.append(f"line {i}: timestamp {ts} is {last_ts - ts:.6f} s before an earlier line's")
         last_ts = max(last_ts, ts)
         if ident == status_id:
             modes.add(int(db.decode_message(ident, data, decode_choices=False)["MODE"]))
@@ -91,6 +105,8 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
         last[wheel] = (ts, angle, speed)
     print(f"{len(lines)} frames, {n_cmd} WHEEL_CMD ({n_moving} at |speed| > 0.05 m/s), "
           f"VCU_STATUS modes {sorted(modes)}")
+    print(f"timestamps: {reorders} line(s) stamped before an earlier line of another ID, "
+          f"by at most {worst_reorder * 1e6:.0f} µs (tolerated: {REORDER_S * 1e6:.0f} µs)")
     print(f"worst steer change / allowed {worst_rate:.3f}, worst speed change / allowed {worst_acc:.3f} "
           f"(allowed = limit x (dt + {JITTER_S} s) + one quantum)")
     if n_cmd == 0:

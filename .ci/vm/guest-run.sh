@@ -66,12 +66,16 @@ fi
 if has scenario; then
   stage_begin scenario
   log="$OUT/launch.txt"
+  top -b -d 5 > "$OUT/top.txt" 2>&1 &   # who uses the guest's CPUs (diagnosis of overruns)
+  tpid=$!
   setsid caws launch --can socketcan:vcan0 --only vcu,sim > "$log" 2>&1 &
   lpid=$!
   if wait_for 300 grep -q "caws launch: ready" "$log"; then
     candump -L vcan0 > "$OUT/candump.log" &
     cpid=$!
-    ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
+    # The decoder is niced: under emulation it would otherwise take a vCPU from the sim and the VCU
+    # (it decodes ~450 frames/s); it catches up on what candump buffered once the drive is over.
+    ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | nice -n 19 python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
     dpid=$!
     sleep 1   # both sniffers attached before the first command (not an assertion)
     caws twist 0.5 0.2 0.1 --for 4 > "$OUT/twist.txt" 2>&1 || fail "scenario: caws twist exited $?"
@@ -91,6 +95,8 @@ if has scenario; then
   i=0; while kill -0 $lpid 2>/dev/null && [ $i -lt 60 ]; do sleep 0.5; i=$((i + 1)); done
   kill -KILL -$lpid 2>/dev/null
   wait $lpid 2>/dev/null
+  kill $tpid 2>/dev/null
+  grep -c -E "cycle overran|behind|mode FAULT" "$log" | sed 's/^/overrun, sim-behind and FAULT lines in launch.txt: /' >> "$OUT/timings.txt"
   stage_end scenario
   stage_begin check
   python "$CHECKOUT/.ci/vm/check_candump.py" "$OUT/candump.log" "$OUT/decoded.txt" > "$OUT/candump_check.txt" 2>&1 \
