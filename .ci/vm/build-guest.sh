@@ -36,7 +36,7 @@ py_ver=$("$venv/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2]
 
 # Host programs the guest gets, with their shared libraries (busybox is static).
 host_tools=(/usr/sbin/ip /usr/sbin/tc /usr/bin/candump /usr/bin/cansend /usr/bin/cangen
-            /usr/bin/cansequence /usr/bin/canbusload /sbin/ldconfig)
+            /usr/bin/cansequence /usr/bin/canbusload /sbin/ldconfig /usr/bin/nice)
 debs=(linux-image-"$kver" busybox-static can-utils iproute2 libc6 qemu-system-x86)
 
 # ---- keys -----------------------------------------------------------------------------------

@@ -35,10 +35,14 @@ SPEED_MAX = 2.5
 ACCEL_MAX = 2.5
 STEER_RATE_DEGPS = math.degrees(math.pi / 3)
 JITTER_S = 0.020
-#: candump stamps each frame when the kernel receives it, per CPU: with two senders (VCU, sim) on
-#: two CPUs a frame can be delivered after one stamped up to a few µs later (measured in the guest:
-#: 16 µs). Frames of one ID (one sender) must never go back; across IDs this much is tolerated.
-REORDER_S = 0.001
+#: candump stamps each frame when the kernel takes it in (netif_rx, on the sender's CPU) but the
+#: frames reach its socket in the order the CPUs' receive softirqs run: with two senders (VCU, sim)
+#: on two busy CPUs, a line can carry an earlier stamp than the line before it (measured in the
+#: emulated guest: 16 µs and 3.5 ms). Frames of one ID (one sender) must never go back; across IDs
+#: up to one VCU cycle is tolerated (and the count and worst case are printed).
+REORDER_S = 0.020
+#: Frames at |speed| > 0.05 m/s required: 0.5 s of the 4 wheels' 50 Hz frames (the twist drives 4 s).
+MIN_MOVING = 100
 ANGLE_QUANTUM = 0.01
 SPEED_QUANTUM = 0.001
 MODE_ESTOP = 3
@@ -111,8 +115,8 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
           f"(allowed = limit x (dt + {JITTER_S} s) + one quantum)")
     if n_cmd == 0:
         problems.append("no WHEEL_CMD frames recorded")
-    elif n_moving == 0:
-        problems.append("no WHEEL_CMD frame at non-zero speed: the twist did not drive")
+    elif n_moving < MIN_MOVING:
+        problems.append(f"only {n_moving} WHEEL_CMD frames at non-zero speed (< {MIN_MOVING}): the twist did not drive")
     if MODE_ESTOP not in modes:
         problems.append("no VCU_STATUS with MODE = ESTOP (3) after caws estop")
     moving_at_end = [w for w, (_t, _a, s) in last.items() if s != 0.0]

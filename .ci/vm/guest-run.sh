@@ -75,7 +75,7 @@ if has scenario; then
     cpid=$!
     # The decoder is niced: under emulation it would otherwise take a vCPU from the sim and the VCU
     # (it decodes ~450 frames/s); it catches up on what candump buffered once the drive is over.
-    ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | nice -n 19 python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
+    ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | /usr/bin/nice -n 19 python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
     dpid=$!
     sleep 1   # both sniffers attached before the first command (not an assertion)
     caws twist 0.5 0.2 0.1 --for 4 > "$OUT/twist.txt" 2>&1 || fail "scenario: caws twist exited $?"
