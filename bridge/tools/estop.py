@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     modes: list[str] = []
 
     def on_status(sample: object) -> None:
-        msg = inbox.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        msg = inbox.decode_sample(sample)
         if msg is not None:
             modes.append(msg["mode"])
 

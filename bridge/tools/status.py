@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
 
     def handler(which: str) -> Any:
         def on_sample(sample: Any) -> None:
-            msg = boxes[which].decode(sample.payload.to_bytes())
+            msg = boxes[which].decode_sample(sample)
             if msg is not None:
                 with lock:
                     latest[which] = msg
