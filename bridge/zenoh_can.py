@@ -382,7 +382,17 @@ class ZenohCanBus(can.BusABC):
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 raise WireFormatError(f"{sample.kind} sample instead of a frame")
-            msg, sender, seq = decode_frame(sample.payload.to_bytes(), self.channel)
+            payload = sample.payload.to_bytes()
+            if self._filters is not None and len(payload) >= HEADER_SIZE and payload[0] == WIRE_VERSION:
+                # filter on the header alone: a flood of frames nobody here wants costs a struct
+                # unpack each, not a can.Message (sequences are still tracked: no false losses)
+                _v, flags, _dlc, arbitration_id, sender, seq, _ts = _HEADER.unpack_from(payload)
+                if sender != self._sender_id and not self._id_wanted(arbitration_id, bool(flags & FLAG_EXTENDED)):
+                    self._stats.received += 1
+                    self._track_sequence(sender, seq)
+                    self._stats.filtered += 1
+                    return
+            msg, sender, seq = decode_frame(payload, self.channel)
         except WireFormatError as exc:
             self._stats.malformed += 1
             self._malformed_log.warning("%s: dropped malformed payload: %s", self.key, exc)
@@ -419,6 +429,16 @@ class ZenohCanBus(can.BusABC):
                 "%s: %d frame(s) from sender %016x lost before seq %d (total gaps %d, missing %d)",
                 self.key, step - 1, sender, seq, self._stats.seq_gaps, self._stats.frames_missing,
             )
+
+    def _id_wanted(self, arbitration_id: int, extended: bool) -> bool:
+        """python-can's filter rule (``_matches_filters``) on an ID alone."""
+        for f in self._filters or ():
+            if "extended" in f and f["extended"] != extended:
+                continue
+            mask = f["can_mask"]
+            if (arbitration_id & mask) == (f["can_id"] & mask):
+                return True
+        return False
 
     def _deliver(self, msg: can.Message) -> None:
         if self._filters is not None and not self._matches_filters(msg):

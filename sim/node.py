@@ -179,9 +179,11 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
     :raises BusError: the bus exists but cannot be opened.
     """
     from bridge.canbus import open_bus
+    from bridge.sched import raise_priority
     from bridge.vehicle import load_vehicle
     from bridge.zenoh_session import open_session
 
+    raise_priority()  # before any thread or session: they inherit it
     vehicle = load_vehicle(config.vehicle)
     grid = None
     if config.map:
@@ -195,7 +197,7 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
         stop = stop_event()
     keys = config.keys
     with open_session() as session:
-        bus = open_bus(config.can)
+        bus = open_bus(config.can, can_filters=core.adapter.can_filters())
         notifier: can.Notifier | None = None
         publisher: Any = None
         subscriber: Any = None

@@ -565,6 +565,12 @@ class WheelCanAdapter:
         self._invalid_at_fb = [0] * n
         self.stats = AdapterStats(per_wheel_rejected=dict.fromkeys(WHEELS, 0))
 
+    def can_filters(self) -> list[dict[str, int | bool]]:
+        """python-can filters for the WHEEL_CMD IDs, the only frames the wheel modules read: a flood
+        of other IDs must not starve their feedback (in the kernel on SocketCAN, on the frame header
+        on the zenoh bus)."""
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._wheel_of_id)]
+
     def receive(self, msg: can.Message, now: float) -> None:
         """Check one received frame; keep it as its wheel's newest command if it passes.
 

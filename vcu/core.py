@@ -457,6 +457,13 @@ class VcuCore:
         """The mode of the last step (INIT before the first)."""
         return self._mode_now
 
+    def can_filters(self) -> list[dict[str, int | bool]]:
+        """python-can filters for the IDs this core reads: feedback, E-stop, and its own IDs (to see a
+        foreign sender). A flood of other IDs then costs nothing here (in the kernel on SocketCAN,
+        on the frame header on the zenoh bus)."""
+        ids = sorted({*(self.codec.message_id(n) for n in self._fb_names), self._estop_id, *self._own_ids})
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
     @property
     def estop_latched(self) -> bool:
         """Whether the E-stop is latched now (what the shell persists)."""

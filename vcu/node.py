@@ -452,10 +452,12 @@ def run(args: argparse.Namespace) -> int:
     """
     from bridge.canbus import DEFAULT_SPEC, open_bus
     from bridge.node import apply_common, declare_alive, stop_event
+    from bridge.sched import raise_priority
     from bridge.vehicle import load_vehicle
     from bridge.zenoh_session import open_session
 
     keys = apply_common(args)
+    raise_priority()  # before any thread or session: they inherit it
     if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 1000.0):
         raise ConfigError(f"--rate must be in 1..1000 Hz, got {args.rate!r}")
     vehicle = load_vehicle(args.vehicle)
@@ -468,7 +470,7 @@ def run(args: argparse.Namespace) -> int:
     if spec.startswith("zenoh:"):
         bus_kwargs = {"robot": keys.robot, "zenoh_port": args.zenoh_port}
     with open_session(args.zenoh_port) as session:
-        bus = open_bus(spec, **bus_kwargs)
+        bus = open_bus(spec, can_filters=core.can_filters(), **bus_kwargs)
         node = VcuNode(core, session, bus, keys, event_frames=args.event_frames, status_rate_hz=args.status_rate,
                        latch=latch)
         token = None
