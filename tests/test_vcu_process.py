@@ -508,7 +508,7 @@ def test_bad_frames_and_payloads_are_counted_ignored_and_the_cycle_kept(vcu: Rig
         t1 = time.monotonic()
         rate = len(vcu.rec.decoded("VCU_STATUS", t0)) / (t1 - t0)
         assert 35.0 <= rate <= 65.0, f"VCU_STATUS at {rate:.1f} Hz during the injection"
-        want = {"rx_checksum": 2 * n_bad, "rx_counter_repeated": n_bad, "rx_dlc": n_bad, "rx_unknown": n_bad,
+        want = {"rx_checksum": 2 * n_bad, "rx_counter_repeated": n_bad, "rx_dlc": n_bad,
                 "twist_payloads_rejected": 30, "estop_payloads_rejected": 30}
 
         def counted() -> bool:
@@ -518,6 +518,8 @@ def test_bad_frames_and_payloads_are_counted_ignored_and_the_cycle_kept(vcu: Rig
         poll(counted, 10, f"counters {want} in the zenoh status (last: {vcu.status.last})")
         last = vcu.status.last
         assert last["mode"] == "ACTIVE" and last["counters"]["estop_engaged"] == 0
+        # unknown IDs never reach the core: the VCU's bus filter drops them (kernel or frame header)
+        assert last["counters"]["rx_unknown"] == 0
         assert last["counters"]["step_errors"] == 0
         assert _moving(vcu, 0.49)
         flags = vcu.rec.check(t0).flags

@@ -191,6 +191,10 @@ class CommandInput:
 
     twists: tuple[TwistCommand, ...] = ()
     estops: tuple[EstopRequest, ...] = ()
+    #: twist payloads the shell rejected since the last step (malformed, oversized, stale, from
+    #: the future, replayed): they raise ``cmd_invalid`` like an invalid twist, unless a valid one
+    #: arrived too
+    rejected: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -528,6 +532,9 @@ class VcuCore:
         estops.sort(key=lambda e: e.t)  # stable: zenoh and CAN requests in arrival order
         for req in estops:
             self._apply_estop(req)
+        if command.rejected > 0:
+            self._n["twists_rejected"] += command.rejected
+            self._cmd_invalid = True
         for twist in command.twists:
             self._accept_twist(twist)
         step_faults["cmd_invalid"] = self._cmd_invalid

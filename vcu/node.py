@@ -178,6 +178,7 @@ class VcuNode:
         self.latch = latch
         self._latched = core.estop_latched
         self._tx_times: dict[str, float] = {}
+        self._twists_rejected_seen = 0
         self.counters = ShellCounters()
         self._status_every = max(1, round(1.0 / (status_rate_hz * core.config.period_s)))
         self._twists: deque[TwistCommand] = deque()
@@ -212,7 +213,7 @@ class VcuNode:
 
     def _on_twist(self, sample: Any) -> None:
         t = self.clock()
-        msg = self._twist_inbox.decode(sample.payload.to_bytes())
+        msg = self._twist_inbox.decode_sample(sample)  # size, nesting, stamp window, seq order
         if msg is None:
             return
         sent_t = t - max(0.0, self.wall_clock() - float(msg["stamp"]))  # its stamp on our clock
@@ -227,7 +228,7 @@ class VcuNode:
 
     def _on_estop(self, sample: Any) -> None:
         t = self.clock()
-        msg = self._estop_inbox.decode(sample.payload.to_bytes())
+        msg = self._estop_inbox.decode_sample(sample)
         if msg is None:
             return
         self._push(self._estops, EstopRequest(bool(msg["engage"]), t, f"zenoh {msg.get('source', '')}".strip()))
@@ -337,7 +338,10 @@ class VcuNode:
 
     def cycle(self, cyclic: bool = True) -> StepOutput:
         """One step: drain inputs, run the core, send its frames, publish the status if due."""
-        command = CommandInput(twists=_drain(self._twists), estops=_drain(self._estops))
+        rejected = self._twist_inbox.rejected
+        command = CommandInput(twists=_drain(self._twists), estops=_drain(self._estops),
+                               rejected=rejected - self._twists_rejected_seen)
+        self._twists_rejected_seen = rejected
         feedback = FeedbackInput(frames=_drain(self._frames), tx_failed=self._tx_failed, tx_times=self._tx_times)
         t = self.clock()  # after draining: every input's receive time is <= t
         out = self.core.step(command, feedback, t, cyclic=cyclic)
@@ -388,6 +392,9 @@ class VcuNode:
             "step_errors": c.step_errors,
             "twist_payloads_rejected": self._twist_inbox.rejected,
             "estop_payloads_rejected": self._estop_inbox.rejected,
+            # by reason: too_large, too_deep, not_json, schema, stale, future, replay, error
+            **{f"twist_rejected_{k}": v for k, v in sorted(self._twist_inbox.reasons.items())},
+            **{f"estop_rejected_{k}": v for k, v in sorted(self._estop_inbox.reasons.items())},
         }
 
     def _status(self, out: StepOutput, cyclic: bool) -> None:
