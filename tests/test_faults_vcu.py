@@ -173,3 +173,38 @@ def test_a_second_vcu_on_the_same_bus_is_detected_by_both(tmp_path: Path) -> Non
         finally:
             second.kill()
             second.wait(10)
+
+
+def test_limits_hold_between_frames_as_stamped_on_the_bus_under_cpu_load(tmp_path: Path) -> None:
+    """Hard twist reversals while two busy loops and process starts load both cores: every
+    WHEEL_CMD change is within limit × (time since the previous frame *as stamped at send*), the
+    independent checker allowing 0.5 ms of clock granularity only."""
+    from sim.bus_check import LimitChecker
+
+    port, robot = free_loopback_port(), "faults_clock"
+    with LaunchedStack(port, robot, tmp_path, extra=()) as st:
+        st.wait_ready()
+        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+        try:
+            t0 = time.monotonic()
+            twists = [(1.5, 0.0, 0.0), (-1.0, 1.2, 0.5), (0.0, 0.0, 0.6), (1.0, -1.0, -0.4)]
+            k = 0
+            while time.monotonic() - t0 < 6.0:
+                st.twist = twists[k % len(twists)]
+                k += 1
+                subprocess.run([sys.executable, "-c", "import numpy"], check=False)
+                time.sleep(0.3)
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
+        st.twist = None
+        checker = LimitChecker("baggage_carrier", time_tolerance_s=0.0005)
+        frames = [m for m, t in list(st.frames) if t >= t0]
+        for m in frames:
+            checker.add(m)
+        report = checker.report()
+        assert sum(report.frames.values()) > 4 * 150, report.frames
+        assert report.ok, report.summary()
+        # and no spurious stop: the host's load is not a wheel fault
+        assert report.modes.get("FAULT", 0) == 0 and report.flags.get("FAULT_FB_STALE", 0) == 0, report
