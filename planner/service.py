@@ -338,7 +338,6 @@ class Service:
         self.limits = limits
         self._publish = publish
         self._lock = threading.Lock()
-        self._wake = threading.Event()
         self.scheduler = Scheduler(limits.queue)
         self.inputs = _Inputs()
         self._ids = itertools.count(1)
@@ -403,7 +402,6 @@ class Service:
         if not queued:
             self._reply_doc(job, error_document(
                 "busy", f"planner busy: {waiting} requests waiting and {planning} being planned; retry later"))
-        self._wake.set()
         return job
 
     def submit_goal(self, payload: bytes) -> Job | None:
@@ -433,7 +431,6 @@ class Service:
                     self.scheduler.goal = None
             self._reply_doc(job, error_document("no_pose",
                                                 "no pose received on state/pose yet: cannot plan to the goal"))
-        self._wake.set()
         return job
 
     # ------------------------------------------------------------------ the dispatcher
