@@ -35,6 +35,7 @@ from __future__ import annotations
 import csv
 import math
 import re
+from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -65,7 +66,7 @@ class OccupancyMap:
     resolution: float  #: m per cell
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: world pose of the map's lower-left corner
     source: str = "<array>"  #: the file the map came from
-    _cache: dict[Any, Any] = field(default_factory=dict, init=False, repr=False)
+    _cache: MutableMapping[Any, Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         occ = np.array(self.occupied, dtype=bool)
@@ -186,9 +187,20 @@ class OccupancyMap:
             self._cache[key] = DistanceField.build(self, k)
         return self._cache[key]  # type: ignore[no-any-return]
 
-    def cache(self) -> dict[Any, Any]:
+    def cache(self) -> MutableMapping[Any, Any]:
         """Per-map memo for derived data (distance fields, heuristic graphs). Not part of equality."""
         return self._cache
+
+    def use_cache(self, memo: MutableMapping[Any, Any]) -> MutableMapping[Any, Any]:
+        """Make ``memo`` (e.g. a bounded LRU) this map's memo, keeping the entries already memoised.
+
+        A long-running planner asks for per-goal tables without end: the plain dict would grow
+        without bound, so the service supplies a bounded one. Returns ``memo``.
+        """
+        for k, v in list(self._cache.items()):
+            memo[k] = v
+        object.__setattr__(self, "_cache", memo)  # frozen dataclass; the memo is not map data
+        return memo
 
 
 @dataclass(frozen=True, eq=False)

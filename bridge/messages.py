@@ -178,6 +178,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "goal": Field("dict", check=_check_pose_obj),
         "method": Field("str", required=False, choices=METHODS),
         "vehicle": Field("str", required=False),
+        # s the requester waits at most (the service answers `deadline` then); default 8 s
+        "deadline_s": _num(0.0, 120.0, required=False),
     },
     "caws.trajectory/1": {
         "ok": Field("bool"),

@@ -244,13 +244,7 @@ def map_memo(grid: Any, max_entries: int | None = None, max_bytes: int | None = 
         with _MEMO_LOCK:
             memo = grid.cache()
             if not isinstance(memo, BoundedLru):
-                bounded = BoundedLru(MAP_MEMO_ENTRIES, MAP_MEMO_BYTES, name="map memo")
-                for k, v in list(memo.items()):
-                    bounded[k] = v
-                # OccupancyMap is a frozen dataclass whose memo is its private field: replace it in
-                # place (the map's data is untouched; the memo is not part of its equality).
-                object.__setattr__(grid, "_cache", bounded)
-                memo = bounded
+                memo = grid.use_cache(BoundedLru(MAP_MEMO_ENTRIES, MAP_MEMO_BYTES, name="map memo"))
     if max_entries is not None or max_bytes is not None:
         memo.resize(max_entries, max_bytes)
     return memo

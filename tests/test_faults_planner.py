@@ -63,12 +63,17 @@ def valid(i: int) -> bytes:
 # --------------------------------------------------------------------------- pure parts
 
 
+def unchecked(**fields: object) -> bytes:
+    """A plan request as a client that does not validate might send it (Outbox would refuse)."""
+    return json.dumps({"schema": "caws.plan_request/1", "seq": 0, "stamp": time.time(), **fields}).encode()
+
+
 def test_any_undecodable_payload_is_a_bad_request() -> None:
     for bad in (None, b"", b"not json", b"\xff\xfe", b"{}", nested(100_000), b"[" * 50_000,
                 REQ.make(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2.0, "yaw": 0.0}, vehicle="../x"),
                 REQ.make(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2.0, "yaw": 0.0}, deadline_s=0),
-                REQ.make(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2.0, "yaw": 0.0}, deadline_s=1e9),
-                REQ.make(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2.0, "yaw": 0.0}, deadline_s="5"),
+                unchecked(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2, "yaw": 0.0}, deadline_s=1e9),
+                unchecked(start={"x": 1.0, "y": 2.0, "yaw": 0.0}, goal={"x": 1.0, "y": 2, "yaw": 0.0}, deadline_s="5"),
                 b" " * (ServiceLimits().max_request_bytes + 1)):
         with pytest.raises(RequestRejected) as info:
             parse_plan_request(bad)
