@@ -383,14 +383,14 @@ def run(args: argparse.Namespace) -> int:
     traj_in = Inbox("caws.trajectory/1", keys.trajectory)
 
     def on_pose(sample: object) -> None:
-        msg = pose_in.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        msg = pose_in.decode_sample(sample)
         if msg is not None:
             ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], time.monotonic())
             with lock:
                 latest["pose"] = ps
 
     def on_traj(sample: object) -> None:
-        msg = traj_in.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        msg = traj_in.decode_sample(sample)
         if msg is None:
             return
         if not msg["ok"]:

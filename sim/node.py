@@ -210,7 +210,7 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
             inbox = Inbox("caws.sim_reset/1", keys.sim_reset)
 
             def on_reset(sample: Any) -> None:
-                msg = inbox.decode(sample.payload.to_bytes())
+                msg = inbox.decode_sample(sample)
                 if msg is not None:
                     resets.put(msg)
 

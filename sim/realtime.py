@@ -93,7 +93,7 @@ class _Recorder:
                 self.log_file.write(format_candump(msg, self.channel) + "\n")
 
     def on_pose(self, sample: Any) -> None:
-        msg = self.pose_in.decode(sample.payload.to_bytes())
+        msg = self.pose_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
                 msg["_steer"] = list(self.wheel_steer)
@@ -101,13 +101,13 @@ class _Recorder:
                 self.poses.append(msg)
 
     def on_status(self, sample: Any) -> None:
-        msg = self.status_in.decode(sample.payload.to_bytes())
+        msg = self.status_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
                 self.statuses.append(msg)
 
     def on_trajectory(self, sample: Any) -> None:
-        msg = self.traj_in.decode(sample.payload.to_bytes())
+        msg = self.traj_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
                 self.trajectories.append(msg)

@@ -109,7 +109,7 @@ class LaunchedStack:
         inbox = Inbox("caws.vcu_status/1", self.keys.vcu_status)
 
         def on_status(sample: Any) -> None:
-            msg = inbox.decode(sample.payload.to_bytes())
+            msg = inbox.decode_sample(sample)
             if msg is not None:
                 with self._lock:
                     self.statuses.append((msg, time.monotonic()))
