@@ -57,8 +57,9 @@ def _frames_flow(ifname: str, timeout: float = SLOW) -> None:
 
 
 def test_raw_socket_gets_enobufs_when_a_plug_qdisc_is_full(private_vcan: str) -> None:
-    """The provocation itself, without the stack: sends fail with ENOBUFS, nothing is delivered
-    while plugged, and everything queued arrives on release."""
+    """The provocation itself, without the stack: once the plug qdisc holds its limit, sends fail
+    with ENOBUFS. Local receivers get exactly the accepted frames, at send time: the CAN core
+    loops a frame back to local sockets only after the qdisc took it (vcan has no IFF_ECHO)."""
     tc("qdisc", "add", "dev", private_vcan, "root", "plug", "limit", "160")  # 10 frames of 16 bytes
     with raw_can(private_vcan) as tx, raw_can(private_vcan) as rx:
         results = []
@@ -70,10 +71,12 @@ def test_raw_socket_gets_enobufs_when_a_plug_qdisc_is_full(private_vcan: str) ->
                 results.append(exc.errno)
         assert results[:10] == [0] * 10, results
         assert set(results[10:]) == {errno.ENOBUFS}, results
-        assert rx.recv() is None  # held by the qdisc
-        tc("qdisc", "change", "dev", private_vcan, "root", "plug", "release_indefinite")
-        got = rx.collect(lambda f: len(f) >= 10, 30, "the 10 queued frames after the release")
+        got = rx.collect(lambda f: len(f) >= 10, 30, "the 10 accepted frames")
         assert [d[0] for _i, d in got] == list(range(10))
+        assert rx.recv() is None  # none of the 20 refused ones
+        tc("qdisc", "change", "dev", private_vcan, "root", "plug", "release_indefinite")
+        tx.send(0x201, b"\x01")  # the queue drains: sending works again
+        assert rx.collect(lambda f: len(f) >= 1, 30, "a frame after the release") == [(0x201, b"\x01")]
 
 
 def test_vcu_counts_enobufs_and_keeps_cycling(private_vcan: str) -> None:
@@ -125,7 +128,12 @@ def test_vcu_survives_its_interface_being_deleted(private_vcan: str) -> None:
 
 def test_a_second_vcu_on_the_same_bus_is_detected(private_vcan: str) -> None:
     """Two VCUs (two stacks, two routers) on one kernel bus: each sees WHEEL_CMD frames it did not
-    send, raises FAULT_FOREIGN_CMD and goes to FAULT (DESIGN §6)."""
+    send, raises FAULT_FOREIGN_CMD and goes to FAULT (DESIGN §6).
+
+    Fails at 71781da's VCU: python-can's socketcan marks every frame created on the local host
+    ``is_rx=False`` (MSG_DONTROUTE), and the core takes ``is_rx=False`` for a copy of its own send,
+    so a second VCU (or cansend) on the same host is never seen. The VCU does not ask for its own
+    frames (receive_own_messages is off), so every frame on its IDs that it receives is foreign."""
     bus = f"socketcan:{private_vcan}"
     with launched(("vcu",), bus, VCU_ARGS) as first:
         first.drive(0.3)
