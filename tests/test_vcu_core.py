@@ -50,6 +50,7 @@ class Rig:
         self.t = 0.0
         self._failed: frozenset[str] = frozenset()
         self.sent: list[can.Message] = []
+        self.takeover = self.step()  # the first frame is the take-over frame (at rest): out of the way
 
     def step(
         self,

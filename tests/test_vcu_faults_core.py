@@ -115,8 +115,9 @@ def status_signals(out: StepOutput) -> dict[str, object]:
 def test_a_restarted_vcu_waits_for_feedback_then_starts_from_the_measured_angles() -> None:
     plant = LagPlant(angle_deg=46.7)  # killed mid-crab: the wheels stand at 46.7°
     loop = Loop(plant)
-    first = loop.step()  # every wheel reported in this step: the first frames start there
-    assert len(wheel_frames(first)) == 4 and status_signals(first)["MODE"] == "INIT"
+    first = loop.step((1.0, 0.6, 0.0))  # every wheel reported, a fresh twist: the first frames start there
+    assert len(wheel_frames(first)) == 4 and status_signals(first)["MODE"] == "ACTIVE"
+    # the take-over frame: the measured angles at rest, even though a command is there already
     assert [(w.steer, w.speed) for w in first.status.wheels] == [(pytest.approx(math.radians(46.7)), 0.0)] * 4
     # then a crab command: from 46.7° at the rate limit, never through 0°
     outs = loop.run((1.0, 0.6, 0.0), 1.0)
@@ -168,9 +169,7 @@ def test_a_frame_on_the_vcus_own_ids_from_another_sender_latches_a_fault() -> No
     loop.run((1.0, 0.0, 0.0), 1.0)
     spoofer = CanCodec()
     spoof = spoofer.encode("WHEEL_CMD_FL", {"STEER_ANGLE": 75.0, "WHEEL_SPEED": 2.5, "ENABLE": 1})
-    own_echo = CanCodec().encode("WHEEL_CMD_FR", {"STEER_ANGLE": 0.0, "WHEEL_SPEED": 1.0, "ENABLE": 1})
-    own_echo.is_rx = False  # python-can's copy of our own send (receive_own_messages): not foreign
-    loop.extra = [own_echo]
+    spoof.is_rx = False  # SocketCAN marks a frame of any socket on this host so: it is still foreign
     assert loop.step((1.0, 0.0, 0.0)).status.mode is Mode.ACTIVE
     loop.extra = [spoof]
     out = loop.step((1.0, 0.0, 0.0))

@@ -9,6 +9,13 @@ gets the current time ``t`` (s, any monotonic base, the same for all inputs). Th
 
 Safety behaviour (DESIGN §6), in pipeline order — each stage is a function of :mod:`vcu.stages`:
 
+0. **Start-up and faults around the pipeline** (this module): no wheel frame until every wheel
+   reported (at most :attr:`VcuConfig.startup_feedback_wait_s`), then one *take-over* frame — the
+   measured angles at zero speed — before the pipeline runs from there; only twists issued after
+   the start count; an E-stop latched before a restart is passed in (``estop_latched``) and holds;
+   a frame on the VCU's own IDs that it did not send (``foreign_cmd``) or a wheel that does not
+   follow its lagged command (``fb_mismatch``) latches MODE FAULT until an E-stop clear.
+
 1. **Validate** each twist: non-finite or absurd (beyond twice a limit of the vehicle file) →
    rejected, ``FAULT_CMD_INVALID`` (until the next valid twist), the last good command is kept.
 2. **Mode**: ``ESTOP`` (latched) > ``FAULT`` > ``INIT`` (no usable command yet) > ``TIMEOUT`` (the
@@ -560,7 +567,9 @@ class VcuCore:
         # ---- targets
         limits = dict.fromkeys(LIMIT_NAMES, False)
         lagged = False  # the angles get the drives' response (plain twists only, not align)
+        first_frame = not self._started
         may_send = self._start_from_feedback(t)
+        first_frame = first_frame and may_send
         last_steer = [s.steer_raw for s in self._sent]
         last_speed = [s.speed_raw for s in self._sent]
         if mode is Mode.ACTIVE:
@@ -624,6 +633,8 @@ class VcuCore:
         speed_new, limits["wheel_accel"] = stages.limit_accel(
             speed_target, last_speed, [self.limits.speed_step(dt) for dt in dts]
         )
+        if first_frame:  # the take-over frame: where the wheels are, at rest; the ramp starts next cycle
+            steer_new, speed_new = tuple(last_steer), (0,) * len(last_speed)
         enable = mode is Mode.ACTIVE or any(v != 0 for v in speed_new)
 
         # ---- frames
@@ -720,8 +731,10 @@ class VcuCore:
         estop_id = self._estop_id
         for rx in frames:
             if rx.msg.arbitration_id in self._own_ids and not rx.msg.is_extended_id:
-                if rx.msg.is_rx:  # python-can marks a copy of our own send is_rx=False
-                    self._foreign(rx, faults)
+                # the VCU's bus never delivers its own frames (no receive_own_messages), so every
+                # one here is foreign; python-can's is_rx cannot tell (SocketCAN marks frames of
+                # any socket on this host is_rx=False)
+                self._foreign(rx, faults)
                 continue
             live = rx.msg.arbitration_id == estop_id and not self.receiver.stale(ESTOP, rx.t)
             try:
