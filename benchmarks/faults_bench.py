@@ -90,10 +90,13 @@ def calibrate() -> str:
 
 
 def bench_fuzz(n: int = 30_000) -> None:
+    import logging
+
     from bridge.vehicle import load_vehicle
     from sim.bus_check import LimitChecker
     from vcu.core import CommandInput, FeedbackInput, TwistCommand, VcuConfig, VcuCore
 
+    logging.getLogger("vcu").setLevel(logging.ERROR)  # rejections are the point here, not news
     rng = random.Random(7)
     hostile = [math.nan, math.inf, -math.inf, 1e300, -1e300, 0.0, 40.0, -40.0]
     core = VcuCore(load_vehicle("baggage_carrier"), VcuConfig(startup_feedback_wait_s=0.0), start_t=0.0)
@@ -112,8 +115,7 @@ def bench_fuzz(n: int = 30_000) -> None:
             checker.add(m)
     report = checker.report()
     print(f"fuzz: {n} twists (20 % non-finite/absurd, 10 % align, jittered steps) in {time.perf_counter() - t0:.1f} s, "
-          f"{report.frames if hasattr(report, 'frames') else '?'} frames checked, violations: "
-          f"{0 if report.ok else report.summary()}")
+          f"{sum(report.frames.values())} wheel frames checked, violations: {len(report.violations)}")
 
 
 # ---- real processes ------------------------------------------------------------------------------
