@@ -93,7 +93,8 @@ def mixed_requests(n: int) -> list[tuple[str, bytes]]:
     bad: list[tuple[str, bytes]] = [
         ("bad", b"not json"), ("bad", b"{}"), ("bad", json.dumps({"schema": "caws.plan_request/1"}).encode()),
         ("nested", nested(100_000)), ("nested", nested(5_000)), ("bad", b"\xff\xfe"),
-        ("bad", box.make(start=starts[0], goal=ends[0], deadline_s=-1.0)),
+        ("bad", json.dumps({"schema": "caws.plan_request/1", "seq": 0, "stamp": time.time(), "start": starts[0],
+                            "goal": ends[0], "deadline_s": -1.0}).encode()),  # what Outbox would refuse
         ("bad", box.make(start=starts[0], goal=ends[0], vehicle="../../etc/passwd")),
         ("unusable", box.make(start=starts[0], goal={"x": -50.0, "y": 2.0, "yaw": 0.0})),
         ("unusable", box.make(start=starts[0], goal={"x": 24.5, "y": 44.0, "yaw": 0.0})),
