@@ -40,9 +40,10 @@ drives' with them (a wheel whose angle arrives before its speed scrubs, see :mod
 
 from __future__ import annotations
 
+import difflib
 import math
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -165,6 +166,16 @@ class _Reader:
     def fail(self, field_name: str, message: str) -> ConfigError:
         return ConfigError(message, source=self.source, field=field_name)
 
+    def known(self, data: Mapping[str, Any], allowed: Iterable[str], prefix: str = "") -> None:
+        """Refuse keys this format does not have: a typo must not be silently ignored (and then
+        reported as the real key "missing"), nor a plausible-looking key that means nothing."""
+        allowed = tuple(allowed)
+        for key in data:
+            if key not in allowed:
+                close = difflib.get_close_matches(str(key), allowed, n=1, cutoff=0.6)
+                hint = f"did you mean {close[0]!r}? " if close else ""
+                raise self.fail(prefix + str(key), f"unknown key ({hint}known: {', '.join(allowed)})")
+
     def table(self, data: Mapping[str, Any], key: str, prefix: str = "") -> Mapping[str, Any]:
         value = data.get(key)
         if not isinstance(value, Mapping):
@@ -239,11 +250,13 @@ def _footprint(r: _Reader, data: Mapping[str, Any]) -> tuple[tuple[float, float]
     from shapely.validation import explain_validity
 
     fp = r.table(data, "footprint")
+    r.known(fp, ("box", "polygon_m"), "footprint.")
     has_box, has_poly = "box" in fp, "polygon_m" in fp
     if has_box == has_poly:
         raise r.fail("footprint", "give exactly one of footprint.box or footprint.polygon_m")
     if has_box:
         box = r.table(fp, "box", "footprint.")
+        r.known(box, ("length_m", "width_m", "center_x_m", "center_y_m"), "footprint.box.")
         length = r.positive(box, "length_m", "m", "footprint.box.")
         width = r.positive(box, "width_m", "m", "footprint.box.")
         cx = r.number(box, "center_x_m", "footprint.box.") if "center_x_m" in box else 0.0
@@ -276,12 +289,29 @@ def _footprint(r: _Reader, data: Mapping[str, Any]) -> tuple[tuple[float, float]
     return tuple(pts)
 
 
+def _check_corners(r: _Reader, wheels: Sequence[Wheel]) -> None:
+    """Wheels named FL/FR/RL/RR (the DBC's modules) must sit where the names say: front ahead of
+    rear, left beside right (x forward, y left). Swapped positions would steer the wrong wheels."""
+    at = {w.name: w for w in wheels}
+    pairs = [("FL", "RL", "x", "ahead"), ("FR", "RR", "x", "ahead"),
+             ("FL", "FR", "y", "left"), ("RL", "RR", "y", "left")]
+    for a, b, axis, more in pairs:
+        if a in at and b in at and not getattr(at[a], axis) > getattr(at[b], axis):
+            key = "x_m" if axis == "x" else "y_m"
+            raise r.fail(
+                f"wheels.{a}.{key}",
+                f"wheel {a} ({key} = {getattr(at[a], axis):g}) must be {more} of {b} ({key} = "
+                f"{getattr(at[b], axis):g}): x is forward, y is left",
+            )
+
+
 def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicle:
     """Validate a parsed vehicle description.
 
     :raises ConfigError: naming the source and the offending field.
     """
     r = _Reader(source)
+    r.known(data, ("name", "description", "wheel_radius_m", "limits", "steering", "wheels", "footprint", "actuators"))
     name = r.string(data, "name")
     description = data.get("description", "")
     if not isinstance(description, str):
@@ -289,6 +319,8 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     radius = r.positive(data, "wheel_radius_m", "m")
     lim = r.table(data, "limits")
     p = "limits."
+    r.known(lim, ("wheel_speed_mps", "wheel_accel_mps2", "steer_rate_degps", "steer_rate_radps", "yaw_rate_degps",
+                  "yaw_rate_radps", "yaw_accel_degps2", "yaw_accel_radps2"), p)
     max_speed = r.positive(lim, "wheel_speed_mps", "mps", p)
     max_accel = r.positive(lim, "wheel_accel_mps2", "mps2", p)
     steer_rate = r.positive_rate(lim, "steer_rate", "radps", p)
@@ -297,6 +329,7 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     steering = data.get("steering", {})
     if not isinstance(steering, Mapping):
         raise r.fail("steering", "must be a table")
+    r.known(steering, ("mode",), "steering.")
     mode = steering.get("mode", "independent")
     if mode not in STEERING_MODES:
         raise r.fail("steering.mode", f"must be one of {', '.join(STEERING_MODES)}, got {mode!r}")
@@ -309,6 +342,7 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     wheels: list[Wheel] = []
     for i, w in enumerate(raw_wheels):
         wp = f"wheels[{i}]."
+        r.known(w, ("name", "x_m", "y_m", "steer_min_deg", "steer_min_rad", "steer_max_deg", "steer_max_rad"), wp)
         wname = r.string(w, "name", wp)
         if any(o.name == wname for o in wheels):
             raise r.fail(wp + "name", f"duplicate wheel name {wname!r}")
@@ -325,6 +359,7 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
                 f"[{math.degrees(lo):.3f}°, {math.degrees(hi):.3f}°]",
             )
         wheels.append(Wheel(wname, x, y, lo, hi))
+    _check_corners(r, wheels)
     positions = [(w.x, w.y) for w in wheels]
     if len(set(positions)) != len(positions):
         raise r.fail("wheels", "two wheels share the same position")
@@ -336,11 +371,7 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     act = data.get("actuators", {})
     if not isinstance(act, Mapping):
         raise r.fail("actuators", "must be a table")
-    unknown = sorted(set(act) - {"steer_time_constant_s", "drive_time_constant_s"})
-    if unknown:
-        raise r.fail(
-            "actuators." + unknown[0], "unknown key (known: steer_time_constant_s, drive_time_constant_s)"
-        )
+    r.known(act, ("steer_time_constant_s", "drive_time_constant_s"), "actuators.")
     steer_tc = r.duration(act, "steer_time_constant_s", DEFAULT_STEER_TIME_CONSTANT_S, "actuators.")
     drive_tc = r.duration(act, "drive_time_constant_s", DEFAULT_DRIVE_TIME_CONSTANT_S, "actuators.")
     return Vehicle(

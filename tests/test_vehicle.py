@@ -145,3 +145,37 @@ def test_toml_syntax_error_and_missing_file(tmp_path: Path) -> None:
         load_vehicle(tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match="unknown vehicle preset"):
         load_vehicle("hovercraft")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field", "hint"),
+    [
+        ('wheel_radius_m = 0.25', 'wheel_radius_m = 0.25\nwheelbase_m = -2.52', "wheelbase_m", None),
+        ("wheel_speed_mps = 2.5", "wheel_speed_mps = 2.5\nwheel_speed_max_mps = 1.0", "limits.wheel_speed_max_mps",
+         "wheel_speed_mps"),
+        ("wheel_speed_mps = 2.5", "wheel_sped_mps = 2.5", "limits.wheel_sped_mps", "wheel_speed_mps"),
+        ('mode = "independent"', 'mode = "independent"\nmodee = "x"', "steering.modee", "mode"),
+        ("x_m = 1.26", "x_m = 1.26\nz_m = 0.3", "wheels[0].z_m", None),
+        ("length_m = 3.62", "lenght_m = 3.62", "footprint.box.lenght_m", "length_m"),
+        ("drive_time_constant_s = 0.10", "drive_tau = 0.1", "actuators.drive_tau", None),
+    ],
+)
+def test_unknown_keys_are_errors_naming_the_key_and_the_closest_valid_one(
+    tmp_path: Path, old: str, new: str, field: str, hint: str | None
+) -> None:
+    assert old in BASE
+    msg = _bad(tmp_path, BASE.replace(old, new, 1))
+    assert field in msg and "unknown key" in msg, msg
+    if hint is not None:
+        assert f"did you mean {hint!r}" in msg, msg
+
+
+def test_front_and_rear_wheels_swapped_are_refused(tmp_path: Path) -> None:
+    def swap(text: str, a: str, b: str) -> str:
+        return text.replace(a, "TMP").replace(b, a).replace("TMP", b)
+
+    swapped = swap(BASE, "x_m = 1.26", "x_m = -1.26")
+    msg = _bad(tmp_path, swapped)
+    assert "wheels.FL.x_m" in msg and "ahead of RL" in msg, msg
+    left_right = swap(BASE, "y_m = 0.55", "y_m = -0.55")
+    assert "left of FR" in _bad(tmp_path, left_right)
