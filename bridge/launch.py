@@ -55,13 +55,14 @@ class NodeSpec:
     module: str
     takes_can: bool = True
     takes_map: bool = False
+    takes_start: bool = False  #: the sim: ``--x/--y/--yaw`` from :attr:`LaunchConfig.start`
     extra: tuple[str, ...] = ()
 
 
 #: The nodes of the stack, in start order (data, not imports). A node whose module is not
 #: installed is skipped with a notice, so the table can name nodes of optional packages.
 NODES: dict[str, NodeSpec] = {
-    "sim": NodeSpec("sim", "sim", takes_map=True),
+    "sim": NodeSpec("sim", "sim", takes_map=True, takes_start=True),
     "vcu": NodeSpec("vcu", "vcu"),
     "planner": NodeSpec("planner", "planner", takes_can=False, takes_map=True),
     "follower": NodeSpec("follower", "planner.follower", takes_can=False),
@@ -139,6 +140,8 @@ class LaunchConfig:
     can: str = "socketcan:vcan0"
     vehicle: str | None = None
     map: str | None = None
+    #: the robot's initial pose (x m, y m, yaw rad) for the sim; None: the sim's own default
+    start: tuple[float, float, float] | None = None
     robot: str = "robot0"
     zenoh_port: int | None = None
     restart: str = "never"  #: "never" or "on-failure"
@@ -256,6 +259,9 @@ class Launcher:
             argv += ["--can", c.can]
         if spec.takes_map and c.map:
             argv += ["--map", c.map]
+        if spec.takes_start and c.start is not None:
+            x, y, yaw = (float(v) for v in c.start)  # the '=' form: a negative value is not an option
+            argv += [f"--x={x!r}", f"--y={y!r}", f"--yaw={yaw!r}"]
         argv += list(spec.extra) + list(c.node_args.get(spec.name, []))
         return argv
 

@@ -1,4 +1,10 @@
-"""``caws launch``: host the router and run the process set until Ctrl-C."""
+"""``caws launch``: host the router and run the process set until Ctrl-C.
+
+Everything a user typed is checked before anything starts (one line, exit 2): the bus spec, the
+node names, the vehicle, the map and the start pose (``--start X,Y,YAW``: inside the map, the
+footprint free; default: a free pose of the map, for the shipped car park its first start pose),
+which is handed to the sim.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CAN bus: socketcan:vcan0 (default), zenoh:<channel>, virtual is refused")
     parser.add_argument("--vehicle", default=None, help="vehicle preset or .toml file")
     parser.add_argument("--map", default=None, help="map YAML for the sim and the planner (default: car park)")
+    parser.add_argument("--start", default=None, metavar="X,Y,YAW",
+                        help="the sim's initial pose (m, m, rad; --start=-5,2,0 form for a negative x); "
+                             "default: a free pose of the map (the car park: its first start pose)")
     parser.add_argument("--robot", default="robot0", help="robot name in the zenoh keys")
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port on 127.0.0.1 (default 7447)")
     parser.add_argument("--only", default="", help="comma-separated nodes to start (default: all)")
@@ -51,9 +60,35 @@ def check_can_spec(spec: str) -> bool:
     return False
 
 
+def resolve_start(start: str | None, map_path: str | None, vehicle: str | None) -> tuple[float, float, float]:
+    """The start pose to give the sim: ``start`` parsed and checked, or the map's default.
+
+    :raises ConfigError: malformed pose, unreadable map or vehicle, footprint outside the map or on
+        an occupied cell (one line saying which and how to fix it).
+    """
+    from bridge.errors import MapError
+    from bridge.maps import load_map, parking_lot_map_path
+    from bridge.poses import check_pose, default_start, parse_pose
+    from bridge.vehicle import load_vehicle
+
+    pose = parse_pose(start, "--start") if start is not None else None
+    path = map_path or str(parking_lot_map_path())
+    try:
+        grid = load_map(path)
+    except MapError as exc:
+        raise ConfigError(f"--map: {exc}") from None
+    veh = load_vehicle(vehicle)
+    if pose is None:
+        pose = default_start(grid, veh, path)
+        log.info("start pose %s (the map's default)", pose)
+    check_pose(grid, veh, pose, "--start")
+    return pose
+
+
 def run(args: argparse.Namespace) -> int:
     from bridge.launch import LaunchConfig, Launcher, select_nodes
     from bridge.node import stop_event
+    from bridge.poses import format_pose
     from bridge.topics import check_chunk
 
     check_chunk(args.robot, "robot name")
@@ -61,15 +96,21 @@ def run(args: argparse.Namespace) -> int:
     nodes = select_nodes(args.only.split(","), args.without.split(","), socketcan=socketcan)
     if not nodes:
         raise ConfigError("no node to start (check --only/--without)")
+    start = None
+    if any(n.takes_start for n in nodes):
+        start = resolve_start(args.start, args.map, args.vehicle)
+    elif args.start is not None:
+        raise ConfigError("--start sets the sim's pose, but the sim is not started (check --only/--without)")
     stop = stop_event()
     cfg = LaunchConfig(
-        nodes=nodes, can=args.can, vehicle=args.vehicle, map=args.map, robot=args.robot,
+        nodes=nodes, can=args.can, vehicle=args.vehicle, map=args.map, start=start, robot=args.robot,
         zenoh_port=args.zenoh_port, restart=args.restart,
     )
     with Launcher(cfg) as launcher:
         where = ", ".join(launcher.endpoints) or f"port {launcher.port}"
+        at = f", start {format_pose(start)}" if start is not None else ""
         print(f"caws launch: router on {where}, bus {args.can}, "
-              f"nodes {', '.join(n.name for n in nodes)}", file=sys.stderr, flush=True)
+              f"nodes {', '.join(n.name for n in nodes)}{at}", file=sys.stderr, flush=True)
         launcher.start_all()
         try:
             launcher.wait_ready(args.ready_timeout)
