@@ -54,7 +54,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         prog="caws",
         description="C-AWS vehicle stack: planner, follower, emulated VCU on CAN, simulator.",
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    # its own dest: a subcommand's -v (every node has one) must not reset this one to its default
+    parser.add_argument("-v", "--verbose", dest="top_verbose", action="count", default=0,
+                        help="more log output (-vv: debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in _commands().items():
         if only is not None and name != only:
@@ -100,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     first = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(first if first in commands else None)
     args = parser.parse_args(argv)
+    # `caws -v vcu` and `caws vcu -v` mean the same
+    args.verbose = getattr(args, "verbose", 0) + args.top_verbose
     setup_logging(args.verbose)
     module = getattr(args, "_module", None)
     if module is None:

@@ -134,7 +134,8 @@ def add_common_arguments(parser: argparse.ArgumentParser, *, can: bool = True) -
 def setup_node_logging(node: str, verbosity: int = 0) -> None:
     """Plain line logs on stderr; the launcher prefixes them with the node name."""
     level = max(logging.INFO - 10 * verbosity, logging.DEBUG)
-    logging.basicConfig(level=level, format=f"%(levelname).1s {node}: %(message)s")
+    # force: `caws <node>` configured logging for the CLI (WARNING) before it knew it runs a node
+    logging.basicConfig(level=level, format=f"%(levelname).1s {node}: %(message)s", force=True)
 
 
 def apply_common(args: argparse.Namespace) -> Keys:

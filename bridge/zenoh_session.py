@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import time
 from typing import Any
 
@@ -263,6 +264,13 @@ def _init_zenoh_logging() -> None:
         _logging_ready = True
 
 
+def _plain(exc: BaseException) -> str:
+    """zenoh's error text without its Rust source location (`... at /root/.cargo/.../x.rs:447.`)."""
+    text = str(exc).strip()
+    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", text).rstrip(". ")
+    return text or type(exc).__name__
+
+
 def open_session(port: int | None = None) -> zenoh.Session:
     """Open a client session to the stack's router. Use it as a context manager.
 
@@ -274,8 +282,8 @@ def open_session(port: int | None = None) -> zenoh.Session:
         return zenoh.open(cfg)
     except Exception as exc:
         raise ConfigError(
-            f"cannot reach the zenoh router at {endpoint(port)} ({exc}); start the stack with "
-            f"`caws launch` or a router with `caws router`, or set {PORT_ENV}/{CONFIG_ENV}"
+            f"cannot reach the zenoh router at {endpoint(port)} ({_plain(exc)}): start the stack first "
+            f"(`caws launch`, which hosts the router), or point at its port with {PORT_ENV} / --zenoh-port"
         ) from None
 
 
@@ -290,7 +298,7 @@ def host_router(port: int | None = None) -> zenoh.Session:
         return zenoh.open(cfg)
     except Exception as exc:
         raise ConfigError(
-            f"cannot host the zenoh router on {endpoint(port)} ({exc}); is another stack running? "
+            f"cannot host the zenoh router on {endpoint(port)} ({_plain(exc)}); is another stack running? "
             f"pick another port with {PORT_ENV} or --zenoh-port"
         ) from None
 

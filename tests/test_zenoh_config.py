@@ -308,3 +308,14 @@ def test_router_with_a_minimal_zenoh_config_binds_loopback_only(
         sockets = own_inet_sockets()
     assert not [s for s in sockets if s.table.startswith("udp")], "multicast scouting came back"
     assert [s.local for s in sockets if s.state == "LISTEN"] == [(LOOPBACK, port)]
+
+
+def test_no_router_error_names_the_fix_without_rust_paths() -> None:
+    from bridge.errors import ConfigError
+    from bridge.pytest_plugin import free_loopback_port
+    from bridge.zenoh_session import open_session
+
+    with pytest.raises(ConfigError) as info:
+        open_session(free_loopback_port())
+    text = str(info.value)
+    assert "caws launch" in text and ".rs:" not in text and "caws router" not in text, text
