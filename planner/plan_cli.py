@@ -1,9 +1,12 @@
 """``caws plan``: plan one trajectory on an occupancy map and print a summary.
 
 Exit codes: 0 with a trajectory; 2 for bad input (unreadable map or vehicle, malformed or non-finite
-pose, pose outside the map or in collision); 3 when no trajectory was found within the budget.
-Failures print one line on stderr and, with ``--json``, write the ``caws.trajectory/1`` error
-document. Poses are ``X,Y,YAW`` in metres and radians (``--start -1,2,0`` and ``--start=-1,2,0`` both work).
+pose, pose outside the map or in collision, a ``--json`` or ``--plot`` file that could not be
+written: checked before planning); 3 when no trajectory was found within the budget; 1 when an
+output still fails to write (after the summary is printed). Failures print one line on stderr and,
+with ``--json``, write the ``caws.trajectory/1`` error document. On success it prints the summary
+and the files it wrote. Poses are ``X,Y,YAW`` in metres and radians (``--start -1,2,0`` and
+``--start=-1,2,0`` both work).
 """
 
 from __future__ import annotations
@@ -57,7 +60,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-time", type=float, default=None, metavar="S", help="wall-time budget of the search")
     parser.add_argument("--max-iterations", type=int, default=None, metavar="N", help="expansion budget")
     parser.add_argument("--json", metavar="OUT", default=None, help="write the caws.trajectory/1 document here")
-    parser.add_argument("--plot", metavar="OUT.png", default=None, help="write a picture of the trajectory here")
+    parser.add_argument("--plot", metavar="OUT.png", default=None,
+                        help="write a picture of the trajectory here (.png, .svg or .pdf)")
+
+
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def check_output(path: str | None, option: str, suffixes: tuple[str, ...] = ()) -> None:
+    """Fail before any work when an output file could not be written later.
+
+    Planning takes seconds; losing its result to a typo'd directory is worse than refusing early.
+
+    :raises bridge.errors.ConfigError: wrong suffix, missing or unwritable directory, or a directory
+        where the file should be.
+    """
+    import os
+
+    from bridge.errors import ConfigError
+
+    if not path:
+        return
+    out = Path(path)
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise ConfigError(f"{option} {path}: the file name must end in {' or '.join(suffixes)}")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"{option} {path}: directory {parent} does not exist (create it first)")
+    if out.is_dir():
+        raise ConfigError(f"{option} {path}: is a directory; give a file name")
+    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise ConfigError(f"{option} {path}: not writable")
 
 
 def _write_json(path: str | None, doc: dict[str, Any]) -> None:
@@ -66,11 +99,15 @@ def _write_json(path: str | None, doc: dict[str, Any]) -> None:
 
 
 def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> int:
+    from bridge.errors import ConfigError
     from planner.path import error_document
 
     print(f"caws plan: error: {message}", file=sys.stderr)
     try:
+        check_output(args.json, "--json")
         _write_json(args.json, error_document(code, message))
+    except ConfigError:
+        pass  # the --json path is itself unusable: reported when it is the error, else on the next run
     except OSError as exc:
         print(f"caws plan: error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
     return exit_code
@@ -98,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
         if args.max_iterations is not None:
             changes["max_iterations"] = args.max_iterations
         params = SearchParams(**changes)
+        check_output(args.json, "--json")
+        check_output(args.plot, "--plot", PLOT_SUFFIXES)
     except (PoseError, MapError, ConfigError) as exc:
         return _fail(args, error_code(exc) if not isinstance(exc, ConfigError) else "bad_request", str(exc),
                      EXIT_BAD_INPUT)
@@ -110,17 +149,7 @@ def run(args: argparse.Namespace) -> int:
     except (SearchFailed, SolverError) as exc:
         return _fail(args, error_code(exc), str(exc), EXIT_NOT_FOUND)
     traj = result.trajectory
-    # 3. Outputs.
-    try:
-        _write_json(args.json, traj.to_json())
-        if args.plot:
-            from planner.plot import plot_trajectory
-
-            initial = result.search.trajectory if traj.timing.optimize_s > 0 else None
-            plot_trajectory(args.plot, grid, traj, result.vehicle, initial=initial)
-    except OSError as exc:
-        print(f"caws plan: error: cannot write output: {exc}", file=sys.stderr)
-        return 1
+    # 3. The summary first: an output that still fails to write (disk full) must not hide it.
     s = result.search
     print(f"{args.method} on {Path(grid.source).name} with {vehicle.name}: trajectory of {traj.duration:.2f} s, "
           f"{traj.n_knots} knots, {int(traj.phase.max()) + 1} phase(s)")
@@ -129,4 +158,21 @@ def run(args: argparse.Namespace) -> int:
     if traj.timing.optimize_s > 0:
         print(f"optimize {traj.timing.optimize_s * 1e3:.1f} ms (solver {traj.timing.headless_s * 1e3:.1f} ms), "
               "verified")
+    # 4. Outputs.
+    wrote: list[str] = []
+    try:
+        if args.json:
+            _write_json(args.json, traj.to_json())
+            wrote.append(args.json)
+        if args.plot:
+            from planner.plot import plot_trajectory
+
+            initial = result.search.trajectory if traj.timing.optimize_s > 0 else None
+            plot_trajectory(args.plot, grid, traj, result.vehicle, initial=initial)
+            wrote.append(args.plot)
+    except OSError as exc:
+        print(f"caws plan: error: cannot write output: {exc}", file=sys.stderr)
+        return 1
+    if wrote:
+        print("wrote " + ", ".join(wrote))
     return EXIT_OK
