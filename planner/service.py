@@ -8,7 +8,9 @@ Interface (keys from :class:`bridge.topics.Keys`, payloads from :mod:`bridge.mes
   "Trajectory JSON": ``bad_request``, ``busy``, ``deadline``, ``unavailable``, the planner's own codes);
 * subscriber ``caws/<robot>/goal`` (``caws.goal/1``): plans from the latest ``caws/<robot>/state/pose``
   and publishes the result (trajectory or error document) on ``caws/<robot>/planner/trajectory``; a
-  newer goal supersedes the one waiting or being planned (whose result is then not published);
+  newer goal supersedes the one waiting or being planned (whose result is then not published); a goal
+  that arrives before any pose waits for the first one up to ``pose_wait_s`` (default 5 s: a stack
+  just started, whose sim has not published yet) and is answered ``no_pose`` only if none comes;
 * liveliness token ``caws/<robot>/alive/planner`` once every worker is ready.
 
 Promises under load (issue 10): every query gets one reply within its deadline (default
@@ -71,6 +73,8 @@ class ServiceLimits:
     cancel_grace_s: float = 1.0
     #: s, a queued request with less time left than this is answered ``deadline`` instead of started
     min_start_s: float = 0.05
+    #: s a goal received before any pose waits for the first one before it is answered ``no_pose``
+    pose_wait_s: float = 5.0
     worker_rss_mb: float = 450.0  #: an idle worker above this RSS is replaced (a backstop for the caches)
     max_request_bytes: int = MAX_REQUEST_BYTES
 
@@ -81,6 +85,8 @@ class ServiceLimits:
             raise ConfigError(f"--queue must be 0 or more, got {self.queue}")
         if not (math.isfinite(self.deadline_s) and 0.0 < self.deadline_s <= self.max_deadline_s):
             raise ConfigError(f"--deadline must be in (0, {self.max_deadline_s:g}] s, got {self.deadline_s!r}")
+        if not (math.isfinite(self.pose_wait_s) and self.pose_wait_s >= 0.0):
+            raise ConfigError(f"--pose-wait must be 0 or more seconds, got {self.pose_wait_s!r}")
         if not (math.isfinite(self.worker_rss_mb) and self.worker_rss_mb > 0.0):
             raise ConfigError(f"--worker-rss-mb must be a positive number, got {self.worker_rss_mb!r}")
 
@@ -157,6 +163,7 @@ class Job:
     answer: Callable[[dict[str, Any]], None] | None = field(default=None, repr=False)
     answered: bool = False
     superseded: bool = False
+    waits_for_pose: bool = False  #: a goal received before any pose (its deadline starts with the pose)
 
 
 class Scheduler:
@@ -193,10 +200,10 @@ class Scheduler:
             self.goal = None
         return out
 
-    def next(self) -> Job | None:
+    def next(self, goals: bool = True) -> Job | None:
         """The job to start now: the waiting goal first (it drives the robot), else the query with
-        the earliest deadline."""
-        if self.goal is not None:
+        the earliest deadline. ``goals=False``: queries only (the goal cannot start yet: no pose)."""
+        if goals and self.goal is not None:
             job, self.goal = self.goal, None
             return job
         if self._heap:
@@ -405,15 +412,20 @@ class Service:
         return job
 
     def submit_goal(self, payload: bytes) -> Job | None:
-        """Decode a goal; it supersedes the waiting or running one."""
-        from planner.path import error_document
-
+        """Decode a goal; it supersedes the waiting or running one (a goal before any pose waits for one)."""
         msg = self.inputs.goal_inbox.decode(payload)
         if msg is None:
             return None
         now = time.monotonic()
         job = Job(next(self._ids), "goal", now + self.limits.deadline_s, now, goal=msg,
                   answer=lambda doc: self._publish(_encode(doc, next(self._seq))))
+        if self.inputs.latest_pose is None:
+            # the pose wait comes before the deadline: :meth:`step` answers ``no_pose`` when it ends,
+            # and a pose in time restarts the deadline from its arrival
+            job.waits_for_pose = True
+            job.deadline = now + self.limits.pose_wait_s + self.limits.deadline_s
+            log.info("goal %d before any pose: waiting up to %.3g s for the first one on state/pose",
+                     job.id, self.limits.pose_wait_s)
         with self._lock:
             self.counters["goals"] += 1
             old = self.scheduler.submit_goal(job)
@@ -425,13 +437,24 @@ class Service:
                     w.job.superseded = True
                     w.job.answered = True
                     w.cancel.value = w.job.id
-        if self.inputs.latest_pose is None:
-            with self._lock:
-                if self.scheduler.goal is job:
-                    self.scheduler.goal = None
-            self._reply_doc(job, error_document("no_pose",
-                                                "no pose received on state/pose yet: cannot plan to the goal"))
         return job
+
+    def _goal_pose_wait(self, now: float) -> tuple[bool, Job | None]:
+        """(whether the waiting goal may start, the goal to answer ``no_pose``): a goal received before
+        any pose is held until one arrives (its deadline then counts from the pose), or until
+        ``pose_wait_s`` has passed. Call with the lock held."""
+        goal = self.scheduler.goal
+        if goal is None or not goal.waits_for_pose:
+            return True, None
+        if self.inputs.latest_pose is not None:
+            goal.waits_for_pose = False
+            goal.deadline = min(goal.deadline, now + self.limits.deadline_s)
+            log.info("goal %d: first pose after %.2f s", goal.id, now - goal.received)
+            return True, None
+        if now - goal.received >= self.limits.pose_wait_s:
+            self.scheduler.goal = None
+            return False, goal
+        return False, None
 
     # ------------------------------------------------------------------ the dispatcher
 
@@ -450,13 +473,18 @@ class Service:
         now = time.monotonic()
         with self._lock:
             expired = self.scheduler.expired(now, self.limits.min_start_s)
+            goal_ready, no_pose = self._goal_pose_wait(now)
         for job in expired:
             self._reply_doc(job, self._deadline_doc(job, now, started=False))
+        if no_pose is not None:
+            self._reply_doc(no_pose, error_document(
+                "no_pose", f"no pose received on state/pose within {self.limits.pose_wait_s:.3g} s of the goal: "
+                           f"cannot plan to it (is the sim, or a localizer, running?)"))
         for w in self.workers:
             if not w.idle:
                 continue
             with self._lock:
-                job = self.scheduler.next()
+                job = self.scheduler.next(goals=goal_ready)
                 if job is None:
                     break
                 w.job, w.job_started = job, now
@@ -642,6 +670,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"requests that may wait; more are answered 'busy' (default {d.queue})")
     parser.add_argument("--deadline", type=float, default=d.deadline_s, metavar="S",
                         help=f"default deadline per request and goal (default {d.deadline_s:g} s)")
+    parser.add_argument("--pose-wait", type=float, default=d.pose_wait_s, metavar="S",
+                        help="a goal before any pose waits this long for the first one, then is answered "
+                             f"no_pose (default {d.pose_wait_s:g} s)")
     parser.add_argument("--cancel-grace", type=float, default=d.cancel_grace_s, metavar="S",
                         help="a worker still busy this long past a deadline is replaced "
                              f"(default {d.cancel_grace_s:g} s)")
@@ -675,7 +706,8 @@ def run(args: argparse.Namespace) -> int:
                         (args.map_memo, "--map-memo")):
         _positive(value, flag)
     limits = ServiceLimits(workers=args.workers, queue=args.queue, deadline_s=args.deadline,
-                           cancel_grace_s=args.cancel_grace, worker_rss_mb=args.worker_rss_mb)
+                           cancel_grace_s=args.cancel_grace, worker_rss_mb=args.worker_rss_mb,
+                           pose_wait_s=args.pose_wait)
     map_path = str(args.map or parking_lot_map_path())
     grid = load_map(map_path)  # bad input: one line here, before any worker starts
     vehicle = load_vehicle(args.vehicle)
