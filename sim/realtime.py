@@ -27,6 +27,7 @@ from bridge.launch import NODES, LaunchConfig, Launcher
 from bridge.messages import Inbox, Outbox
 from bridge.vehicle import Vehicle
 from sim.bus_check import LimitChecker
+from sim.candump_log import CandumpWriter
 from sim.closed_loop import violation_counts
 from sim.metrics import RunRecord
 
@@ -55,13 +56,18 @@ class RealtimeResult:
 
 
 class _Recorder:
-    """Collects pose, status and CAN traffic from zenoh/python-can threads (thread-safe)."""
+    """Collects pose, status and CAN traffic from zenoh/python-can threads (thread-safe).
+
+    The candump log is stamped with this observer's receive clock, not the senders' stamps (which
+    interleave out of order across senders): see :mod:`sim.candump_log` for why.
+    """
 
     def __init__(self, vehicle: Vehicle, checker: LimitChecker, log_file: IO[str] | None, channel: str) -> None:
         self.lock = threading.Lock()
         self.vehicle = vehicle
         self.checker = checker
         self.log_file = log_file
+        self.candump = CandumpWriter(log_file, channel) if log_file is not None else None
         self.channel = channel
         self.codec = CanCodec()
         self.poses: list[dict[str, Any]] = []
@@ -76,8 +82,6 @@ class _Recorder:
         self.traj_in = Inbox("caws.trajectory/1", "planner/trajectory")
 
     def on_frame(self, msg: Any) -> None:
-        from bridge.dump import format_candump
-
         with self.lock:
             self.frames += 1
             self.checker.add(msg, msg.timestamp)
@@ -89,8 +93,8 @@ class _Recorder:
                     self.wheel_speed[idx] = float(sig["WHEEL_SPEED"])
                 except Exception:
                     pass
-            if self.log_file is not None:
-                self.log_file.write(format_candump(msg, self.channel) + "\n")
+            if self.candump is not None:
+                self.candump.write(msg)
 
     def on_pose(self, sample: Any) -> None:
         msg = self.pose_in.decode_sample(sample)

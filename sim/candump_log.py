@@ -1,0 +1,64 @@
+"""A candump ``-L`` log as one observer sees the bus: its receive order, its clock.
+
+Why not the frames' own timestamps: on the zenoh virtual bus a frame carries its *sender's* send
+time (``bridge.zenoh_can``), and with several senders (the VCU, the sim's wheel modules) on a busy
+machine a frame sent earlier by one process can arrive after a frame sent later by another. Written
+as they arrive, those stamps go backwards (measured: 78 lines in one demo, by up to 3.0 ms), which
+a candump log never does — candump stamps each frame when *its* socket receives it, and tools that
+read the log (``can.logger`` replays, cantools, plotters) assume time only moves forward.
+
+So this writer stamps every line itself, at the moment it is written, with a receive clock that
+cannot go backwards: the wall clock read once at start, advanced by ``time.monotonic``. The lines
+keep the epoch-based stamps candump writes (comparable with other logs), in the exact order the
+frames were received. The alternative, clamping the senders' stamps to the last one written, was
+rejected: it would write times that are neither when a frame was sent nor when it was received.
+The senders' stamps are not lost — the bus checker uses them (limits hold between frames as sent).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from typing import IO, Any
+
+from bridge.dump import format_candump
+
+
+class ReceiveClock:
+    """Seconds since the epoch that never decrease: ``time.time()`` at creation plus monotonic time.
+
+    A wall clock alone can step back (NTP, a user setting the time); the monotonic clock cannot.
+    """
+
+    def __init__(self, wall: Callable[[], float] = time.time, mono: Callable[[], float] = time.monotonic) -> None:
+        self._mono = mono
+        self._offset = wall() - mono()
+
+    def __call__(self) -> float:
+        return self._offset + self._mono()
+
+
+class CandumpWriter:
+    """Writes each received frame as a ``candump -L`` line stamped by ``clock`` (receive time).
+
+    Not thread-safe by itself: the caller serialises :meth:`write` (the recorder holds its lock).
+    Stamps are non-decreasing even with a clock that is not (a defensive ``max`` with the last one).
+    """
+
+    def __init__(self, stream: IO[str], channel: str, clock: Callable[[], float] | None = None) -> None:
+        self.stream = stream
+        self.channel = channel
+        self.clock = clock or ReceiveClock()
+        self.last = float("-inf")
+        self.lines = 0
+
+    def write(self, msg: Any) -> float:
+        """Write ``msg`` stamped now; returns the stamp written."""
+        stamp = max(self.last, float(self.clock()))
+        self.last = stamp
+        seen = copy.copy(msg)  # the caller's frame keeps its sender's stamp
+        seen.timestamp = stamp
+        self.stream.write(format_candump(seen, self.channel) + "\n")
+        self.lines += 1
+        return stamp
