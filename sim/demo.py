@@ -68,7 +68,65 @@ def choose_bus(spec: str | None) -> tuple[str, str]:
     ok, reason = socketcan_available("vcan0")
     if ok:
         return "socketcan:vcan0", "vcan0 is up"
-    return "zenoh:vcan0", f"no SocketCAN here ({reason})"
+    # `reason` already says what is missing ("no SocketCAN on this host: …"): say it once
+    return "zenoh:vcan0", f"{reason}, so the zenoh virtual bus"
+
+
+def _check_out_dir(out: Path) -> None:
+    """The output directory is (or can be created as) a writable directory — checked before the
+    stack starts, without creating anything."""
+    import tempfile
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory; give a directory")
+    probe = out.absolute()
+    while not probe.exists():
+        probe = probe.parent
+    try:  # a real attempt (os.access says yes to root everywhere, even on /proc); removed at once
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: {probe} is not writable ({exc.strerror or exc}); "
+                          "give a directory you can write to") from None
+
+
+def validate(args: argparse.Namespace) -> tuple[Any, tuple[str, str], tuple[float, ...], tuple[float, ...]]:
+    """Every argument, before anything starts: (vehicle, (bus spec, why), start, goal).
+
+    Poses get the planner's own checks — inside the map, footprint collision-free — through the
+    planner core registered in the ``caws.cores`` entry points (as the lockstep loop finds it;
+    sim does not import planner), the same validation ``caws plan`` applies.
+
+    :raises ConfigError: with one line naming the argument and the fix (exit 2).
+    """
+    from bridge.errors import StackError
+    from bridge.maps import load_map, load_parking_lot, parking_lot_map_path
+    from bridge.vehicle import load_vehicle
+    from sim.closed_loop import core_module
+
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout {args.timeout}: must be a positive number of seconds")
+    if args.zenoh_port is not None and not 0 < args.zenoh_port < 65536:
+        raise ConfigError(f"--zenoh-port {args.zenoh_port}: must be a TCP port, 1..65535")
+    vehicle = load_vehicle(args.vehicle)
+    bus = choose_bus(args.can)
+    _check_out_dir(Path(args.out))
+    lot = load_parking_lot()
+    i, j = SCENARIOS[args.scenario]
+    start = args.start or tuple(float(v) for v in lot.starts[i])
+    goal = args.goal or tuple(float(v) for v in lot.ends[j])
+    planner = core_module("planner")
+    try:
+        # validates method, vehicle variant and both poses, then stops before the first expansion
+        planner.plan_detailed(load_map(parking_lot_map_path()), start, goal, vehicle, args.method,
+                              should_cancel=lambda: True, optimize=False)
+    except StackError as exc:
+        if getattr(exc, "bad_input", False) or isinstance(exc, ConfigError):
+            option = {"start": "--start", "goal": "--goal"}.get(getattr(exc, "role", ""), "--start/--goal")
+            raise ConfigError(f"{option}: {exc}") from None
+        if getattr(exc, "code", "") != "cancelled":
+            raise
+    return vehicle, bus, start, goal
 
 
 class _Progress:
@@ -102,19 +160,23 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from bridge.maps import load_parking_lot, parking_lot_map_path
-    from bridge.vehicle import load_vehicle
     from sim.metrics import evaluate
     from sim.plots import plot_run
     from sim.realtime import run_realtime
 
-    vehicle = load_vehicle(args.vehicle)
-    can, why = choose_bus(args.can)
+    vehicle, (can, why), start, goal = validate(args)
     lot = load_parking_lot()
-    i, j = SCENARIOS[args.scenario]
-    start = args.start or tuple(float(v) for v in lot.starts[i])
-    goal = args.goal or tuple(float(v) for v in lot.ends[j])
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
+    mcap_path: Path | None = out / "run.mcap"
+    try:
+        import mcap  # noqa: F401  (the optional `record` extra)
+    except ImportError:
+        print("caws demo: no run.mcap: the mcap package is missing (pip install 'caws-stack[record]')")
+        mcap_path = None
     print(f"caws demo: CAN bus {can} ({why})")
     print(f"caws demo: {vehicle.name}, method {args.method}, car park start {start} → goal {goal}")
     progress = _Progress(args.quiet)
@@ -123,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_realtime(
         vehicle, goal=goal, method=args.method, start_pose=start, can=can, vehicle_arg=args.vehicle,
         map_path=str(parking_lot_map_path()), zenoh_port=args.zenoh_port, timeout_s=args.timeout,
-        candump_path=out / "candump.log", on_progress=progress, output=sink,
+        candump_path=out / "candump.log", mcap_path=mcap_path, on_progress=progress, output=sink,
     )
     progress.done()
     traj = result.trajectory or {}
@@ -155,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
         "timing": timing, "wall_s": time.monotonic() - t0,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"  wrote {plot}, {out / 'candump.log'}, {out / 'summary.json'}")
+    mcap_note = f", {mcap_path}" if mcap_path is not None else ""
+    print(f"  wrote {plot}, {out / 'candump.log'}{mcap_note}, {out / 'summary.json'}")
     ok = result.follower_state == "arrived" and result.limit_violations == 0 and (m is None or not m.collided)
     return 0 if ok else 1

@@ -80,6 +80,7 @@ class _Recorder:
         self.pose_in = Inbox("caws.pose/1", "pose")
         self.status_in = Inbox("caws.follower_status/1", "follower/status")
         self.traj_in = Inbox("caws.trajectory/1", "planner/trajectory")
+        self.mcap: Any = None  #: a bridge.tools.record.McapRecorder, when the run records MCAP
 
     def on_frame(self, msg: Any) -> None:
         with self.lock:
@@ -95,6 +96,8 @@ class _Recorder:
                     pass
             if self.candump is not None:
                 self.candump.write(msg)
+            if self.mcap is not None:
+                self.mcap.write_frame(msg)
 
     def on_pose(self, sample: Any) -> None:
         msg = self.pose_in.decode_sample(sample)
@@ -142,6 +145,7 @@ def run_realtime(
     zenoh_port: int | None = None,
     timeout_s: float = 180.0,
     candump_path: str | Path | None = None,
+    mcap_path: str | Path | None = None,
     on_progress: Callable[[dict[str, Any], dict[str, Any] | None], None] | None = None,
     output: IO[str] | None = None,
     bus_time_tolerance_s: float = 0.02,
@@ -150,6 +154,8 @@ def run_realtime(
 
     :param vehicle: the vehicle (for the bus checker and the record).
     :param vehicle_arg: what to pass the nodes as ``--vehicle`` (default: the vehicle's file).
+    :param mcap_path: also record every stack key and CAN frame there as MCAP
+        (:class:`bridge.tools.record.McapRecorder`; needs the ``record`` extra).
     :param on_progress: called about every 0.2 s with the latest follower status and pose.
     :param bus_time_tolerance_s: slack added to each frame interval by the bus checker. The VCU
         limits every frame's change to limit × cycle time (the contract a wheel module sees); in
@@ -188,9 +194,13 @@ def run_realtime(
             session = launcher.session
             bus_kwargs = {"zenoh_port": port, "robot": robot} if can.startswith("zenoh:") else {}
             bus = open_bus(can, **bus_kwargs)
+            if mcap_path is not None:  # the MCAP recorder hook: every key plus the frames
+                from bridge.tools.record import McapRecorder, subscribe_all
+
+                rec.mcap = McapRecorder(mcap_path, robot=robot, can_channel=channel)
             pump = threading.Thread(target=_bus_pump, args=(bus, rec, stop), daemon=True)
             pump.start()
-            subs = [
+            subs = [*(subscribe_all(session, rec.mcap) if rec.mcap is not None else ()),
                 session.declare_subscriber(keys.pose, rec.on_pose),
                 session.declare_subscriber(keys.follower_status, rec.on_status),
                 session.declare_subscriber(keys.trajectory, rec.on_trajectory),
@@ -230,6 +240,8 @@ def run_realtime(
     finally:
         if log_file is not None:
             log_file.close()
+        if rec.mcap is not None:
+            rec.mcap.close()
         state_dir.cleanup()
     with rec.lock:
         statuses = list(rec.statuses)
