@@ -63,9 +63,9 @@ FOLLOW_START_S = 10.0
 GOAL_MATCH_M = 1e-3
 GOAL_MATCH_RAD = 1e-3
 
-# argparse takes "-5,2,0" for an option (its negative-number rule knows only plain numbers): a
-# token shaped like a pose is a value on this command's parser, which has no option of that shape.
-_POSE_LIKE = re.compile(r"^-\.?\d[\d.eE+,\s-]*$")
+# argparse takes "-5,2,0" for an option (its negative-number rule knows only plain numbers): on this
+# command's parser, which has no option that starts with "-<digit>", such a token is a value.
+_POSE_LIKE = re.compile(r"^-\.?\d")
 
 
 def _wrap(a: float) -> float:
