@@ -235,3 +235,103 @@ def test_second_launcher_on_the_same_router_refuses(caws_router: int) -> None:
             second.start_router()
         assert str(first.children["bridge"].pid) in str(info.value)  # found in /proc by its env
         assert second.session is None  # nothing left open
+
+
+# ------------------------------------------------------------------ issue 16: the start pose
+
+
+def _launch_cli(*args: str, port: int, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "CAWS_ZENOH_PORT": str(port)}
+    env.pop("ZENOH_CONFIG", None)
+    return subprocess.run([sys.executable, "-m", "bridge.cli", "launch", "--can", "zenoh:vcan0", *args],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_launch_refuses_a_bad_start_pose_before_starting_anything() -> None:
+    """Outside the map, on an obstacle, malformed, a negative x: one line, exit 2, and no router
+    (the "router on" line comes first when anything starts)."""
+    from bridge.launch import find_launched_nodes
+    from tests.conftest import free_port
+
+    port = free_port()
+    cases = (
+        (["--start", "1000,1000,0"], "does not fit inside the map"),
+        (["--start=-5,2,0"], "does not fit inside the map"),
+        (["--start", "-5,2,0"], "does not fit inside the map"),
+        (["--start", "30,25,0"], "overlaps 6 occupied cell(s)"),  # a parked car of the shipped map
+        (["--start", "1,2"], "X,Y,YAW"),
+        (["--start", "1,2,nan"], "not finite"),
+        (["--only", "vcu", "--start", "12,5,0"], "the sim is not started"),
+        (["--map", "/nonexistent/map.yaml"], "map file does not exist"),
+    )
+    for args, words in cases:
+        out = _launch_cli(*args, port=port)
+        assert out.returncode == 2, (args, out.stderr)
+        assert out.stderr.strip().count("\n") == 0 and words in out.stderr, (args, out.stderr)
+        assert "router on" not in out.stderr and "Traceback" not in out.stderr
+    assert not find_launched_nodes("robot0", port)
+
+
+def test_the_start_pose_reaches_only_the_sim_in_the_equals_form() -> None:
+    cfg = LaunchConfig(nodes=[NODES["sim"], NODES["vcu"]], can="zenoh:vcan0", start=(-5.0, 2.5, -0.25), zenoh_port=1)
+    launcher = Launcher(cfg, host_router_here=False)
+    try:
+        sim, vcu = launcher._argv(NODES["sim"]), launcher._argv(NODES["vcu"])
+    finally:
+        launcher.stop()
+    assert sim[-3:] == ["--x=-5.0", "--y=2.5", "--yaw=-0.25"]
+    assert not any(a.startswith(("--x", "--y", "--yaw")) for a in vcu)
+
+
+@pytest.mark.integration
+def test_launch_start_puts_the_simulated_robot_there(tmp_path: Path) -> None:
+    """``caws launch --only sim,vcu --start X,Y,YAW``: the sim's pose stream starts at that pose."""
+    import json
+
+    from bridge.topics import Keys
+    from bridge.zenoh_session import open_session
+    from tests.conftest import free_port
+
+    port = free_port()
+    env = {**os.environ, "CAWS_ZENOH_PORT": str(port), "CAWS_STATE_DIR": str(tmp_path)}
+    env.pop("ZENOH_CONFIG", None)
+    start = (24.204651, 19.849705, -0.01)  # start 1 of the car park's poses.csv
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "launch", "--can", "zenoh:vcan0", "--only", "sim,vcu",
+                             "--start", ",".join(map(str, start))], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+    lines: list[str] = []
+    import threading
+
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
+    reader.start()
+    pids: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while "caws launch: ready" not in "".join(lines) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert "caws launch: ready" in "".join(lines), "".join(lines)
+        from bridge.launch import find_launched_nodes
+
+        pids |= {pid for pid, _ in find_launched_nodes("robot0", port)}
+        poses: list[dict] = []
+        with open_session(port) as session:
+            sub = session.declare_subscriber(Keys().pose, lambda s: poses.append(json.loads(s.payload.to_bytes())))
+            deadline = time.monotonic() + 30
+            while not poses and time.monotonic() < deadline:
+                time.sleep(0.05)
+            sub.undeclare()
+        assert poses, "no pose from the sim"
+        p = poses[0]
+        assert (p["x"], p["y"], p["yaw"]) == pytest.approx(start, abs=1e-6)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+        for pid in pids:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        reader.join(timeout=5)
