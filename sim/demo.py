@@ -4,8 +4,9 @@ follow it in real time through the process set (router, sim, VCU, planner, follo
 It uses SocketCAN ``vcan0`` when it is up, else the zenoh virtual CAN bus, and says which. It
 prints a progress line while the robot drives, then a summary (time to goal, tracking error, peak
 steering angle seen on the bus against its limit, slide ratio), and writes a plot (PNG), a
-candump-format log of all CAN traffic and a JSON summary. Exit 0 when the robot arrived with no
-limit violation on the bus.
+candump-format log of all CAN traffic, an MCAP recording of every stack key and frame (``run.mcap``,
+with the ``record`` extra) and a JSON summary. Every argument is checked before anything starts.
+Exit 0 when the robot arrived with no limit violation on the bus.
 """
 
 from __future__ import annotations
