@@ -136,3 +136,47 @@ def test_format_status_is_readable() -> None:
     assert "nodes alive: sim, vcu" in text and "mode TIMEOUT" in text and "steer_rate" in text
     assert "rejected=2" in text
     assert "no status" in format_status(set(), None, None)
+
+
+# ------------------------------------------------------------------ issue 16: status readiness
+
+
+def test_not_ready_names_each_missing_node_and_stream() -> None:
+    from bridge.tools.status import FRESH_S, not_ready
+
+    now = 100.0
+    assert not_ready(("vcu",), {"vcu"}, {"vcu": now - 0.1}, now) == []
+    assert not_ready(("vcu", "sim", "planner"), {"vcu", "planner"}, {"vcu": now - 0.1}, now) == [
+        "sim (no liveliness token)"]
+    stale = not_ready(("vcu", "sim"), {"vcu", "sim"}, {"vcu": now - FRESH_S - 0.1}, now)
+    assert stale == [f"vcu (alive, but no status on vcu/status within {FRESH_S:g} s)",
+                     f"sim (alive, but no pose on state/pose within {FRESH_S:g} s)"]
+    assert not_ready(("planner", "follower"), {"planner", "follower"}, {}, now) == []  # tokens only
+
+
+def test_status_once_and_wait_exit_3_without_the_vcu_and_name_it() -> None:
+    from bridge.zenoh_session import host_router
+    from tests.conftest import free_port
+
+    port = free_port()
+    out = _caws(port, "status", "--wait", "2")  # no router at all: waited for, then not ready
+    assert out.returncode == 3 and "not ready" in out.stderr and "router" in out.stderr
+    out = _caws(port, "status", "--once", "--need", "vcu,teleporter")
+    assert out.returncode == 2 and "unknown node 'teleporter'" in out.stderr
+    with host_router(port):
+        out = _caws(port, "status", "--once", "--timeout", "1")
+        assert out.returncode == 3 and "vcu: no status received" in out.stdout
+        assert "not ready: vcu (no liveliness token)" in out.stderr
+        out = _caws(port, "status", "--wait", "2", "--need", "vcu,sim")
+        assert out.returncode == 3 and "vcu (no liveliness token), sim (no liveliness token)" in out.stderr
+        out = _caws(port, "status", "--once", "--timeout", "0.5", "--need", "")  # nothing needed: 0
+        assert out.returncode == 0, out.stderr
+
+
+def test_status_wait_returns_0_once_the_nodes_report(caws_stack) -> None:  # type: ignore[no-untyped-def]
+    stack = caws_stack(nodes=("vcu", "sim"))
+    out = _caws(stack.port, "status", "--wait", "60", "--need", "vcu,sim")
+    assert out.returncode == 0, out.stderr
+    assert "ready after" in out.stderr and "vcu: mode" in out.stdout and "sim: pose" in out.stdout
+    out = _caws(stack.port, "status", "--once", "--need", "vcu,sim,planner")
+    assert out.returncode == 3 and "not ready: planner (no liveliness token)" in out.stderr
