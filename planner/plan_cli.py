@@ -82,13 +82,13 @@ def check_output(path: str | None, option: str, suffixes: tuple[str, ...] = ()) 
     if not path:
         return
     out = Path(path)
-    if suffixes and out.suffix.lower() not in suffixes:
-        raise ConfigError(f"{option} {path}: the file name must end in {' or '.join(suffixes)}")
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
         raise ConfigError(f"{option} {path}: directory {parent} does not exist (create it first)")
     if out.is_dir():
         raise ConfigError(f"{option} {path}: is a directory; give a file name")
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise ConfigError(f"{option} {path}: the file name must end in {' or '.join(suffixes)}")
     if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise ConfigError(f"{option} {path}: not writable")
 

@@ -11,7 +11,9 @@ Success (Table II) means the robot reached the goal within 0.1 m and 0.05 rad, w
 and no limit violation on the bus — not merely "the solver converged".
 
 Outputs in ``--out``: ``results.json`` (every trial), ``report.md`` (both tables beside the
-paper's), ``paths.png`` (Fig. 9 style), ``slide.png`` (Fig. 10 style), ``icm.png`` (ICM positions).
+paper's), ``paths.png`` (Fig. 9 style: a panel per pair, the first ``--plot-pairs``, every method on
+it), ``slide.png`` (Fig. 10 style, the first pair, log scale), ``icm.png`` (ICM positions of the
+plans drawn, body frame).
 """
 
 from __future__ import annotations
@@ -239,10 +241,14 @@ def _g(x: float) -> str:
     return "–" if x is None or not math.isfinite(x) else f"{x:.3g}"
 
 
+def _jobs(n: int) -> str:
+    return "1 job" if n == 1 else f"{n} jobs"
+
+
 def report_markdown(table: dict[str, Any], meta: dict[str, Any]) -> str:
     """Both tables, ours beside the paper's."""
     lines = [f"# C-AWS benchmark ({meta['trials']} trials × {len(table)} methods, lockstep)", ""]
-    lines.append(f"Machine: {meta['machine']}. Wall time {meta['wall_s']:.0f} s with {meta['jobs']} jobs. "
+    lines.append(f"Machine: {meta['machine']}. Wall time {meta['wall_s']:.0f} s with {_jobs(meta['jobs'])}. "
                  f"Vehicle {meta['vehicle']}; map {meta['map']}.")
     lines += ["", "## Table I: dynamic performance (successful trials; paper's value in brackets)", ""]
     lines.append("| Method | Δ\\|d\\| (m) | Δθ (rad) | λ | max slip (m/s) | v_x | v_y | v_yaw | a_x | a_y | a_yaw "
@@ -298,63 +304,137 @@ def report_markdown(table: dict[str, Any], meta: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figures(
-    out: Path, series: dict[str, dict[str, Any]], map_path: str | None, vehicle_name: str | None
-) -> list[Path]:
-    """paths.png (Fig. 9), slide.png (Fig. 10), icm.png (ICM positions, body frame)."""
-    from sim.plots import _plt, draw_footprint, draw_map
+#: One colour per method in every bench figure.
+COLOURS = {"omni": "tab:purple", "s-aws": "tab:orange", "search": "tab:brown", "c-aws": "tab:blue"}
+#: Line widths, widest first: paths that coincide (often, on easy pairs) stay visible as nested lines.
+WIDTHS = {"omni": 3.2, "s-aws": 2.4, "search": 1.7, "c-aws": 1.0}
+#: Pairs drawn in paths.png unless --plot-pairs says otherwise (a panel each: 12 stay readable).
+PLOT_PAIRS = 12
+
+
+def _pose_text(p: Sequence[float]) -> str:
+    return f"({p[0]:.1f} m, {p[1]:.1f} m, {p[2]:.2f} rad)"
+
+
+def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[Trial], grid: Any, vehicle: Any,
+                 total_pairs: int | None = None) -> Any:
+    """Fig. 9 style, one panel per pair (in ``trials`` order), every method's driven path on it.
+
+    :param series: ``{trial name: {method: series}}`` as :func:`run_trial` keeps them.
+    :param total_pairs: how many pairs the run had (the title says when only some are drawn).
+    """
+    from sim.plots import _plt, draw_footprint, draw_map, legend_below, map_legend_handles, map_view
+
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    drawn = [t for t in trials if series.get(t.name)]
+    ncols = 1 if len(drawn) == 1 else 2
+    nrows = math.ceil(len(drawn) / ncols)
+    views = []
+    for t in drawn:
+        pts = np.vstack([np.array(s["pose"])[:, :2] for s in series[t.name].values()]
+                        + [np.array(s["ref_pose"])[:, :2] for s in series[t.name].values()])
+        views.append(map_view(pts, grid, 3.0))
+    aspect = max((yl[1] - yl[0]) / max(xl[1] - xl[0], 1e-9) for xl, yl in views)
+    panel_w = 9.0 if ncols == 1 else 6.0
+    fig, axes = plt.subplots(nrows, ncols, figsize=(panel_w * ncols, nrows * (panel_w * min(aspect, 1.2) + 0.9) + 0.8),
+                             dpi=110, squeeze=False, layout="constrained")
+    methods_seen: list[str] = []
+    for ax, t, (xl, yl) in zip(axes.flat, drawn, views, strict=False):
+        draw_map(ax, grid)
+        per = series[t.name]
+        for m in METHODS:
+            if m not in per:
+                continue
+            s = per[m]
+            ref, pose = np.array(s["ref_pose"]), np.array(s["pose"])
+            ax.plot(ref[:, 0], ref[:, 1], ":", color=COLOURS[m], lw=0.9)
+            ax.plot(pose[:, 0], pose[:, 1], "-", color=COLOURS[m], lw=WIDTHS[m], alpha=0.8)
+            if m not in methods_seen:
+                methods_seen.append(m)
+        fm = "c-aws" if "c-aws" in per else next(iter(per))
+        s = per[fm]
+        tt, pose, steer = np.array(s["t"]), np.array(s["pose"]), np.array(s["steer"])
+        for i in np.unique(np.clip(np.searchsorted(tt, np.arange(0.0, tt[-1], 2.0)), 0, len(tt) - 1)):
+            draw_footprint(ax, vehicle, pose[i], steer[i], color=COLOURS[fm], alpha=0.35)
+        draw_footprint(ax, vehicle, t.start, color="k", alpha=0.9, lw=1.0)
+        draw_footprint(ax, vehicle, t.goal, color="tab:green", alpha=0.9, lw=1.0)
+        ax.set_xlim(*xl)
+        ax.set_ylim(*yl)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"pair {t.name}: {_pose_text(t.start)} → {_pose_text(t.goal)}", fontsize=8)
+    for ax in list(axes.flat)[len(drawn):]:
+        ax.set_visible(False)
+    fm_label = LABELS["c-aws"] if "c-aws" in methods_seen else "first method"
+    handles = [Line2D([], [], color=COLOURS[m], lw=WIDTHS[m], alpha=0.8, label=f"{LABELS[m]} driven")
+               for m in methods_seen]
+    handles += [Line2D([], [], color="0.3", ls=":", lw=0.9, label="planned (dotted, method's colour)"),
+                Line2D([], [], color="k", lw=1.0, label="start footprint"),
+                Line2D([], [], color="tab:green", lw=1.0, label="goal footprint")]
+    handles += map_legend_handles(planned=False, driven=False, goal=False, wheels=True,
+                                  footprints=f"{fm_label} footprint every 2 s")
+    shown = f"{len(drawn)} of {total_pairs} pairs" if total_pairs and total_pairs > len(drawn) else \
+        f"{len(drawn)} pair(s)"
+    fig.suptitle(f"Driven paths in lockstep, {shown}", fontsize=10)
+    legend_below(fig, handles, ncol=4)
+    return fig
+
+
+def icm_figure(series: dict[str, dict[str, dict[str, Any]]], vehicle: Any, lim: float = 12.0) -> Any:
+    """Per method: the body-frame ICM of every turning knot of the plans drawn (all pairs kept)."""
+    from sim.plots import _plt, draw_footprint, legend_below
+
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    methods = [m for m in METHODS if any(m in per for per in series.values())]
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods), 4.4), dpi=110, squeeze=False,
+                             layout="constrained")
+    for ax, m in zip(axes[0], methods, strict=True):
+        tws = [np.array(per[m]["ref_twist"]) for per in series.values() if m in per]
+        tw = np.vstack(tws) if tws else np.zeros((0, 3))
+        turning = np.abs(tw[:, 2]) > 1e-3
+        icm = np.column_stack([-tw[turning, 1] / tw[turning, 2], tw[turning, 0] / tw[turning, 2]])
+        inside = (np.abs(icm) <= lim).all(axis=1)
+        draw_footprint(ax, vehicle, (0.0, 0.0, 0.0), color="k", alpha=0.9, lw=1.0)
+        wp = np.asarray(vehicle.positions)
+        ax.plot(wp[:, 0], wp[:, 1], "s", color="tab:red", ms=4)
+        ax.scatter(icm[inside, 0], icm[inside, 1], s=6, color=COLOURS[m])
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x, body frame (m)")
+        ax.set_ylabel("y, body frame (m)")
+        ax.set_title(f"{LABELS[m]}: {int(inside.sum())} ICMs in view, {int((~inside).sum())} beyond ±{lim:g} m",
+                     fontsize=8)
+    handles = [Line2D([], [], color="k", lw=1.0, label="footprint (body frame, forward = +x)"),
+               Line2D([], [], color="tab:red", lw=0, marker="s", ms=4, label="wheel contact point"),
+               *[Line2D([], [], color=COLOURS[m], lw=0, marker="o", ms=3, label=f"{LABELS[m]}: ICM of a turning knot")
+                 for m in methods]]
+    fig.suptitle(f"Instantaneous centres of motion of the plans ({len(series)} pair(s); "
+                 "translations have theirs at infinity)", fontsize=9)
+    legend_below(fig, handles, ncol=3)
+    return fig
+
+
+def figures(out: Path, series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[Trial],
+            map_path: str | None, vehicle_name: str | None, total_pairs: int | None = None) -> list[Path]:
+    """paths.png (Fig. 9, a panel per pair), slide.png (Fig. 10, first pair, log scale), icm.png."""
+    from sim.plots import save, slide_figure
 
     grid, vehicle = _setup(map_path, vehicle_name)
-    plt = _plt()
-    files = []
-    methods = [m for m in METHODS if m in series]
-    if not methods:
-        return files
-    fig, axes = plt.subplots(len(methods), 1, figsize=(9, 4 * len(methods)), dpi=110, squeeze=False)
-    for ax, m in zip(axes[:, 0], methods, strict=True):
-        s = series[m]
-        pose, ref, t = np.array(s["pose"]), np.array(s["ref_pose"]), np.array(s["t"])
-        draw_map(ax, grid)
-        ax.plot(ref[:, 0], ref[:, 1], "--", color="tab:green", lw=1, label="planned")
-        ax.plot(pose[:, 0], pose[:, 1], color="tab:blue", lw=1, label="driven")
-        steer = np.array(s["steer"])
-        for i in np.unique(np.clip(np.searchsorted(t, np.arange(0, t[-1], 1.5)), 0, len(t) - 1)):
-            draw_footprint(ax, vehicle, pose[i], steer[i])
-        pts = np.vstack([pose[:, :2], ref[:, :2]])
-        ax.set_xlim(pts[:, 0].min() - 4, pts[:, 0].max() + 4)
-        ax.set_ylim(pts[:, 1].min() - 4, pts[:, 1].max() + 4)
-        ax.set_aspect("equal")
-        ax.set_title(LABELS[m], fontsize=9)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    files.append(out / "paths.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(9, 3.5), dpi=110)
-    for m in methods:
-        ax.plot(series[m]["t"], series[m]["slide"], lw=0.9, label=LABELS[m])
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("slide ratio λ (max over wheels)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    files.append(out / "slide.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
-    fig, axes = plt.subplots(1, len(methods), figsize=(4 * len(methods), 4), dpi=110, squeeze=False)
-    for ax, m in zip(axes[0], methods, strict=True):
-        tw = np.array(series[m]["ref_twist"])
-        moving = np.abs(tw[:, 2]) > 1e-3
-        icm = np.column_stack([-tw[moving, 1] / tw[moving, 2], tw[moving, 0] / tw[moving, 2]])
-        draw_footprint(ax, vehicle, (0.0, 0.0, 0.0), color="k")
-        ax.scatter(icm[:, 0], icm[:, 1], s=6, color="tab:purple")
-        ax.set_xlim(-12, 12)
-        ax.set_ylim(-12, 12)
-        ax.set_aspect("equal")
-        ax.set_title(f"{LABELS[m]}: ICMs of the plan (body frame)", fontsize=8)
-    fig.tight_layout()
-    files.append(out / "icm.png")
-    fig.savefig(files[-1])
-    plt.close(fig)
+    drawn = [t for t in trials if series.get(t.name)]
+    if not drawn:
+        return []
+    files = [save(paths_figure(series, drawn, grid, vehicle, total_pairs), out / "paths.png", dpi=110)]
+    first = series[drawn[0].name]
+    slide = {LABELS[m]: (np.array(first[m]["t"]), np.array(first[m]["slide"])) for m in METHODS if m in first}
+    files.append(save(slide_figure(slide, ylabel="slide ratio λ, max over wheels (1)",
+                                   title=f"Slide ratio over time, pair {drawn[0].name}"), out / "slide.png", dpi=110))
+    files.append(save(icm_figure({t.name: series[t.name] for t in drawn}, vehicle), out / "icm.png", dpi=110))
     return files
 
 
@@ -369,7 +449,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", default=None, help="map YAML (default: the car park; with another map "
                         "only --random pairs are run)")
     parser.add_argument("--vehicle", default=None, help="vehicle preset or .toml (default baggage_carrier)")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    parser.add_argument("--only", default=None, metavar="NAMES",
+                        help="only these trials, comma-separated names as in the report (e.g. s0-e6,s2-e7)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help=f"parallel worker processes (default: the CPU count, {os.cpu_count() or 1} here)")
+    parser.add_argument("--plot-pairs", type=int, default=PLOT_PAIRS, metavar="N",
+                        help=f"pairs drawn in paths.png, a panel each (default {PLOT_PAIRS}; 0 = every pair)")
     parser.add_argument("--out", default="caws-bench", help="output directory (default ./caws-bench)")
 
 
@@ -402,19 +487,30 @@ def run(args: argparse.Namespace) -> int:
         from bridge.maps import parking_lot_map_path
 
         trials += random_trials(grid or load_map(parking_lot_map_path()), vehicle, args.random, args.seed)
+    if args.only:
+        wanted = [n.strip() for n in args.only.split(",") if n.strip()]
+        known = {t.name for t in trials}
+        missing = [n for n in wanted if n not in known]
+        if missing:
+            sample = ", ".join(sorted(known)[:3]) or "none"
+            raise ConfigError(f"--only: no trial named {', '.join(missing)} (names look like {sample}, ...)")
+        trials = [t for t in trials if t.name in set(wanted)]
+    if args.plot_pairs < 0:
+        raise ConfigError("--plot-pairs must be >= 0 (0 = every pair)")
     if not trials:
         raise ConfigError("no trials: give --random N with --map, or --pairs > 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(t, m) for t in trials for m in methods]
-    series_trial = trials[0].name
+    plotted = trials if args.plot_pairs == 0 else trials[: args.plot_pairs]
+    keep = {t.name for t in plotted}
     t0 = time.monotonic()
     results: list[dict[str, Any]] = []
-    series: dict[str, dict[str, Any]] = {}
+    series: dict[str, dict[str, dict[str, Any]]] = {}
     bar = tqdm(total=len(jobs), desc="caws bench", unit="run", file=sys.stderr, dynamic_ncols=True)
     ctx = get_context("spawn")  # never fork a process that may hold zenoh/CasADi state
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        futs = {pool.submit(run_trial, t, m, args.map, args.vehicle, t.name == series_trial): (t, m) for t, m in jobs}
+        futs = {pool.submit(run_trial, t, m, args.map, args.vehicle, t.name in keep): (t, m) for t, m in jobs}
         for fut in as_completed(futs):
             t, m = futs[fut]
             try:
@@ -422,7 +518,7 @@ def run(args: argparse.Namespace) -> int:
             except Exception as exc:  # a crashed worker is a failed trial, not a failed benchmark
                 r = {"trial": t.name, "method": m, "ok": False, "stage": "crash", "error": repr(exc)}
             if "series" in r:
-                series[m] = r.pop("series")
+                series.setdefault(t.name, {})[m] = r.pop("series")
             results.append(r)
             bar.update(1)
             bar.set_postfix_str(f"{LABELS[m]} {t.name} {'ok' if r.get('ok') else 'FAIL'}")
@@ -435,7 +531,7 @@ def run(args: argparse.Namespace) -> int:
             "vehicle": vehicle.name, "map": args.map or "car park (shipped)"}
     (out / "results.json").write_text(json.dumps({"meta": meta, "table": table, "trials": results}, indent=1))
     (out / "report.md").write_text(report_markdown(table, meta))
-    figs = figures(out, series, args.map, args.vehicle)
+    figs = figures(out, series, plotted, args.map, args.vehicle, total_pairs=len(trials))
     print(report_markdown(table, meta))
     print(f"wrote {out / 'results.json'}, {out / 'report.md'}, " + ", ".join(str(f) for f in figs))
     return 0

@@ -182,7 +182,8 @@ def slide_figure(series: dict[str, tuple[np.ndarray, np.ndarray]], *, ylabel: st
         v = np.asarray(v, float)
         under = v < floor
         share = 100.0 * float(np.mean(under)) if len(v) else 0.0
-        label = name if not under.any() else f"{name} ({share:.0f} % of samples 0 or < floor)"
+        pct = "< 1" if share < 1.0 else f"{share:.0f}"
+        label = name if not under.any() else f"{name} ({pct} % of samples 0 or under the floor)"
         ax.plot(t, np.maximum(v, floor), lw=0.9, label=label)
     ax.axhline(floor, color="0.3", lw=0.8, ls=":", label=f"floor {floor:.0e}: 0 and smaller values drawn here")
     ax.set_yscale("log")

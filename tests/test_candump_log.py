@@ -7,6 +7,7 @@ the senders' stamps, which interleave out of order across senders).
 from __future__ import annotations
 
 import io
+import itertools
 import re
 import subprocess
 import sys
@@ -59,7 +60,7 @@ def test_log_stamps_are_receive_order_even_when_sender_stamps_go_back() -> None:
     assert [r[2] for r in rows] == [a for a, _ in arrivals]  # receive order kept
     assert [r[3] for r in rows] == [bytes([k]) for k in range(len(arrivals))]
     stamps = [r[0] for r in rows]
-    assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+    assert all(b >= a for a, b in itertools.pairwise(stamps)), stamps
     assert rec.frames == len(arrivals)
     # the stamps are this observer's epoch clock, not the senders' (which were in 2023)
     assert abs(stamps[0] - time.time()) < 60.0
@@ -127,7 +128,7 @@ def test_a_two_sender_recording_on_the_zenoh_bus_is_non_decreasing(
     rows = parse(log_path.read_text())
     assert len(rows) == 2 * n, f"{len(rows)} of {2 * n} frames recorded"
     stamps = [r[0] for r in rows]
-    back = [(a, b) for a, b in zip(stamps, stamps[1:], strict=False) if b < a]
+    back = [(a, b) for a, b in itertools.pairwise(stamps) if b < a]
     assert not back, f"{len(back)} lines go back, e.g. {back[:3]}"
     assert t_start - 1.0 <= stamps[0] and stamps[-1] <= t_end + 1.0
     for arb in (0x101, 0x102):  # each sender's frames in its send order (payload: u32 index first)

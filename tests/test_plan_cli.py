@@ -36,6 +36,23 @@ def test_plans_on_the_shipped_car_park(tmp_path: Path) -> None:
     assert doc["timing"]["search_s"] > 0.0
     with Image.open(png) as img:
         assert img.size[0] > 500
+    assert r.stdout.strip().splitlines()[-1] == f"wrote {out}, {png}"  # it says what it wrote
+
+
+@pytest.mark.parametrize(("option", "path", "needle"), [
+    ("--plot", "/nonexistent-dir/x.png", "directory /nonexistent-dir does not exist"),
+    ("--plot", "{tmp}/x.txt", "must end in .png or .svg or .pdf"),
+    ("--plot", "{tmp}", "is a directory"),
+    ("--json", "/nonexistent-dir/t.json", "directory /nonexistent-dir does not exist"),
+])
+def test_unwritable_output_fails_before_planning(tmp_path: Path, option: str, path: str, needle: str) -> None:
+    # a budget of 2 expansions would fail the search (exit 3): exit 2 shows the check came first
+    r = caws_plan("--start", START, "--goal", GOAL, "--max-iterations", "2", option, path.format(tmp=tmp_path),
+                  cwd=tmp_path)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"caws plan: error: {option}") and needle in lines[0], lines
+    assert r.stdout == ""
 
 
 @pytest.mark.parametrize(("args", "needle"), [
