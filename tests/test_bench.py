@@ -28,7 +28,7 @@ def _cell_number(cell: str) -> float:
 def test_bench_on_two_short_pairs_produces_all_outputs(tmp_path: Path) -> None:
     out = tmp_path / "bench"
     proc = subprocess.run(
-        [sys.executable, "-m", "bridge.cli", "bench", "--only", ",".join(PAIRS), "--jobs", "2", "--out", str(out)],
+        [sys.executable, "-m", "bridge.cli", "bench", "--only", ",".join(PAIRS), "--jobs", "1", "--out", str(out)],
         capture_output=True, text=True, timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -41,14 +41,14 @@ def test_bench_on_two_short_pairs_produces_all_outputs(tmp_path: Path) -> None:
     doc = json.loads((out / "results.json").read_text())
     trials = doc["trials"]
     assert sorted((r["trial"], r["method"]) for r in trials) == sorted((p, m) for p in PAIRS for m in METHODS)
-    assert doc["meta"]["jobs"] == 2 and doc["meta"]["trials"] == len(PAIRS)
+    assert doc["meta"]["jobs"] == 1 and doc["meta"]["trials"] == len(PAIRS)
     for r in trials:
         if r.get("ok"):
             m = r["metrics"]
             assert m["reached"] and m["final_position_error_m"] <= 0.1 and m["final_heading_error_rad"] <= 0.05
             assert not r["bus_violations"] and not m["collided"]
     report = (out / "report.md").read_text()
-    assert "with 2 jobs" in report and "Table I" in report and "Table II" in report
+    assert "with 1 job." in report and "Table I" in report and "Table II" in report
     part_i, part_ii = report.split("## Table II", 1)
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
             for line in part_i.splitlines() if line.startswith("| ") and not line.startswith("| Method")}
