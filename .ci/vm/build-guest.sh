@@ -139,6 +139,12 @@ else
   printf '127.0.0.1 localhost\n::1 localhost\n' > "$stage/etc/hosts"
   printf 'passwd: files\ngroup: files\nhosts: files\n' > "$stage/etc/nsswitch.conf"
   /sbin/ldconfig -r "$stage" 2>/dev/null || true
+  # matplotlib's font cache, built here: `python -m cantools decode` imports matplotlib, which
+  # otherwise builds it in the guest (measured: the decoder's first seconds, during the drive).
+  # The cache holds the venv's font paths, the same in the guest.
+  if "$venv/bin/python" -c 'import matplotlib' 2>/dev/null; then
+    MPLCONFIGDIR="$stage/root/.cache/matplotlib" "$venv/bin/python" -c 'import matplotlib.font_manager' >/dev/null 2>&1 || true
+  fi
   rm -f "$cache"/base-*.sqfs "$cache"/base-*.manifest
   mksq "$stage" "$base_img"
   cp "$base_manifest" "$cache/base-$base_key.manifest"

@@ -5,8 +5,8 @@ codec) and takes the limits from the paper's baggage carrier as numbers written 
 the vehicle loader), so a bug in either cannot hide itself.
 
 Checks:
-* every line is candump ``-L`` format ``(ts) vcan0 ID#DATA``; the timestamps of one ID never
-  decrease, and across IDs never by more than REORDER_S (two senders on two CPUs);
+* every line is candump ``-L`` format ``(ts) vcan0 ID#DATA``; the timestamps never decrease over
+  the whole log (one observer's recording, whatever sent the frames);
 * WHEEL_CMD_* frames are present, some at non-zero speed (``caws twist`` drove);
 * every WHEEL_CMD frame: |steer| <= 75°, |speed| <= 2.5 m/s;
 * between consecutive frames of one wheel, on candump's timestamps: steering change <= π/3 rad/s
@@ -35,12 +35,6 @@ SPEED_MAX = 2.5
 ACCEL_MAX = 2.5
 STEER_RATE_DEGPS = math.degrees(math.pi / 3)
 JITTER_S = 0.020
-#: candump stamps each frame when the kernel takes it in (netif_rx, on the sender's CPU) but the
-#: frames reach its socket in the order the CPUs' receive softirqs run: with two senders (VCU, sim)
-#: on two busy CPUs, a line can carry an earlier stamp than the line before it (measured in the
-#: emulated guest: 16 µs and 3.5 ms). Frames of one ID (one sender) must never go back; across IDs
-#: up to one VCU cycle is tolerated (and the count and worst case are printed).
-REORDER_S = 0.020
 #: Frames at |speed| > 0.05 m/s required: 0.5 s of the 4 wheels' 50 Hz frames (the twist drives 4 s).
 MIN_MOVING = 100
 ANGLE_QUANTUM = 0.01
@@ -56,7 +50,6 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
     status_id = db.get_message_by_name("VCU_STATUS").frame_id
     problems: list[str] = []
     last_ts = -math.inf
-    last_by_id: dict[int, float] = {}
     reorders = 0
     worst_reorder = 0.0
     last: dict[str, tuple[float, float, float]] = {}
@@ -72,14 +65,10 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
             problems.append(f"line {i} is not candump -L format: {text!r}")
             continue
         ts, _chan, ident, data = float(m[1]), m[2], int(m[3], 16), bytes.fromhex(m[4])
-        if ts < last_by_id.get(ident, -math.inf):
-            problems.append(f"line {i}: {ident:03X} timestamp {ts} before the previous {ident:03X} frame's")
-        last_by_id[ident] = ts
         if ts < last_ts:
             reorders += 1
             worst_reorder = max(worst_reorder, last_ts - ts)
-            if last_ts - ts > REORDER_S:
-                problems.append(f"line {i}: timestamp {ts} is {last_ts - ts:.6f} s before an earlier line's")
+            problems.append(f"line {i}: timestamp {ts} is {last_ts - ts:.6f} s before an earlier line's")
         last_ts = max(last_ts, ts)
         if ident == status_id:
             modes.add(int(db.decode_message(ident, data, decode_choices=False)["MODE"]))
@@ -109,8 +98,7 @@ def check(log_path: Path, decoded_path: Path, dbc_path: Path) -> list[str]:
         last[wheel] = (ts, angle, speed)
     print(f"{len(lines)} frames, {n_cmd} WHEEL_CMD ({n_moving} at |speed| > 0.05 m/s), "
           f"VCU_STATUS modes {sorted(modes)}")
-    print(f"timestamps: {reorders} line(s) stamped before an earlier line of another ID, "
-          f"by at most {worst_reorder * 1e6:.0f} µs (tolerated: {REORDER_S * 1e6:.0f} µs)")
+    print(f"timestamps: {reorders} line(s) stamped before an earlier line (by at most {worst_reorder * 1e6:.0f} µs)")
     print(f"worst steer change / allowed {worst_rate:.3f}, worst speed change / allowed {worst_acc:.3f} "
           f"(allowed = limit x (dt + {JITTER_S} s) + one quantum)")
     if n_cmd == 0:

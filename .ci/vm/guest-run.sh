@@ -18,13 +18,14 @@ export PATH="$VENV/bin:/usr/sbin:/usr/bin:/sbin:/bin" HOME=/root LANG=C.UTF-8
 export CAWS_STATE_DIR
 CAWS_STATE_DIR=$(mktemp -d /tmp/caws-state.XXXXXX)   # a fresh latch store: `caws estop` latches
 export TEST_SOCKETCAN=1      # a missing vcan0 fails the SocketCAN tests instead of skipping them
-stages=${CAWS_VM_STAGES:-ready,pytest,scenario}
-for arg in $(cat /proc/cmdline); do case "$arg" in caws.stages=*) stages=${arg#caws.stages=} ;; esac; done
+stages=${CAWS_VM_STAGES:-ready,calib,pytest,scenario}
+for arg in $(cat /proc/cmdline); do case "$arg" in caws.stages=*) stages=${arg#caws.stages=} ;; caws.tsorder=*) CAWS_VM_TSORDER=${arg#caws.tsorder=} ;; esac; done
 : > "$OUT/failures.txt"
 : > "$OUT/timings.txt"
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
 fail() { echo "$*" >> "$OUT/failures.txt"; echo "caws-vm: FAIL: $*"; }
 has() { case ",$stages," in *",$1,"*) return 0 ;; esac; return 1; }
+mark() { echo "  scenario: $1 at $(uptime_s) s" >> "$OUT/timings.txt"; }
 stage_begin() { echo "caws-vm: stage $1 begins at $(uptime_s) s"; _t0=$(uptime_s); }
 stage_end() {
   _t1=$(uptime_s)
@@ -40,9 +41,31 @@ wait_for() {
 
 echo "caws-vm: python $("$VENV/bin/python" -c 'import sys; print(sys.version.split()[0])'), nproc $(nproc)"
 grep -m1 -E 'model name' /proc/cpuinfo
+echo "caws-vm: clocksource $(cat /sys/devices/system/clocksource/clocksource0/current_clocksource) (available: $(cat /sys/devices/system/clocksource/clocksource0/available_clocksource))"
+dmesg | grep -i -E 'clocksource|tsc' | tail -n 8
+echo "caws-vm: cmdline $(cat /proc/cmdline)"
+grep -H . /sys/devices/system/cpu/vulnerabilities/* 2>/dev/null | sed 's|.*/||'
 /usr/sbin/ip link set lo up
 /usr/sbin/ip link add dev vcan0 type vcan && /usr/sbin/ip link set up vcan0 || fail "ready: cannot create vcan0"
+if [ "${CAWS_VM_TSORDER:-1}" = 1 ]; then
+echo 0 > /proc/sys/net/core/netdev_tstamp_prequeue
+echo 1 > /sys/class/net/vcan0/queues/rx-0/rps_cpus
+fi
 /usr/sbin/ip -details link show vcan0; /usr/sbin/tc qdisc show dev vcan0
+
+# CPU used so far by every thread of the stack's nodes (where an emulated guest's time goes):
+# pid, thread name, user and system seconds, from /proc/PID/task/TID/stat (USER_HZ = 100).
+thread_cpu() {
+  for d in /proc/[0-9]*; do
+    cmd=$(tr '\0' ' ' < "$d/cmdline" 2>/dev/null) || continue
+    case "$cmd" in *" -m sim "*|*" -m vcu "*) ;; *) continue ;; esac
+    p=${d#/proc/}
+    echo "== $p $(echo "$cmd" | cut -c1-70) (uptime $(uptime_s) s)"
+    for t in /proc/$p/task/*; do
+      sed -E 's/^[0-9]+ \((.*)\) [A-Z] (.*)$/\1|\2/' "$t/stat" | awk -F'|' '{split($2, f, " "); printf "  %-16s user %7.2f s  sys %7.2f s\n", $1, f[11]/100, f[12]/100}'
+    done
+  done
+}
 
 if has ready; then
   stage_begin ready
@@ -54,9 +77,24 @@ if has ready; then
   echo "boot-to-ready $(uptime_s) s" >> "$OUT/timings.txt"
 fi
 
+if has calib; then
+  # How fast this guest is (figures for timings.txt; the host runs the same line in ~0.03 s and
+  # ~0.002 s): pure Python, and reading the clock (every cycle of the VCU and the sim does).
+  python -c 'import time
+t0 = time.perf_counter(); sum(range(10**6)); t1 = time.perf_counter()
+for _ in range(20000): time.monotonic()
+t2 = time.perf_counter()
+print(f"calib: sum(range(10**6)) {t1 - t0:.3f} s, 20000 x time.monotonic() {t2 - t1:.3f} s")' >> "$OUT/timings.txt"
+fi
+
 if has pytest; then
   stage_begin pytest
-  python -m pytest -m socketcan -p no:cacheprovider -v -rA --timeout=600 > "$OUT/pytest.txt" 2>&1
+  # the files the host collected (.ci/vcan-vm): the same selection as `pytest -m socketcan` over
+  # the whole suite, without the guest importing every test module
+  files=$(cat "$OUT/pytest-files.txt" 2>/dev/null)
+  [ -n "$files" ] || fail "pytest: no test files listed in pytest-files.txt"
+  # shellcheck disable=SC2086
+  python -m pytest -m socketcan -p no:cacheprovider -v -rA --timeout=600 $files > "$OUT/pytest.txt" 2>&1
   rc=$?
   tail -n 5 "$OUT/pytest.txt"
   [ $rc -eq 0 ] || fail "pytest -m socketcan exited $rc (see pytest.txt)"
@@ -71,6 +109,7 @@ if has scenario; then
   setsid caws launch --can socketcan:vcan0 --only vcu,sim > "$log" 2>&1 &
   lpid=$!
   if wait_for 300 grep -q "caws launch: ready" "$log"; then
+    mark "launch ready"
     candump -L vcan0 > "$OUT/candump.log" &
     cpid=$!
     # The decoder is niced: under emulation it would otherwise take a vCPU from the sim and the VCU
@@ -78,16 +117,21 @@ if has scenario; then
     ( candump vcan0 & echo $! > /tmp/candump2.pid; wait ) | /usr/bin/nice -n 19 python -m cantools decode dbc/caws.dbc > "$OUT/decoded.txt" 2>&1 &
     dpid=$!
     sleep 1   # both sniffers attached before the first command (not an assertion)
+    mark "twist starts"
     caws twist 0.5 0.2 0.1 --for 4 > "$OUT/twist.txt" 2>&1 || fail "scenario: caws twist exited $?"
+    mark "twist done"
     caws estop > "$OUT/estop.txt" 2>&1 || fail "scenario: caws estop exited $?"
+    mark "estop done"
+    thread_cpu > "$OUT/threads.txt" 2>&1
     # let the ramp to zero reach the bus: wait until VCU_STATUS reports ESTOP (MODE=3) is decoded
     # on the log, bounded; the check below judges what was recorded
     wait_for 30 sh -c "grep -q '^ *([0-9.]*) vcan0 120#' '$OUT/candump.log'" || true
     sleep 2
     kill -INT $cpid "$(cat /tmp/candump2.pid)" 2>/dev/null
     wait $cpid 2>/dev/null
+    mark "candump stopped"
     i=0; while kill -0 $dpid 2>/dev/null && [ $i -lt 240 ]; do sleep 0.5; i=$((i + 1)); done
-    kill $dpid 2>/dev/null
+    kill $dpid 2>/dev/null && mark "decoder stopped (had not caught up)" || mark "decoder caught up"
   else
     fail "scenario: caws launch not ready within 300 s (see launch.txt)"
   fi
