@@ -22,7 +22,35 @@ import time
 from collections.abc import Callable
 from typing import IO, Any
 
-from bridge.dump import format_candump
+import can
+
+CAN_ERR_FLAG = 0x2000_0000
+CAN_ERR_BUSERROR = 0x0000_0080
+CANFD_BRS = 0x01
+CANFD_ESI = 0x02
+
+
+def format_candump(msg: can.Message, channel: str) -> str:
+    """One frame as a ``candump -L`` line: ``(ts) channel ID#DATA`` (``##F`` for FD, ``#R`` remote).
+
+    IDs are upper-case hex, 3 digits for 11-bit and 8 for 29-bit frames (cantools needs upper case).
+    Error frames carry candump's error flag in the ID, as candump writes them.
+    """
+    if msg.is_error_frame:
+        can_id = CAN_ERR_FLAG | ((msg.arbitration_id & 0x1FFF_FFFF) or CAN_ERR_BUSERROR)
+        ident = f"{can_id:08X}"
+    elif msg.is_extended_id:
+        ident = f"{msg.arbitration_id:08X}"
+    else:
+        ident = f"{msg.arbitration_id:03X}"
+    if msg.is_remote_frame:
+        body = f"R{msg.dlc}" if msg.dlc else "R"
+    else:
+        body = bytes(msg.data or b"").hex().upper()
+        if msg.is_fd:
+            flags = (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
+            body = f"#{flags:X}{body}"
+    return f"({msg.timestamp:.6f}) {channel} {ident}#{body}"
 
 
 class ReceiveClock:
@@ -44,21 +72,27 @@ class CandumpWriter:
 
     Not thread-safe by itself: the caller serialises :meth:`write` (the recorder holds its lock).
     Stamps are non-decreasing even with a clock that is not (a defensive ``max`` with the last one).
+    ``stream`` may be None when only :meth:`line` is used (``caws dump`` writes stdout and a log).
     """
 
-    def __init__(self, stream: IO[str], channel: str, clock: Callable[[], float] | None = None) -> None:
+    def __init__(self, stream: IO[str] | None, channel: str, clock: Callable[[], float] | None = None) -> None:
         self.stream = stream
         self.channel = channel
         self.clock = clock or ReceiveClock()
         self.last = float("-inf")
         self.lines = 0
 
-    def write(self, msg: Any) -> float:
-        """Write ``msg`` stamped now; returns the stamp written."""
+    def line(self, msg: Any) -> str:
+        """``msg`` as a candump line stamped now (the caller's frame keeps its own stamp)."""
         stamp = max(self.last, float(self.clock()))
         self.last = stamp
-        seen = copy.copy(msg)  # the caller's frame keeps its sender's stamp
+        seen = copy.copy(msg)
         seen.timestamp = stamp
-        self.stream.write(format_candump(seen, self.channel) + "\n")
         self.lines += 1
-        return stamp
+        return format_candump(seen, self.channel)
+
+    def write(self, msg: Any) -> float:
+        """Write ``msg`` stamped now; returns the stamp written."""
+        assert self.stream is not None, "CandumpWriter without a stream: use line()"
+        self.stream.write(self.line(msg) + "\n")
+        return self.last

@@ -22,6 +22,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, TextIO
 
+from bridge.candump_log import CandumpWriter
 from bridge.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -34,10 +35,6 @@ HELP = "candump-like live view of a CAN bus (socketcan, zenoh or virtual), optio
 
 #: How often output (stdout and --log) is flushed at the latest while frames keep arriving.
 FLUSH_INTERVAL = 0.2
-CAN_ERR_FLAG = 0x2000_0000
-CAN_ERR_BUSERROR = 0x0000_0080
-CANFD_BRS = 0x01
-CANFD_ESI = 0x02
 
 EXIT_OK = 0
 EXIT_INCOMPLETE = 1
@@ -63,29 +60,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "had not arrived by then)")
     parser.epilog = ("Exit status: 0 done (COUNT frames, or --timeout without -n), 1 --timeout before "
                      "COUNT frames, 2 bad spec or no such bus, 130 interrupted (Ctrl-C, SIGTERM).")
-
-
-def format_candump(msg: can.Message, channel: str) -> str:
-    """One frame as a ``candump -L`` line: ``(ts) channel ID#DATA`` (``##F`` for FD, ``#R`` remote).
-
-    IDs are upper-case hex, 3 digits for 11-bit and 8 for 29-bit frames (cantools needs upper case).
-    Error frames carry candump's error flag in the ID, as candump writes them.
-    """
-    if msg.is_error_frame:
-        can_id = CAN_ERR_FLAG | ((msg.arbitration_id & 0x1FFF_FFFF) or CAN_ERR_BUSERROR)
-        ident = f"{can_id:08X}"
-    elif msg.is_extended_id:
-        ident = f"{msg.arbitration_id:08X}"
-    else:
-        ident = f"{msg.arbitration_id:03X}"
-    if msg.is_remote_frame:
-        body = f"R{msg.dlc}" if msg.dlc else "R"
-    else:
-        body = bytes(msg.data or b"").hex().upper()
-        if msg.is_fd:
-            flags = (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
-            body = f"#{flags:X}{body}"
-    return f"({msg.timestamp:.6f}) {channel} {ident}#{body}"
 
 
 def decode_lines(db: Database, msg: can.Message) -> list[str]:
@@ -157,6 +131,7 @@ def _channel_name(bus: can.BusABC, spec: str | None) -> str:
 def _dump(bus: can.BusABC, channel: str, out: TextIO, logfile: TextIO | None, db: Database | None,
           count: int | None, timeout: float | None) -> int:
     deadline = None if timeout is None else time.monotonic() + timeout
+    writer = CandumpWriter(None, channel)
     seen = 0
     last_flush = time.monotonic()
     while count is None or seen < count:
@@ -169,7 +144,7 @@ def _dump(bus: can.BusABC, channel: str, out: TextIO, logfile: TextIO | None, db
         now = time.monotonic()
         if msg is not None:
             seen += 1
-            line = format_candump(msg, channel)
+            line = writer.line(msg)  # stamped by this observer's receive clock, like candump
             out.write(line + "\n")
             if db is not None:
                 for extra in decode_lines(db, msg):

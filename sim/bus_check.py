@@ -117,7 +117,7 @@ class VehicleLimits:
 class Violation:
     """One broken limit."""
 
-    kind: str  #: angle, speed, rate, accel, checksum, counter, decode
+    kind: str  #: angle, speed, rate, accel, dlc, checksum, counter, decode
     wheel: str
     index: int  #: position of the frame in the recording
     t: float  #: the frame's time
@@ -202,6 +202,9 @@ class LimitChecker:
 
     def _check_integrity(self, msg: can.Message, t: float, who: str) -> bool:
         data = bytes(msg.data)
+        if len(data) != 8:  # every message of the DBC is 8 bytes: a short frame fails, never crashes
+            self._fail("dlc", who, t, float(len(data)), 8.0)
+            return False
         crc = crc8_sae_j1850(msg.arbitration_id.to_bytes(2, "big") + data[:-1])
         if crc != data[-1]:
             self._fail("checksum", who, t, float(data[-1]), float(crc))

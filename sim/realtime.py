@@ -22,12 +22,12 @@ from typing import IO, Any
 import numpy as np
 
 from bridge.can_codec import WHEEL_FB, CanCodec
+from bridge.candump_log import CandumpWriter
 from bridge.errors import StackError
 from bridge.launch import NODES, LaunchConfig, Launcher
 from bridge.messages import Inbox, Outbox
 from bridge.vehicle import Vehicle
 from sim.bus_check import LimitChecker
-from sim.candump_log import CandumpWriter
 from sim.closed_loop import violation_counts
 from sim.metrics import RunRecord
 
@@ -59,7 +59,7 @@ class _Recorder:
     """Collects pose, status and CAN traffic from zenoh/python-can threads (thread-safe).
 
     The candump log is stamped with this observer's receive clock, not the senders' stamps (which
-    interleave out of order across senders): see :mod:`sim.candump_log` for why.
+    interleave out of order across senders): see :mod:`bridge.candump_log` for why.
     """
 
     def __init__(self, vehicle: Vehicle, checker: LimitChecker, log_file: IO[str] | None, channel: str) -> None:

@@ -31,7 +31,8 @@ from bridge.canbus import (
     parse_bus_spec,
     socketcan_available,
 )
-from bridge.dump import decode_lines, format_candump
+from bridge.candump_log import format_candump
+from bridge.dump import decode_lines
 from bridge.errors import BusError, ConfigError
 from bridge.zenoh_can import ZenohCanBus
 from tests.conftest import free_port

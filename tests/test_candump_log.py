@@ -19,9 +19,9 @@ from pathlib import Path
 import can
 import pytest
 
+from bridge.candump_log import CandumpWriter, ReceiveClock
 from bridge.vehicle import load_vehicle
 from sim.bus_check import LimitChecker
-from sim.candump_log import CandumpWriter, ReceiveClock
 from sim.realtime import _bus_pump, _Recorder
 
 LINE = re.compile(r"^\((\d+\.\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
