@@ -3,7 +3,7 @@
 Pure functions over a map and a vehicle (no I/O besides reading the map's pose file), shared by the
 command-line tools in :mod:`bridge` (``caws launch --start``, ``caws goal``). They live in
 :mod:`bridge` because :mod:`bridge` may import neither the planner nor the sim; the planner's own
-``parse_pose`` (:mod:`planner.plan_cli`) follows the same rules.
+``caws plan`` (:mod:`planner.plan_cli`) parses its poses with this ``parse_pose`` too.
 
 The footprint check here is exact on the occupancy grid (the footprint polygon against the occupied
 cells' squares): a pose it refuses can never be driven from. The planner's own check is conservative

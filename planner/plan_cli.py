@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -26,22 +25,19 @@ EXIT_NOT_FOUND = 3
 
 
 def parse_pose(text: str, role: str = "pose") -> tuple[float, float, float]:
-    """``"X,Y,YAW"`` → three finite floats.
+    """``"X,Y,YAW"`` → three finite floats (:func:`bridge.poses.parse_pose`, the one parser of
+    every command), as the planner's own error so ``--json`` carries the ``invalid_pose`` code.
 
     :raises planner.errors.InvalidPose: malformed or not finite.
     """
+    from bridge.errors import ConfigError
+    from bridge.poses import parse_pose as parse
     from planner.errors import InvalidPose
 
-    parts = [p.strip() for p in str(text).split(",")]
-    if len(parts) != 3:
-        raise InvalidPose(f"{role} must be X,Y,YAW (metres, metres, radians), got {text!r}", role=role, pose=None)
     try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        raise InvalidPose(f"{role} must be three numbers X,Y,YAW, got {text!r}", role=role, pose=None) from None
-    if not all(math.isfinite(v) for v in values):
-        raise InvalidPose(f"{role} {text!r} is not finite", role=role, pose=values)
-    return values  # type: ignore[return-value]
+        return parse(text, role)
+    except ConfigError as exc:
+        raise InvalidPose(str(exc), role=role, pose=None) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
