@@ -478,9 +478,10 @@ def _emulated_cpu() -> bool:
 
 
 @pytest.mark.xfail(_emulated_cpu(), strict=False, reason=(
-    "measured in the TCG guest of .ci/vcan-vm (~12x slower than the host): each planner worker took "
-    "70-72 s to be ready (CasADi VM, no C compiler), beyond caws demo's 120 s node-ready bound with "
-    "four nodes starting on 2 emulated CPUs; sim 254 overruns in 254 cycles, VCU 999 in 1450"))
+    "measured in the TCG guest of .ci/vcan-vm (~10x slower than the host): `caws demo --scenario short` "
+    "there ends with 'no trajectory within the time budget of 10 s (0 expansions)', the search's "
+    "wall-clock budget, which caws demo has no option to raise; earlier runs: planner workers 70-72 s "
+    "to be ready, beyond the demo's 120 s node-ready bound, four nodes on 2 emulated CPUs"))
 def test_caws_demo_on_socketcan_arrives_with_a_clean_log(vcan0: str, tmp_path: Path) -> None:
     demo = subprocess.run(
         [sys.executable, "-m", "bridge.cli", "demo", "--can", vcan0, "--scenario", "short"],

@@ -47,9 +47,16 @@ echo "caws-vm: cmdline $(cat /proc/cmdline)"
 grep -H . /sys/devices/system/cpu/vulnerabilities/* 2>/dev/null | sed 's|.*/||'
 /usr/sbin/ip link set lo up
 /usr/sbin/ip link add dev vcan0 type vcan && /usr/sbin/ip link set up vcan0 || fail "ready: cannot create vcan0"
+# One observer's candump log in stamp order. By default the kernel stamps a frame in netif_rx on
+# the sending CPU, before it is queued to that CPU's backlog; with two senders (VCU, sim) on two
+# CPUs a socket can then receive a frame stamped before the one it received last (measured here
+# under TCG: up to 36.9 ms back). Steering vcan0's receive processing to one CPU (RPS) and
+# stamping when that CPU processes the frame (net.core.netdev_tstamp_prequeue=0, the kernel's
+# documented switch for this) make the stamps follow the delivery order. caws.tsorder=0 on the
+# kernel command line (CAWS_VM_APPEND) leaves the kernel defaults, to see the difference.
 if [ "${CAWS_VM_TSORDER:-1}" = 1 ]; then
-echo 0 > /proc/sys/net/core/netdev_tstamp_prequeue
-echo 1 > /sys/class/net/vcan0/queues/rx-0/rps_cpus
+  echo 0 > /proc/sys/net/core/netdev_tstamp_prequeue || fail "ready: cannot set netdev_tstamp_prequeue"
+  echo 1 > /sys/class/net/vcan0/queues/rx-0/rps_cpus || fail "ready: cannot set vcan0's rps_cpus"
 fi
 /usr/sbin/ip -details link show vcan0; /usr/sbin/tc qdisc show dev vcan0
 
@@ -94,11 +101,20 @@ if has pytest; then
   files=$(cat "$OUT/pytest-files.txt" 2>/dev/null)
   [ -n "$files" ] || fail "pytest: no test files listed in pytest-files.txt"
   # shellcheck disable=SC2086
-  python -m pytest -m socketcan -p no:cacheprovider -v -rA --timeout=600 $files > "$OUT/pytest.txt" 2>&1
+  python -m pytest -m socketcan -p no:cacheprovider -v -rA --durations=0 --timeout=600 $files > "$OUT/pytest.txt" 2>&1
   rc=$?
   tail -n 5 "$OUT/pytest.txt"
   [ $rc -eq 0 ] || fail "pytest -m socketcan exited $rc (see pytest.txt)"
   stage_end pytest
+fi
+
+if has demo; then
+  # diagnosis only (not in the default stages): `caws demo` on the kernel bus, its whole output
+  stage_begin demo
+  (cd /tmp && timeout 900 caws demo --can socketcan:vcan0 --scenario short) > "$OUT/demo.txt" 2>&1
+  echo "caws demo exited $?" >> "$OUT/demo.txt"
+  tail -n 3 "$OUT/demo.txt"
+  stage_end demo
 fi
 
 if has scenario; then
