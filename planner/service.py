@@ -567,6 +567,11 @@ class Service:
                     continue
                 w.job = None
                 w.jobs_done += 1
+                now = time.monotonic()
+                if not doc.get("ok") and doc.get("error", {}).get("code") == "cancelled" and now >= job.deadline:
+                    # the worker gave up on the deadline a moment before the service's own timer did:
+                    # the requester is told the same thing either way
+                    doc = self._deadline_doc(job, now, started=True)
                 self._reply_doc(job, doc)
                 rss = rss_bytes(w.pid or 0)
                 if rss > self.limits.worker_rss_mb * 1024 * 1024:

@@ -40,6 +40,45 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+def children(pid: int) -> list[int]:
+    """Direct children of ``pid`` (Linux /proc)."""
+    out = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for task in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{task}/children", encoding="ascii") as fh:
+                out += [int(c) for c in fh.read().split()]
+        except OSError:
+            continue
+    return out
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, their children, ...): what a test must clean up."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        kids = children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def rss_bytes(pids: list[int]) -> int:
+    """Summed resident set size of ``pids`` (VmRSS from /proc; gone processes count 0)."""
+    total = 0
+    for p in pids:
+        try:
+            with open(f"/proc/{p}/status", encoding="ascii") as fh:
+                total += next(int(line.split()[1]) * 1024 for line in fh if line.startswith("VmRSS:"))
+        except (OSError, StopIteration):
+            continue
+    return total
+
+
 def poll(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.05) -> Any:
     """The first truthy ``cond()`` within ``timeout`` s, else AssertionError naming ``what``."""
     deadline = time.monotonic() + timeout

@@ -29,6 +29,8 @@ from bridge.messages import Outbox, validate
 from bridge.topics import Keys
 from planner.cache import BoundedLru, map_memo
 from planner.service import Job, PlanRequest, RequestRejected, Scheduler, ServiceLimits, parse_plan_request
+from sim.stack_probe import descendants as _children
+from sim.stack_probe import rss_bytes as _rss
 
 pytestmark = pytest.mark.faults
 
@@ -131,30 +133,8 @@ def test_map_memo_bounds_the_maps_own_cache() -> None:
 # --------------------------------------------------------------------------- the real service
 
 
-def _children(pid: int) -> list[int]:
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children", encoding="ascii") as fh:
-                    kids = [int(c) for c in fh.read().split()]
-                    out += kids
-                    todo += kids
-        except OSError:
-            continue
-    return out
 
 
-def _rss(pids: list[int]) -> int:
-    total = 0
-    for p in pids:
-        try:
-            with open(f"/proc/{p}/status", encoding="ascii") as fh:
-                total += next(int(line.split()[1]) * 1024 for line in fh if line.startswith("VmRSS:"))
-        except (OSError, StopIteration):
-            continue
-    return total
 
 
 class Planner:
@@ -274,7 +254,8 @@ def test_concurrent_mixed_requests_all_get_a_coded_reply_within_their_deadline(p
         if kind in ("bad", "nested"):
             assert code == "bad_request"
         elif kind == "infeasible":
-            assert code in ("deadline", "busy", "optimization_failed")
+            # the search's own time budget ("timeout") may run out first on a loaded machine
+            assert code in ("deadline", "busy", "optimization_failed", "timeout")
         if code == "busy":
             assert dt < 3.0, f"request {i}: busy only after {dt:.1f} s"
     summary = repr(list(zip([k for k, _ in reqs], codes, strict=True)))

@@ -36,6 +36,8 @@ from bridge.tools.goal import (
     missing_stack,
 )
 from bridge.vehicle import load_vehicle
+from sim.stack_probe import descendants as _children
+from sim.stack_probe import poll as _poll
 
 GOAL = (44.0, 30.0, 1.57)
 CARRIER = load_vehicle("baggage_carrier")  # footprint box 3.62 m × 2.20 m about the centre
@@ -219,31 +221,8 @@ def test_goal_command_line_errors_and_no_stack() -> None:
 # ------------------------------------------------------------------ the planner's wait for a pose
 
 
-def _children(pid: int) -> list[int]:
-    out: list[int] = []
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children", encoding="ascii") as fh:
-                    kids = [int(c) for c in fh.read().split()]
-                out += kids
-                todo += kids
-        except OSError:
-            continue
-    return out
 
 
-def _poll(cond: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout:g} s: {what}")
-        time.sleep(0.05)
 
 
 @pytest.fixture
