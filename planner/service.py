@@ -55,6 +55,9 @@ NODE = "planner"
 #: s, a request's default deadline: inside zenoh's default query timeout (10 s) with room for the
 #: reply's way back on a loaded machine.
 DEFAULT_DEADLINE_S = 8.0
+#: s: a worker's "cancelled" / search "timeout" this close to a job's deadline is that deadline
+#: (the worker's budget is computed when the job is sent, a little before the service's timer)
+DEADLINE_SLACK_S = 0.25
 #: s, the longest deadline a request may ask for (it must also raise its own query timeout).
 MAX_DEADLINE_S = 120.0
 #: bytes, the largest plan request accepted (a request is a few hundred bytes).
@@ -568,9 +571,11 @@ class Service:
                 w.job = None
                 w.jobs_done += 1
                 now = time.monotonic()
-                if not doc.get("ok") and doc.get("error", {}).get("code") == "cancelled" and now >= job.deadline:
-                    # the worker gave up on the deadline a moment before the service's own timer did:
-                    # the requester is told the same thing either way
+                code = None if doc.get("ok") else doc.get("error", {}).get("code")
+                if code in ("cancelled", "timeout") and now >= job.deadline - DEADLINE_SLACK_S:
+                    # the worker gave up on the deadline (its cancel flag, or the search budget the
+                    # deadline set) a moment before the service's own timer did: the requester is
+                    # told the same thing either way
                     doc = self._deadline_doc(job, now, started=True)
                 self._reply_doc(job, doc)
                 rss = rss_bytes(w.pid or 0)
