@@ -10,8 +10,10 @@ Where: ``<state dir>/<robot>/vcu-estop.json``, the state dir being ``--state-dir
 directory convention for state that should survive a restart).
 
 Fail safe: a file that exists but cannot be read or parsed counts as *latched* (and says so, with
-the fix). Writes are atomic (a temporary file, fsync, rename), on a writer thread of their own so
-a slow disk never stalls the 50 Hz cycle; the latch is on disk within milliseconds of the change.
+the fix). Writes are atomic (a temporary file, then a rename) and happen in the cycle that changed
+the latch, *before* that cycle's status goes out: once the VCU reports ESTOP, a ``kill -9`` cannot
+lose it (the page cache survives the process; measured ~0.1 ms per write). The fsync that makes it
+survive a power loss too runs on a thread of its own, so a slow disk never stalls the 50 Hz cycle.
 """
 
 from __future__ import annotations
@@ -67,8 +69,8 @@ def read_latch(path: Path) -> tuple[bool, str]:
     return latched, f"{path}: {state} since {doc.get('since', '?')} ({doc.get('source', '?')})"
 
 
-def write_latch(path: Path, latched: bool, source: str = "") -> None:
-    """Write the latch atomically (temporary file, fsync, rename).
+def write_latch(path: Path, latched: bool, source: str = "", *, fsync: bool = True) -> None:
+    """Write the latch atomically (temporary file, optionally fsync, rename).
 
     :raises OSError: the state directory cannot be written.
     """
@@ -78,8 +80,23 @@ def write_latch(path: Path, latched: bool, source: str = "") -> None:
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(doc, f)
         f.flush()
-        os.fsync(f.fileno())
+        if fsync:
+            os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def sync_latch(path: Path) -> None:
+    """fsync the latch file and its directory (the rename), for power-loss durability."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
 
 
 class LatchStore:
@@ -119,7 +136,14 @@ class LatchStore:
         return latched
 
     def set(self, latched: bool, source: str = "") -> None:
-        """Persist a new latch state (returns at once; the writer thread writes it)."""
+        """Persist a new latch state now (write + rename, no fsync: ~0.1 ms); the writer thread
+        then fsyncs it. Never raises: a failed write is counted, logged and retried by the thread."""
+        try:
+            write_latch(self.path, latched, source, fsync=False)
+            self._written = latched
+        except OSError as exc:
+            self.write_errors += 1
+            log.error("cannot write the E-stop latch file %s: %s (retrying)", self.path, exc)
         with self._cond:
             self._wanted = (latched, source)
             self._cond.notify()
@@ -139,10 +163,13 @@ class LatchStore:
                     self._cond.wait()
                 wanted, self._wanted = self._wanted, None
                 closed = self._closed
-            if wanted is not None and wanted[0] != self._written:
+            if wanted is not None:
                 try:
-                    write_latch(self.path, *wanted)
-                    self._written = wanted[0]
+                    if wanted[0] != self._written:  # the write in set() failed: try again
+                        write_latch(self.path, *wanted)
+                        self._written = wanted[0]
+                    else:
+                        sync_latch(self.path)
                     log.info("E-stop latch %s written to %s", "set" if wanted[0] else "cleared", self.path)
                 except OSError as exc:
                     self.write_errors += 1

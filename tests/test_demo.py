@@ -41,7 +41,11 @@ def test_caws_demo_short_scenario(tmp_path: Path) -> None:
             by_topic[channel.topic] = by_topic.get(channel.topic, 0) + 1
     assert by_topic["caws/robot0/can/vcan0/frames"] == len(log)
     assert by_topic["caws/robot0/planner/trajectory"] >= 1 and by_topic["caws/robot0/state/pose"] > 100
-    assert by_topic["caws/robot0/follower/status"] > 10 and by_topic["caws/robot0/vcu/status"] > 100
+    stats = summary_mcap.statistics
+    seconds = (stats.message_end_time - stats.message_start_time) / 1e9
+    # the follower and the VCU publish their status at 10 Hz: at least half of that over the recording
+    assert by_topic["caws/robot0/follower/status"] > 10
+    assert by_topic["caws/robot0/vcu/status"] >= 5.0 * seconds > 10, (by_topic, seconds)
     assert summary_mcap.statistics.message_count == sum(by_topic.values())
     assert "run.mcap" in proc.stdout
 
