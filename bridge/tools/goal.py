@@ -239,6 +239,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port (default 7447)")
 
 
+#: s: how long `caws goal` keeps looking for the planner (and follower) tokens before it says
+#: "no stack running" (right after `caws launch` reported ready they may reach a new session late)
+ALIVE_SETTLE_S = 5.0
+
+
 def _alive_now(session: Any, keys: Any, timeout: float = 2.0) -> set[str]:
     names = set()
     for reply in session.liveliness().get(keys.alive_all, timeout=timeout):
@@ -318,10 +323,18 @@ def run(args: argparse.Namespace) -> int:
                 session.declare_subscriber(keys.pose, on_pose)]
         live_sub = session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)
         try:
-            present = _alive_now(session, keys)
-            with lock:
-                alive |= present
-                why = missing_stack(set(alive), args.wait)
+            # a session that has just connected may hear of the tokens a moment late (the history of
+            # the subscriber, the router's answer): look again for a short while before giving up
+            settle_until = time.monotonic() + ALIVE_SETTLE_S
+            while True:
+                present = _alive_now(session, keys, timeout=1.0)
+                with lock:
+                    alive |= present
+                    why = missing_stack(set(alive), args.wait)
+                if why is None or time.monotonic() >= settle_until:
+                    break
+                wake.wait(0.2)
+                wake.clear()
             if why is not None:
                 _say(f"no stack running: {why}")
                 return EXIT_NO_STACK
