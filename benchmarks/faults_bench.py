@@ -28,7 +28,6 @@ import argparse
 import math
 import os
 import random
-import signal
 import socket
 import subprocess
 import sys
@@ -156,16 +155,7 @@ def bench_loss(state: Path) -> None:
 
 def bench_restart(state: Path) -> None:
     from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS
-    from sim.stack_probe import alive, poll
-
-    def restart(st) -> float:
-        old = st.node_pids()["vcu"]
-        os.kill(old, signal.SIGKILL)
-        t = time.monotonic()
-        poll(lambda: not alive(old), 10, "VCU gone")
-        new = poll(lambda: (p := st.node_pids().get("vcu")) is not None and p != old and p, 60, "restarted VCU")
-        st.known_pids.add(new)
-        return t
+    from sim.stack_probe import poll
 
     with _stack("bench_latch", state) as st:
         st.twist = (1.0, 0.0, 0.0)
@@ -173,7 +163,7 @@ def bench_restart(state: Path) -> None:
         st.publish_estop(True)
         poll(lambda: (st.status() or {}).get("mode") == "ESTOP", 20, "ESTOP")
         time.sleep(1.0)
-        t_kill = restart(st)
+        _new, t_kill = st.restart_vcu()
         poll(lambda: len(st.decoded("WHEEL_CMD_FL", t_kill + 0.1)) >= 150, 90, "3 s of frames")
         first = st.decoded("WHEEL_CMD_FL", t_kill + 0.1)[0][1]
         vmax = max(v for w in WHEELS for v, _ in _speeds(st, WHEEL_CMD[w], t_kill + 0.1))
@@ -183,7 +173,7 @@ def bench_restart(state: Path) -> None:
     with _stack("bench_crab", state) as st:
         st.twist = (1.0, 0.6, 0.25)
         time.sleep(4.0)
-        t_kill = restart(st)
+        _new, t_kill = st.restart_vcu()
         poll(lambda: all(st.decoded(WHEEL_CMD[w], t_kill + 0.1) for w in WHEELS), 90, "frames")
         errs = []
         for w in WHEELS:

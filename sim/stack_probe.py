@@ -79,6 +79,23 @@ def rss_bytes(pids: list[int]) -> int:
     return total
 
 
+def stop_process(proc: subprocess.Popen[Any], *, grace_s: float = 20.0, pids: list[int] | None = None) -> None:
+    """SIGTERM ``proc`` (a process we started), SIGKILL it after ``grace_s``, then SIGKILL ``pids``
+    (its children known before, e.g. planner workers) in case they outlived it. Never raises."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    for pid in pids or ():
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 def poll(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.05) -> Any:
     """The first truthy ``cond()`` within ``timeout`` s, else AssertionError naming ``what``."""
     deadline = time.monotonic() + timeout
@@ -186,6 +203,18 @@ class LaunchedStack:
         from bridge.launch import find_launched_nodes
 
         return {name: pid for pid, name in find_launched_nodes(self.robot, self.port)}
+
+    def restart_vcu(self) -> tuple[int, float]:
+        """kill -9 the VCU and wait for the launcher's replacement (``--restart on-failure``).
+
+        Returns (the new pid, the time of the kill on the monotonic clock)."""
+        old = self.node_pids()["vcu"]
+        os.kill(old, signal.SIGKILL)
+        t_kill = time.monotonic()
+        poll(lambda: not alive(old), 10, "the killed VCU gone")
+        new = poll(lambda: (p := self.node_pids().get("vcu")) is not None and p != old and p, 60, "a restarted VCU")
+        self.known_pids.add(new)
+        return new, t_kill
 
     def status(self) -> dict[str, Any] | None:
         with self._lock:

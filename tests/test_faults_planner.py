@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -31,6 +30,7 @@ from planner.cache import BoundedLru, map_memo
 from planner.service import Job, PlanRequest, RequestRejected, Scheduler, ServiceLimits, parse_plan_request
 from sim.stack_probe import descendants as _children
 from sim.stack_probe import rss_bytes as _rss
+from sim.stack_probe import stop_process
 
 pytestmark = pytest.mark.faults
 
@@ -191,18 +191,7 @@ def planner(request: pytest.FixtureRequest) -> Iterator[Any]:
     finally:
         for proc, kids in started:
             kids += [k for k in _children(proc.pid) if k not in kids]
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=10)
-            for pid in kids:  # workers: gone with their service; make sure, by PID
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
+            stop_process(proc, pids=kids)  # then workers: gone with their service; make sure, by PID
         for ctx in reversed(contexts):
             ctx.close()
 

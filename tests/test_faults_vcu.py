@@ -9,8 +9,6 @@ each is a promise of the README's safety section.
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +19,7 @@ import pytest
 
 from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS
 from bridge.pytest_plugin import free_loopback_port
-from sim.stack_probe import LaunchedStack, alive, poll
+from sim.stack_probe import LaunchedStack, poll
 
 pytestmark = [pytest.mark.faults, pytest.mark.integration]
 
@@ -29,17 +27,6 @@ pytestmark = [pytest.mark.faults, pytest.mark.integration]
 def _mode(st: LaunchedStack) -> str | None:
     s = st.status()
     return None if s is None else s["mode"]
-
-
-def _restart_vcu(st: LaunchedStack) -> tuple[int, float]:
-    """kill -9 the VCU; wait for the launcher's replacement. Returns (new pid, kill time)."""
-    old = st.node_pids()["vcu"]
-    os.kill(old, signal.SIGKILL)
-    t_kill = time.monotonic()
-    poll(lambda: not alive(old), 10, "the killed VCU gone")
-    new = poll(lambda: (p := st.node_pids().get("vcu")) is not None and p != old and p, 60, "a restarted VCU")
-    st.known_pids.add(new)
-    return new, t_kill
 
 
 def _speeds_since(st: LaunchedStack, t0: float) -> list[float]:
@@ -55,7 +42,7 @@ def test_a_latched_estop_survives_a_vcu_kill_restart_and_a_relaunch(tmp_path: Pa
         st.publish_estop(True)
         poll(lambda: _mode(st) == "ESTOP", 20, "mode ESTOP")
         poll(lambda: (got := _speeds_since(st, time.monotonic() - 0.3)) and max(got) == 0.0, 20, "stopped")
-        _new, t_kill = _restart_vcu(st)
+        _new, t_kill = st.restart_vcu()
         # the replacement's frames: 3 s of them, every speed zero, while fresh twists keep coming
         poll(lambda: len(st.decoded("WHEEL_CMD_FL", t_kill + 0.1)) >= 100, 90, "frames of the restarted VCU")
         speeds = _speeds_since(st, t_kill + 0.1)
@@ -89,7 +76,7 @@ def test_a_restarted_vcu_starts_from_the_measured_angles_mid_crab(tmp_path: Path
 
         poll(settled, 60, "wheels settled in the crab")
         before = {w: float(st.decoded(WHEEL_FB[w])[-1][0]["STEER_ANGLE"]) for w in WHEELS}
-        _new, t_kill = _restart_vcu(st)
+        _new, t_kill = st.restart_vcu()
         poll(lambda: all(st.decoded(WHEEL_CMD[w], t_kill + 0.1) for w in WHEELS), 90, "restarted VCU frames")
         poll(lambda: len(st.decoded("WHEEL_CMD_FL", t_kill + 0.1)) >= 100, 60, "2 s of frames")
         for w in WHEELS:

@@ -38,6 +38,7 @@ from bridge.tools.goal import (
 from bridge.vehicle import load_vehicle
 from sim.stack_probe import descendants as _children
 from sim.stack_probe import poll as _poll
+from sim.stack_probe import stop_process
 
 GOAL = (44.0, 30.0, 1.57)
 CARRIER = load_vehicle("baggage_carrier")  # footprint box 3.62 m × 2.20 m about the centre
@@ -243,18 +244,7 @@ def planners(router_port: int) -> Iterator[Callable[..., subprocess.Popen[str]]]
     finally:
         for proc, kids in started:
             kids += _children(proc.pid)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=10)
-            for pid in kids:  # its worker, by PID, in case it outlived the service
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
+            stop_process(proc, pids=kids)  # then its worker, by PID, in case it outlived the service
 
 
 @pytest.mark.integration
