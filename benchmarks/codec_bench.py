@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 
-from bridge.can_codec import WHEEL_FB, WHEELS, CanCodec, FrameReceiver
+from bridge.can.codec import WHEEL_FB, WHEELS, CanCodec, FrameReceiver
 
 FB = {"STEER_ANGLE": 12.34, "WHEEL_SPEED": -1.234, "FAULT": 0}
 

@@ -41,7 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 FLOOD_SRC = r"""
 import sys, time, can
-from bridge.canbus import open_bus
+from bridge.can.bus import open_bus
 bus = open_bus("zenoh:vcan0", robot=sys.argv[1], zenoh_port=int(sys.argv[2]), close_timeout=0)
 rate, until = float(sys.argv[3]), time.monotonic() + float(sys.argv[4])
 msg = can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False)
@@ -91,7 +91,7 @@ def calibrate() -> str:
 def bench_fuzz(n: int = 30_000) -> None:
     import logging
 
-    from bridge.vehicle import load_vehicle
+    from bridge.model.vehicle import load_vehicle
     from sim.bus_check import LimitChecker
     from vcu.core import CommandInput, FeedbackInput, TwistCommand, VcuConfig, VcuCore
 
@@ -154,7 +154,7 @@ def bench_loss(state: Path) -> None:
 
 
 def bench_restart(state: Path) -> None:
-    from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS
+    from bridge.can.codec import WHEEL_CMD, WHEEL_FB, WHEELS
     from sim.stack_probe import poll
 
     with _stack("bench_latch", state) as st:
@@ -186,8 +186,8 @@ def bench_restart(state: Path) -> None:
 
 def _spoof_once(state: Path, k: int) -> float:
     """Seconds from the first synchronised spoofed WHEEL_CMD_FL to VCU_STATUS FAULT_FOREIGN_CMD."""
-    from bridge.can_codec import WHEEL_CMD
-    from bridge.canbus import open_bus
+    from bridge.can.bus import open_bus
+    from bridge.can.codec import WHEEL_CMD
     from sim.stack_probe import poll
 
     with _stack(f"bench_spoof{k}", state) as st:

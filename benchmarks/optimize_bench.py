@@ -6,7 +6,7 @@ would stop to re-steer — of 20 to 150 knots, optionally with obstacle boxes pl
 the path's swept footprint. Every result must pass the verifier (the optimizer guarantees it or
 raises), so "converged" means "returned a verified trajectory".
 
-Car park (``--carpark``): the paper's 10 × 10 start/goal pairs (``bridge.maps.parking_lot_pairs``),
+Car park (``--carpark``): the paper's 10 × 10 start/goal pairs (``bridge.model.maps.parking_lot_pairs``),
 searched with ``planner.search`` for the method's vehicle variant (``planner.methods``) and optimized
 with the map's distance field as obstacles.
 
@@ -42,11 +42,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bridge.errors import PlannerError, StackError  # noqa: E402
-from bridge.kinematics import twist_feasible, wheel_velocity  # noqa: E402
-from bridge.vehicle import Vehicle, load_vehicle  # noqa: E402
+from bridge.model.kinematics import twist_feasible, wheel_velocity  # noqa: E402
+from bridge.model.trajectory import Trajectory  # noqa: E402
+from bridge.model.vehicle import Vehicle, load_vehicle  # noqa: E402
 from planner import ocp  # noqa: E402
 from planner.optimizer import OptimizerParams, optimize_detailed  # noqa: E402
-from planner.path import Trajectory  # noqa: E402
 from tests.test_optimizer import edt_field, search_like  # noqa: E402
 
 METHODS = {"c-aws": "baggage_carrier", "omni": "omni", "s-aws": "s_aws"}
@@ -194,7 +194,7 @@ def _obstacles_near(ref: Trajectory, vehicle: Vehicle, rng: np.random.Generator)
 def carpark_cases(method: str) -> list[Case]:
     """The paper's 100 start/goal pairs in the car park, searched by ``planner.search`` with the
     method's vehicle variant (as ``planner.methods.plan`` does), obstacles from the map's field."""
-    from bridge.maps import load_parking_lot, parking_lot_pairs
+    from bridge.model.maps import load_parking_lot, parking_lot_pairs
     from planner.methods import vehicle_for_method
     from planner.search import search
 

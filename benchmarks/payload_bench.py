@@ -39,10 +39,10 @@ def _stats(times: list[float]) -> str:
 
 
 def run(seconds: float) -> dict[str, list[float]]:
-    from bridge.can_codec import CanCodec
-    from bridge.canbus import open_bus
-    from bridge.topics import Keys
-    from bridge.zenoh_session import open_session
+    from bridge.can.bus import open_bus
+    from bridge.can.codec import CanCodec
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys
 
     port = _free_port()
     env = dict(os.environ)

@@ -35,9 +35,9 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from bridge.maps import parking_lot_pairs  # noqa: E402
-from bridge.messages import Outbox  # noqa: E402
-from bridge.topics import Keys  # noqa: E402
+from bridge.model.maps import parking_lot_pairs  # noqa: E402
+from bridge.model.messages import Outbox  # noqa: E402
+from bridge.net.topics import Keys  # noqa: E402
 
 KEYS = Keys("robot0")
 QUERY_TIMEOUT_S = 10.0  #: zenoh's default query timeout
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print(calibrate(), flush=True)
 
-    from bridge.zenoh_session import PORT_ENV, host_router, open_session
+    from bridge.net.session import PORT_ENV, host_router, open_session
 
     port = free_port()
     os.environ[PORT_ENV] = str(port)

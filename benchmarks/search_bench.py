@@ -37,11 +37,11 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from bridge.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
-from bridge.vehicle import Vehicle, load_vehicle
+from bridge.model.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.errors import SearchFailed
 from planner.methods import METHODS, vehicle_for_method
-from planner.path import Trajectory
 from planner.search import SearchParams, search
 
 log = logging.getLogger("search_bench")

@@ -103,10 +103,10 @@ class Frames:
 
 
 def run_mode(router: Any, port: int, event_frames: bool, samples: int, realtime: bool = False) -> dict[str, Any]:
-    from bridge.can_codec import CanCodec
-    from bridge.canbus import open_bus
-    from bridge.messages import Outbox
-    from bridge.topics import Keys
+    from bridge.can.bus import open_bus
+    from bridge.can.codec import CanCodec
+    from bridge.model.messages import Outbox
+    from bridge.net.topics import Keys
 
     keys = Keys(ROBOT)
     codec = CanCodec()
@@ -216,7 +216,7 @@ def host_wakeup_lateness() -> list[float]:
 
 def core_step_times() -> tuple[float, float]:
     """Median µs per lockstep step: steady twist, and random twists every step."""
-    from bridge.vehicle import load_vehicle
+    from bridge.model.vehicle import load_vehicle
     from vcu.core import CommandInput, TwistCommand, VcuCore
 
     def run(twist_of: Any, n: int = 3000) -> float:
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="also run each mode with the VCU's --realtime (SCHED_FIFO), if permitted")
     args = parser.parse_args(argv)
 
-    from bridge.zenoh_session import host_router
+    from bridge.net.session import host_router
 
     steady, rand = core_step_times()
     print(f"core step (lockstep, no I/O): median {steady:.0f} µs steady twist, {rand:.0f} µs random twists")

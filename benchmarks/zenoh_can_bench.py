@@ -36,8 +36,8 @@ if str(ROOT) not in sys.path:  # runnable from a checkout without installing
 
 import can  # noqa: E402
 
-from bridge.zenoh_can import ZenohCanBus, decode_frame  # noqa: E402
-from bridge.zenoh_session import PORT_ENV, host_router, open_session  # noqa: E402
+from bridge.can.zenoh_bus import ZenohCanBus, decode_frame  # noqa: E402
+from bridge.net.session import PORT_ENV, host_router, open_session  # noqa: E402
 
 CHANNEL = "bench0"
 FRAME_ID = 0x123
@@ -88,7 +88,7 @@ def _receive_fifo(args: argparse.Namespace) -> dict[str, Any]:
     """Same measurement with a raw zenoh FifoChannel subscriber (for comparing handler types)."""
     import zenoh
 
-    from bridge.topics import Keys, resolve_robot
+    from bridge.net.topics import Keys, resolve_robot
 
     arrivals: list[tuple[float, float, int]] = []
     errors = 0

@@ -2,6 +2,6 @@
 
 import sys
 
-from bridge.mirror import main
+from bridge.net.mirror import main
 
 sys.exit(main())

@@ -62,7 +62,7 @@ class Stack:
 
     def bus(self, **kwargs: Any) -> Any:
         """Open a python-can bus on the stack's CAN channel (closed at teardown)."""
-        from bridge.canbus import open_bus
+        from bridge.can.bus import open_bus
 
         if self.can.startswith("zenoh:"):
             kwargs.setdefault("zenoh_port", self.port)
@@ -74,14 +74,14 @@ class Stack:
     @property
     def codec(self) -> Any:
         if self._codec is None:
-            from bridge.can_codec import CanCodec
+            from bridge.can.codec import CanCodec
 
             self._codec = CanCodec()
         return self._codec
 
     def publish(self, key: str, schema: str, **fields: Any) -> None:
         """Publish one JSON message (seq and stamp filled in)."""
-        from bridge.messages import Outbox
+        from bridge.model.messages import Outbox
 
         box = self._outboxes.setdefault(key, Outbox(schema))
         self.session.put(key, box.make(**fields))
@@ -147,7 +147,7 @@ def caws_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
 
     ``CAWS_ZENOH_PORT`` is set for the test, so processes it starts join this router.
     """
-    from bridge.zenoh_session import PORT_ENV, host_router
+    from bridge.net.session import PORT_ENV, host_router
 
     port = free_loopback_port()
     monkeypatch.setenv(PORT_ENV, str(port))
@@ -165,9 +165,9 @@ def caws_stack(
     Starts a router and the nodes as real OS processes on the chosen bus and waits until every
     node has declared its liveliness token. Teardown stops all of them, even on failure.
     """
-    from bridge.estop_latch import STATE_DIR_ENV
-    from bridge.launch import NODES, LaunchConfig, Launcher
-    from bridge.zenoh_session import PORT_ENV
+    from bridge.net.session import PORT_ENV
+    from bridge.shell.estop_latch import STATE_DIR_ENV
+    from bridge.shell.launch import NODES, LaunchConfig, Launcher
 
     stacks: list[Stack] = []
 
@@ -184,7 +184,7 @@ def caws_stack(
         can = can or request.config.getoption("--caws-can")
         vehicle = vehicle or request.config.getoption("--caws-vehicle")
         if can.startswith("socketcan:"):
-            from bridge.canbus import socketcan_available
+            from bridge.can.bus import socketcan_available
 
             ok, reason = socketcan_available(can.split(":", 1)[1])
             if not ok:

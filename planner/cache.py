@@ -10,7 +10,7 @@ objects (CasADi solvers) are sized by a measured model supplied by their owner (
 :func:`planner.ocp.nlp_bytes`). A process-level guard (the service's worker RSS limit) covers what
 the estimates miss.
 
-:func:`map_memo` bounds an :class:`~bridge.maps.OccupancyMap`'s own memo dict (distance fields,
+:func:`map_memo` bounds an :class:`~bridge.model.maps.OccupancyMap`'s own memo dict (distance fields,
 search contexts, heuristic graphs and the per-goal heuristic tables of :mod:`planner.heuristics` and
 :mod:`planner.search`), so every user of a map — service, CLI, benchmark — gets the bound.
 """

@@ -4,7 +4,7 @@ The test is conservative and rigorous (it never passes a pose that touches an oc
 
 * the footprint is tiled with squares of side ≤ ``sample_spacing``; the disc around each tile's
   centre with the tile's half-diagonal covers it, so the footprint is free when every sample point's
-  clearance (a lower bound, :meth:`bridge.maps.DistanceField.clearance`) exceeds its radius;
+  clearance (a lower bound, :meth:`bridge.model.maps.DistanceField.clearance`) exceeds its radius;
 * two pre-checks decide most poses with one look-up at the footprint's centre: free when the centre's
   clearance exceeds the circumscribed radius, colliding when an *upper* bound of it is below the
   inscribed radius (Nav2 Smac's inscribed/circumscribed idea); a middle tier of a few large tiles
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.maps import DistanceField
-from planner.primitives import compose, se2_exp
+from bridge.model.maps import DistanceField
+from bridge.model.se2 import compose, se2_exp
 
 
 @dataclass(frozen=True, eq=False)

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bridge.errors import PlannerError
-from bridge.vehicle import Vehicle
+from bridge.model.vehicle import Vehicle
 
 if TYPE_CHECKING:
     from planner.optimizer import OptimizerParams, _Problem

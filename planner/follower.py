@@ -25,10 +25,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from bridge.errors import ConfigError
-from bridge.kinematics import direction_twist, wheel_states, wrap_angle
-from bridge.vehicle import Vehicle, load_vehicle
+from bridge.model.kinematics import direction_twist, wheel_states
+from bridge.model.se2 import wrap_angle
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.mpc import Mpc, MpcParams, world_to_body
-from planner.path import Trajectory
 
 log = logging.getLogger("planner.follower")
 HELP = "run the 10 Hz MPC trajectory follower (zenoh node)"
@@ -357,7 +358,7 @@ def _rest_spans(traj: Trajectory) -> list[tuple[float, float, int]]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.node import add_common_arguments
+    from bridge.shell.node import add_common_arguments
 
     add_common_arguments(parser, can=False)
     parser.add_argument("--rate", type=float, default=10.0, help="control rate in Hz (default 10)")
@@ -366,9 +367,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from bridge.messages import Inbox, Outbox
-    from bridge.node import apply_common, declare_alive, run_periodic, setup_node_logging, stop_event
-    from bridge.zenoh_session import open_session
+    from bridge.model.messages import Inbox, Outbox
+    from bridge.net.session import open_session
+    from bridge.shell.node import apply_common, declare_alive, run_periodic, setup_node_logging, stop_event
 
     setup_node_logging("follower", args.verbose)
     keys = apply_common(args)
@@ -456,7 +457,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m planner.follower``."""
-    from bridge.node import node_main
+    from bridge.shell.node import node_main
 
     return node_main("planner.follower", HELP, add_arguments, run, argv)
 

@@ -41,9 +41,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.kinematics import wrap_angle
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
+from bridge.model.maps import OccupancyMap
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import Vehicle
 from planner.cache import map_memo
 
 _OCTILE_INV = 1.0 / math.sqrt(4.0 - 2.0 * math.sqrt(2.0))

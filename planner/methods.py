@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from bridge.errors import ConfigError
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
-from planner.path import Timing, Trajectory
+from bridge.model.maps import OccupancyMap
+from bridge.model.trajectory import Timing, Trajectory
+from bridge.model.vehicle import Vehicle
 from planner.search import SearchParams, SearchResult, search
 
 if TYPE_CHECKING:

@@ -3,8 +3,8 @@
 Model (the optimizer's, paper eqs. 1–7): world-frame state ``s = [x, y, θ, ẋ, ẏ, θ̇]`` driven by
 accelerations ``u = [ẍ, ÿ, θ̈]`` held constant over each interval (a double integrator, which the
 zero-order-hold discretisation below integrates exactly). Wheel contact velocities come from the
-body-frame twist through :func:`bridge.kinematics.wheel_velocity`; the steering limit is the
-paper's cross-product constraint :func:`bridge.kinematics.limit_product` ≤ 0; wheel speed,
+body-frame twist through :func:`bridge.model.kinematics.wheel_velocity`; the steering limit is the
+paper's cross-product constraint :func:`bridge.model.kinematics.limit_product` ≤ 0; wheel speed,
 wheel contact acceleration (eq. 7, with the centripetal term), yaw rate and yaw acceleration are
 bounded; and the steering rate is bounded against the wheels' *actual* state: at knot k each
 wheel's rolling line lies within ``ω·(t_k − lead)`` of the angle it was last commanded to (a
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from bridge.kinematics import limit_product, wheel_velocity
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import limit_product, wheel_velocity
+from bridge.model.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The C-AWS trajectory NLP (the paper's "Trajectory Optimization" section) in CasADi.
 
 This module builds and runs the nonlinear program; preparing its data from a search path and
-turning the solution into a :class:`~planner.path.Trajectory` is :mod:`planner.optimizer`.
+turning the solution into a :class:`~bridge.model.trajectory.Trajectory` is :mod:`planner.optimizer`.
 
 Formulation (H intervals, knots 0..H; world frame, SI units)
 --------------------------------------------------------------
@@ -19,7 +19,7 @@ ends at rest — a wheel's heading can swing there while the body comes to a sto
 Rows that would merely repeat the next knot's (limits at the end) use the late sample instead:
 duplicated rows make the constraint Jacobian rank deficient.
 
-*Wheels* use the body-frame contact velocity of :func:`bridge.kinematics.wheel_velocity` on
+*Wheels* use the body-frame contact velocity of :func:`bridge.model.kinematics.wheel_velocity` on
 ``R(−θ)·(ẋ, ẏ), θ̇`` — the one vehicle model shared with the VCU and the verifier. Three kinds:
 
 - limited (range < π): paper G_δlim, ``limit_product(h, lo, hi)/sin(hi − lo) + δ·|h|² ≤ 0`` at the
@@ -101,8 +101,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bridge.kinematics import limit_product, wheel_velocity
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import limit_product, wheel_velocity
+from bridge.model.vehicle import Vehicle
 from planner.cache import MB, BoundedLru, release_memory
 
 log = logging.getLogger(__name__)

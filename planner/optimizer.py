@@ -3,7 +3,7 @@
 ``optimize(reference, vehicle, ...)`` reads the search path (piecewise-constant twists, direction
 flags D_w, phases M), builds or reuses the NLP of :mod:`planner.ocp`, warm-starts it from the path,
 solves it, checks the result with the independent :mod:`planner.verify` and returns a
-:class:`~planner.path.Trajectory`. It never returns a trajectory that fails verification: it
+:class:`~bridge.model.trajectory.Trajectory`. It never returns a trajectory that fails verification: it
 re-solves (larger margins, exact horizon, then the fallback solver) and otherwise raises
 :class:`~bridge.errors.SolverError` with every attempt's reason.
 
@@ -37,7 +37,7 @@ that starting and stopping respect half the wheel acceleration limit (the search
 to rest in one step); controls by finite differences; dt from that profile.
 
 Output knots hold the optimized pose, the body twist, per-wheel steer/speed from
-:func:`bridge.kinematics.wheel_states` chained knot to knot (at knots at rest the commanded angle is
+:func:`bridge.model.kinematics.wheel_states` chained knot to knot (at knots at rest the commanded angle is
 the heading of the adjacent motion, so a follower pre-steers), D_w and the phase.
 ``Trajectory.timing``: ``search_s`` copied from the reference, ``optimize_s`` the whole call
 (build + solve + verify), ``headless_s`` the solver calls alone.
@@ -55,11 +55,11 @@ from typing import Any
 import numpy as np
 
 from bridge.errors import PlannerError, SolverError
-from bridge.kinematics import wheel_states, wheel_velocity
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import wheel_states, wheel_velocity
+from bridge.model.trajectory import Timing, Trajectory
+from bridge.model.vehicle import Vehicle
 from planner import ocp as _ocp
 from planner.ocp import NX, P_BOX, P_FIXED, P_KE, P_KS, P_LAM, P_REF, P_RESUME, P_Z, ModelOptions, SolverOptions
-from planner.path import Timing, Trajectory
 from planner.verify import VerifyParams, VerifyReport, verify
 
 log = logging.getLogger(__name__)
@@ -226,7 +226,7 @@ def optimize_detailed(
     """Optimize ``reference`` for ``vehicle`` and verify the result.
 
     :param reference: the search path (knot 0 = start, last knot = goal at rest, piecewise-constant
-        twists, direction flags and phases; see :mod:`planner.path`).
+        twists, direction flags and phases; see :mod:`bridge.model.trajectory`).
     :param vehicle: the vehicle to plan for (it need not be the one the path was searched with).
     :param start_state: the measured state (hard): a :class:`StartState`, or a sequence
         ``(x, y, yaw[, vx, vy, wz])`` with a *body-frame* twist. None: at rest at the reference's

@@ -25,13 +25,13 @@ EXIT_NOT_FOUND = 3
 
 
 def parse_pose(text: str, role: str = "pose") -> tuple[float, float, float]:
-    """``"X,Y,YAW"`` → three finite floats (:func:`bridge.poses.parse_pose`, the one parser of
+    """``"X,Y,YAW"`` → three finite floats (:func:`bridge.model.poses.parse_pose`, the one parser of
     every command), as the planner's own error so ``--json`` carries the ``invalid_pose`` code.
 
     :raises planner.errors.InvalidPose: malformed or not finite.
     """
     from bridge.errors import ConfigError
-    from bridge.poses import parse_pose as parse
+    from bridge.model.poses import parse_pose as parse
     from planner.errors import InvalidPose
 
     try:
@@ -96,7 +96,7 @@ def _write_json(path: str | None, doc: dict[str, Any]) -> None:
 
 def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> int:
     from bridge.errors import ConfigError
-    from planner.path import error_document
+    from bridge.model.trajectory import error_document
 
     print(f"caws plan: error: {message}", file=sys.stderr)
     try:
@@ -111,8 +111,8 @@ def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> 
 
 def run(args: argparse.Namespace) -> int:
     from bridge.errors import ConfigError, MapError, SolverError
-    from bridge.maps import load_map, parking_lot_map_path
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map, parking_lot_map_path
+    from bridge.model.vehicle import load_vehicle
     from planner.errors import PoseError, SearchFailed, error_code
     from planner.methods import plan_detailed
     from planner.search import SearchParams

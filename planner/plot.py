@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
-from planner.path import Trajectory
+from bridge.model.maps import OccupancyMap
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle
 from planner.primitives import icm_feasible
 
 

@@ -62,7 +62,7 @@ Goal: reached only through an analytic connection (single ICM arc, rotate-transl
 Budgets: ``max_iterations`` expansions, ``max_time_s`` wall time and a ``should_cancel`` callable,
     checked every ``check_every`` expansions; each raises its own error, never a partial path.
 
-Output (a :class:`planner.path.Trajectory`), knot by knot — see :func:`assemble` for the details:
+Output (a :class:`bridge.model.trajectory.Trajectory`), knot by knot — see :func:`assemble` for the details:
     knot k holds the pose, the twist driven from knot k to k+1 (so ``pose[k+1] = pose[k] ∘
     exp(twist[k]·dt[k])`` exactly), the wheels' steering angles and signed speeds for it, their
     D_w flags and the phase M. A phase change is emitted as **two knots at the same pose**: the
@@ -85,9 +85,10 @@ from typing import Any
 import numpy as np
 
 from bridge.errors import ConfigError
-from bridge.kinematics import wrap_angle
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
+from bridge.model.maps import OccupancyMap
+from bridge.model.se2 import compose, relative, se2_exp, wrap_angle
+from bridge.model.trajectory import Timing, Trajectory
+from bridge.model.vehicle import Vehicle
 from planner.collision import FootprintChecker
 from planner.errors import (
     GoalOccupied,
@@ -100,21 +101,17 @@ from planner.errors import (
     format_pose,
 )
 from planner.heuristics import ObstacleHeuristic, make_heuristic
-from planner.path import Timing, Trajectory
 from planner.primitives import (
     Connection,
     ManoeuvreSet,
     PrimitiveTable,
     build_table,
-    compose,
     connections,
     ends_at,
     estimate_time,
     min_duration,
     min_duration_t,
     min_turn_radius,
-    relative,
-    se2_exp,
 )
 
 log = logging.getLogger(__name__)

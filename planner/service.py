@@ -1,6 +1,6 @@
 """The planner service: plans on request over zenoh, with deadlines, a bounded queue and worker processes.
 
-Interface (keys from :class:`bridge.topics.Keys`, payloads from :mod:`bridge.messages`):
+Interface (keys from :class:`bridge.net.topics.Keys`, payloads from :mod:`bridge.model.messages`):
 
 * queryable ``caws/<robot>/planner/plan``: a ``caws.plan_request/1`` (start, goal, optional method,
   vehicle preset and ``deadline_s``) is answered with exactly one ``caws.trajectory/1`` document — the
@@ -44,8 +44,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bridge.errors import ConfigError, MessageError, StackError
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
+from bridge.model.maps import OccupancyMap
+from bridge.model.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -120,8 +120,8 @@ def parse_plan_request(payload: bytes | None, limits: ServiceLimits | None = Non
         large, not JSON, nested too deeply for the decoder, invalid fields, unknown vehicle preset,
         a ``deadline_s`` that is not a number in (0, max]).
     """
-    from bridge.messages import decode
-    from bridge.vehicle import preset_names
+    from bridge.model.messages import decode
+    from bridge.model.vehicle import preset_names
 
     lim = limits or ServiceLimits()
     if payload is None or len(payload) == 0:
@@ -239,7 +239,7 @@ class PlannerCore:
     counters: dict[str, int] = field(default_factory=lambda: {"requests": 0, "errors": 0, "goals": 0})
 
     def __post_init__(self) -> None:
-        from bridge.messages import Inbox
+        from bridge.model.messages import Inbox
         from planner.search import SearchParams, prepare
 
         self.params = self.params or SearchParams()
@@ -255,10 +255,10 @@ class PlannerCore:
         :param params: search parameters for this plan (e.g. a time budget cut to the deadline);
             None: the core's.
         """
-        from bridge.vehicle import load_vehicle, preset_names
+        from bridge.model.trajectory import error_document
+        from bridge.model.vehicle import load_vehicle, preset_names
         from planner.errors import error_code
         from planner.methods import plan
-        from planner.path import error_document
 
         try:
             veh = self.vehicle
@@ -282,7 +282,7 @@ class PlannerCore:
     def handle_request(self, payload: bytes | None,
                        should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
         """A ``caws.plan_request/1`` payload → a trajectory or error document (in-process, no deadline)."""
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         self.counters["requests"] += 1
         try:
@@ -304,7 +304,7 @@ class PlannerCore:
 
     def handle_goal(self, goal: dict[str, Any], should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
         """Plan from the latest pose to a validated goal message."""
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         self.counters["goals"] += 1
         if self.latest_pose is None:
@@ -317,7 +317,7 @@ class PlannerCore:
 
 
 def _encode(doc: dict[str, Any], seq: int) -> bytes:
-    from bridge.messages import encode
+    from bridge.model.messages import encode
 
     return encode("caws.trajectory/1", {**doc, "seq": seq, "stamp": time.time()})
 
@@ -326,7 +326,7 @@ class _Inputs:
     """The latest pose and goal decoding, without the planning core (the service plans in workers)."""
 
     def __init__(self) -> None:
-        from bridge.messages import Inbox
+        from bridge.model.messages import Inbox
 
         self.pose_inbox = Inbox("caws.pose/1", "state/pose")
         self.goal_inbox = Inbox("caws.goal/1", "goal")
@@ -393,7 +393,7 @@ class Service:
 
     def submit_query(self, payload: bytes | None, answer: Callable[[dict[str, Any]], None]) -> Job:
         """Decode and queue a query, or answer it at once (bad request, queue full)."""
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         now = time.monotonic()
         job = Job(next(self._ids), "query", now + self.limits.deadline_s, now, answer=answer)
@@ -471,7 +471,7 @@ class Service:
 
     def step(self, wait_s: float = 0.05) -> None:
         """One dispatcher round: expire, start, collect, police the running jobs."""
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         now = time.monotonic()
         with self._lock:
@@ -525,7 +525,7 @@ class Service:
                        budget)
 
     def _deadline_doc(self, job: Job, now: float, *, started: bool) -> dict[str, Any]:
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         total = job.deadline - job.received
         where = "while planning" if started else "while waiting for a worker"
@@ -536,7 +536,7 @@ class Service:
         """Collect worker messages (results, ready, failures); notice dead workers."""
         from multiprocessing.connection import wait
 
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
         from planner.workers import rss_bytes
 
         conns = {w.conn: w for w in self.workers}
@@ -593,7 +593,7 @@ class Service:
 
     def shutdown(self) -> None:
         """Answer everything pending or running with ``unavailable`` and stop the workers."""
-        from planner.path import error_document
+        from bridge.model.trajectory import error_document
 
         with self._lock:
             left = self.scheduler.drain()
@@ -607,8 +607,8 @@ class Service:
 
 def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) -> None:
     """Start the workers, declare the interface on a session and work until ``stop`` is set."""
-    from bridge.node import declare_alive
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
+    from bridge.shell.node import declare_alive
 
     with open_session() as session:
         publisher = session.declare_publisher(keys.trajectory)
@@ -632,7 +632,7 @@ def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) 
                 service.submit_query(payload, answer)
             except Exception:  # never leave a query without its one reply
                 log.exception("failed to take a query")
-                from planner.path import error_document
+                from bridge.model.trajectory import error_document
 
                 answer(error_document("internal_error", "the planner could not take this query"))
 
@@ -666,7 +666,7 @@ def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.node import add_common_arguments
+    from bridge.shell.node import add_common_arguments
     from planner.methods import DEFAULT_METHOD, METHODS
 
     d = ServiceLimits()
@@ -704,9 +704,9 @@ def _positive(value: float | None, flag: str) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging as _logging
 
-    from bridge.maps import load_map, parking_lot_map_path
-    from bridge.node import apply_common, stop_event
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map, parking_lot_map_path
+    from bridge.model.vehicle import load_vehicle
+    from bridge.shell.node import apply_common, stop_event
     from planner.workers import WorkerConfig
 
     keys = apply_common(args)
@@ -734,6 +734,6 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m planner``."""
-    from bridge.node import node_main
+    from bridge.shell.node import node_main
 
     return node_main("planner", HELP, add_arguments, run, argv)

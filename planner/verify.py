@@ -1,7 +1,7 @@
 """Independent post-check of an optimized trajectory against every vehicle constraint.
 
 The verifier is deliberately *not* the optimizer's formulation seen twice. It shares only the
-documented vehicle model (:func:`bridge.kinematics.wheel_velocity`: contact velocity of a rigid
+documented vehicle model (:func:`bridge.model.kinematics.wheel_velocity`: contact velocity of a rigid
 body) and re-derives everything else with different means:
 
 - the motion between knots is the one the trajectory itself implies — constant world-frame linear
@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from bridge.kinematics import wheel_velocity
-from bridge.vehicle import Vehicle
-from planner.path import Trajectory
+from bridge.model.kinematics import wheel_velocity
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle
 
 DistanceField = Callable[[np.ndarray], np.ndarray]
 

@@ -96,8 +96,8 @@ _T0 = time.monotonic()
 
 
 def _setup(config: WorkerConfig) -> tuple[Any, Any]:
-    from bridge.maps import load_map
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map
+    from bridge.model.vehicle import load_vehicle
     from planner import cache, ocp
     from planner.search import SearchParams
     from planner.service import PlannerCore

@@ -2,7 +2,7 @@
 
 import sys
 
-from bridge.node import node_main
+from bridge.shell.node import node_main
 from sim.command import add_arguments
 from sim.node import config_from_args
 from sim.node import run as run_sim

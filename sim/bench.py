@@ -66,7 +66,7 @@ class Trial:
 
 
 def carpark_trials() -> list[Trial]:
-    from bridge.maps import parking_lot_pairs
+    from bridge.model.maps import parking_lot_pairs
 
     return [
         Trial(f"s{i}-e{j}", tuple(map(float, s)), tuple(map(float, e)))  # type: ignore[arg-type]
@@ -104,8 +104,8 @@ _CACHE: dict[str, Any] = {}
 def _setup(map_path: str | None, vehicle_name: str | None) -> tuple[Any, Any]:
     key = f"{map_path}|{vehicle_name}"
     if key not in _CACHE:
-        from bridge.maps import load_map, parking_lot_map_path
-        from bridge.vehicle import load_vehicle
+        from bridge.model.maps import load_map, parking_lot_map_path
+        from bridge.model.vehicle import load_vehicle
 
         _CACHE[key] = (load_map(map_path or parking_lot_map_path()), load_vehicle(vehicle_name))
     return _CACHE[key]
@@ -463,8 +463,8 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from bridge.maps import load_map
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map
+    from bridge.model.vehicle import load_vehicle
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
@@ -484,7 +484,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         grid = load_map(args.map)
     if args.random:
-        from bridge.maps import parking_lot_map_path
+        from bridge.model.maps import parking_lot_map_path
 
         trials += random_trials(grid or load_map(parking_lot_map_path()), vehicle, args.random, args.seed)
     if args.only:

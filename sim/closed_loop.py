@@ -26,8 +26,8 @@ from typing import Any
 import can
 import numpy as np
 
-from bridge.can_codec import CanCodec
-from bridge.vehicle import Vehicle
+from bridge.can.codec import CanCodec
+from bridge.model.vehicle import Vehicle
 from sim.bus_check import LimitChecker
 from sim.metrics import RunRecord
 from sim.plant import SimCore, SimParams
@@ -96,7 +96,7 @@ def run_lockstep(
     vcu_config: Any = None,
     keep_frames: bool = False,
 ) -> ClosedLoopResult:
-    """Follow ``trajectory`` (a :class:`planner.path.Trajectory`) in lockstep; return the record.
+    """Follow ``trajectory`` (a :class:`bridge.model.trajectory.Trajectory`) in lockstep; return the record.
 
     :param start_pose: where the robot starts (default: the trajectory's first knot), at rest.
     :param grid: occupancy map (collisions are recorded).

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from bridge.node import add_common_arguments
+from bridge.shell.node import add_common_arguments
 
 HELP = "run the simulated wheel modules and rigid body on a CAN bus (WHEEL_CMD in, WHEEL_FB and pose out)"
 

@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def choose_bus(spec: str | None) -> tuple[str, str]:
     """(bus spec, why) — SocketCAN when vcan0 is up, else the zenoh virtual bus."""
-    from bridge.canbus import parse_bus_spec, socketcan_available
+    from bridge.can.bus import parse_bus_spec, socketcan_available
 
     if spec:
         parsed = parse_bus_spec(spec)
@@ -101,8 +101,8 @@ def validate(args: argparse.Namespace) -> tuple[Any, tuple[str, str], tuple[floa
     :raises ConfigError: with one line naming the argument and the fix (exit 2).
     """
     from bridge.errors import StackError
-    from bridge.maps import load_map, load_parking_lot, parking_lot_map_path
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map, load_parking_lot, parking_lot_map_path
+    from bridge.model.vehicle import load_vehicle
     from sim.closed_loop import core_module
 
     if not (math.isfinite(args.timeout) and args.timeout > 0):
@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from bridge.maps import load_parking_lot, parking_lot_map_path
+    from bridge.model.maps import load_parking_lot, parking_lot_map_path
     from sim.metrics import evaluate
     from sim.plots import plot_run
     from sim.realtime import run_realtime

@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from bridge.kinematics import wheel_velocity, wrap_angle
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import wheel_velocity
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import Vehicle
 
 #: Goal tolerances of a successful run (issue 6: within 0.1 m and 0.05 rad).
 GOAL_TOL_M = 0.1

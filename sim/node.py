@@ -4,7 +4,7 @@ Why a separate shell: the core is what the lockstep benchmark runs; this module 
 around it (DESIGN §2), so the process and the benchmark cannot drift apart. It
 
 * receives every frame of the bus on a :class:`can.Notifier` thread and queues it with its
-  ``time.monotonic()`` arrival time; the 100 Hz loop (:func:`bridge.node.run_periodic`) hands the
+  ``time.monotonic()`` arrival time; the 100 Hz loop (:func:`bridge.shell.node.run_periodic`) hands the
   queue to the core, steps it and sends the ``WHEEL_FB_*`` frames it produced (50 Hz);
 * publishes ``caws/<robot>/state/pose`` (``caws.pose/1``, 50 Hz) with the body twist, the largest
   lateral slip and, with ``--map``, the collision flag;
@@ -27,15 +27,15 @@ from typing import Any
 import can
 
 from bridge.errors import ConfigError
-from bridge.messages import Inbox, Outbox
-from bridge.node import apply_common, declare_alive, run_periodic, stop_event
-from bridge.topics import Keys
+from bridge.model.messages import Inbox, Outbox
+from bridge.net.topics import Keys
+from bridge.shell.node import apply_common, declare_alive, run_periodic, stop_event
 from sim.plant import PlantState, SimCore, SimParams
 
 log = logging.getLogger(__name__)
 
 NODE = "sim"
-#: Bound of the pose schema's max_lateral_slip (bridge.messages.MAX_SPEED).
+#: Bound of the pose schema's max_lateral_slip (bridge.model.messages.MAX_SPEED).
 _MAX_SLIP_FIELD = 100.0
 #: Seconds between summaries of rejected frames and send errors (never one log line per frame).
 _REPORT_EVERY_S = 5.0
@@ -178,16 +178,16 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
     :raises ConfigError: bad vehicle, map or bus spec, or no zenoh router (before anything runs).
     :raises BusError: the bus exists but cannot be opened.
     """
-    from bridge.canbus import open_bus
-    from bridge.sched import raise_priority
-    from bridge.vehicle import load_vehicle
-    from bridge.zenoh_session import open_session
+    from bridge.can.bus import open_bus
+    from bridge.model.vehicle import load_vehicle
+    from bridge.net.session import open_session
+    from bridge.shell.sched import raise_priority
 
     raise_priority()  # before any thread or session: they inherit it
     vehicle = load_vehicle(config.vehicle)
     grid = None
     if config.map:
-        from bridge.maps import load_map
+        from bridge.model.maps import load_map
 
         grid = load_map(config.map)
         log.info("collision reporting against %s (%d x %d cells of %.3f m)",

@@ -21,7 +21,7 @@ Three layers, each usable on its own:
     or with ``enable`` false, it holds its steering angle and brakes to standstill at the
     acceleration limit (DBC: "hold the steer angle and brake to standstill");
   - the **body twist** is the least-squares fit of the wheels' contact velocities
-    (:func:`bridge.kinematics.body_twist`); what the fit cannot explain is slip, reported per wheel
+    (:func:`bridge.model.kinematics.body_twist`); what the fit cannot explain is slip, reported per wheel
     as the lateral slip speed and its maximum;
   - the **pose** advances by the exact SE(2) exponential of the (step-averaged) body twist
     (:func:`integrate_se2`), not by an Euler step, so a constant twist lands exactly on its arc;
@@ -29,7 +29,7 @@ Three layers, each usable on its own:
     cells (:func:`footprint_collision`).
 
 * :class:`WheelCanAdapter` — the wheel modules' CAN side, also pure: checks received ``WHEEL_CMD_*``
-  frames (CRC, counter, DLC, range, via :class:`bridge.can_codec.FrameReceiver`; bad frames are
+  frames (CRC, counter, DLC, range, via :class:`bridge.can.codec.FrameReceiver`; bad frames are
   counted and ignored), turns them into :class:`WheelCommand` objects, and encodes ``WHEEL_FB_*``
   frames (measured angle and speed, ``FAULT``) from a :class:`PlantState`.
 
@@ -52,15 +52,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, CodecError, FrameReceiver
+from bridge.can.codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, CodecError, FrameReceiver
 from bridge.errors import ConfigError
-from bridge.kinematics import BodyEstimate, body_twist, wrap_angle
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import BodyEstimate, body_twist
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import Vehicle
 
 if TYPE_CHECKING:
     import can
 
-    from bridge.maps import OccupancyMap
+    from bridge.model.maps import OccupancyMap
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +232,7 @@ def footprint_collision(
     Exact polygon–square overlap (shapely) on the cells of the footprint's bounding box; the numpy
     pre-check makes the common case (no blocked cell nearby) cost one slice. Cells that merely touch
     the footprint along an edge or at a corner do not count: a box exactly between two cars is free.
-    The outside of the map counts as occupied, as in :class:`bridge.maps.DistanceField`.
+    The outside of the map counts as occupied, as in :class:`bridge.model.maps.DistanceField`.
 
     :param grid: the occupancy map (``occupied[row, col]``, row 0 = lowest y).
     :param footprint: (K, 2) m, body-frame polygon vertices.

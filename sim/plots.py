@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bridge.maps import OccupancyMap
-from bridge.vehicle import Vehicle
+from bridge.model.maps import OccupancyMap
+from bridge.model.vehicle import Vehicle
 
 #: Colours shared by every figure: the same meaning has the same colour everywhere.
 PLANNED = "tab:green"

@@ -21,12 +21,12 @@ from typing import IO, Any
 
 import numpy as np
 
-from bridge.can_codec import WHEEL_FB, CanCodec
-from bridge.candump_log import CandumpWriter
+from bridge.can.candump import CandumpWriter
+from bridge.can.codec import WHEEL_FB, CanCodec
 from bridge.errors import StackError
-from bridge.launch import NODES, LaunchConfig, Launcher
-from bridge.messages import Inbox, Outbox
-from bridge.vehicle import Vehicle
+from bridge.model.messages import Inbox, Outbox
+from bridge.model.vehicle import Vehicle
+from bridge.shell.launch import NODES, LaunchConfig, Launcher
 from sim.bus_check import LimitChecker
 from sim.closed_loop import violation_counts
 from sim.metrics import RunRecord
@@ -59,7 +59,7 @@ class _Recorder:
     """Collects pose, status and CAN traffic from zenoh/python-can threads (thread-safe).
 
     The candump log is stamped with this observer's receive clock, not the senders' stamps (which
-    interleave out of order across senders): see :mod:`bridge.candump_log` for why.
+    interleave out of order across senders): see :mod:`bridge.can.candump` for why.
     """
 
     def __init__(self, vehicle: Vehicle, checker: LimitChecker, log_file: IO[str] | None, channel: str) -> None:
@@ -165,8 +165,8 @@ def run_realtime(
     """
     if (trajectory is None) == (goal is None):
         raise ValueError("give exactly one of trajectory or goal")
-    from bridge.canbus import open_bus
-    from bridge.zenoh_session import resolve_port
+    from bridge.can.bus import open_bus
+    from bridge.net.session import resolve_port
 
     port = resolve_port(zenoh_port)
     state_dir = tempfile.TemporaryDirectory(prefix="caws-run-state-")
@@ -279,7 +279,7 @@ def _request_plan(session: Any, keys: Any, rec: _Recorder, goal: tuple[float, fl
 
 
 def _encode_trajectory(doc: dict[str, Any]) -> bytes:
-    from bridge.messages import encode
+    from bridge.model.messages import encode
 
     return encode("caws.trajectory/1", doc)
 

@@ -24,9 +24,9 @@ from typing import Any
 
 import can
 
-from bridge.can_codec import CanCodec
-from bridge.messages import Inbox, Outbox
-from bridge.topics import Keys
+from bridge.can.codec import CanCodec
+from bridge.model.messages import Inbox, Outbox
+from bridge.net.topics import Keys
 
 READY_S = 120.0
 
@@ -158,8 +158,8 @@ class LaunchedStack:
         poll(lambda: "caws launch: ready" in self.log or self.proc.poll() is not None, READY_S, "launch ready")
         assert "caws launch: ready" in self.log, self.log
         self.known_pids.update(self.node_pids().values())
-        from bridge.canbus import open_bus
-        from bridge.zenoh_session import open_session
+        from bridge.can.bus import open_bus
+        from bridge.net.session import open_session
 
         self.session = open_session(self.port)
         inbox = Inbox("caws.vcu_status/1", self.keys.vcu_status)
@@ -200,7 +200,7 @@ class LaunchedStack:
 
     def node_pids(self) -> dict[str, int]:
         """node module → pid of the launcher's live children."""
-        from bridge.launch import find_launched_nodes
+        from bridge.shell.launch import find_launched_nodes
 
         return {name: pid for pid, name in find_launched_nodes(self.robot, self.port)}
 

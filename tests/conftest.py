@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
-import socket
 from collections.abc import Iterator
 
 import pytest
+
+from tests.helpers.net import free_port
 
 
 @pytest.fixture(autouse=True)
@@ -16,20 +17,13 @@ def _own_state_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest
     monkeypatch.setenv("CAWS_STATE_DIR", str(tmp_path_factory.mktemp("state")))
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def router_port(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
     """Host a zenoh router on a fresh loopback port in this process; export it as CAWS_ZENOH_PORT.
 
     Child processes started by the test inherit the variable and so join this router.
     """
-    from bridge.zenoh_session import PORT_ENV, host_router
+    from bridge.net.session import PORT_ENV, host_router
 
     port = free_port()
     monkeypatch.setenv(PORT_ENV, str(port))

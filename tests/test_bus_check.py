@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 
-from bridge.can_codec import CanCodec
+from bridge.can.codec import CanCodec
 from sim.bus_check import LimitChecker
 
 

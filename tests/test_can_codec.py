@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.can_codec import (
+from bridge.can.codec import (
     ESTOP,
     EXPECTED_SIGNALS,
     VCU_STATUS,
@@ -40,7 +40,7 @@ from bridge.can_codec import (
     UnknownMessageError,
     UnknownSignalError,
 )
-from bridge.crc import CRC8_J1850_TABLE, crc8_j1850, frame_crc
+from bridge.can.crc import CRC8_J1850_TABLE, crc8_j1850, frame_crc
 from bridge.errors import CodecError, StackError
 from dbc import DBC_PATH, load_database
 

@@ -23,7 +23,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from cantools.logreader import Parser
 
-from bridge.canbus import (
+from bridge.can.bus import (
     DEFAULT_SPEC,
     BusSpec,
     BusUnavailableError,
@@ -31,11 +31,11 @@ from bridge.canbus import (
     parse_bus_spec,
     socketcan_available,
 )
-from bridge.candump_log import format_candump
-from bridge.dump import decode_lines
+from bridge.can.candump import format_candump
+from bridge.can.zenoh_bus import ZenohCanBus
 from bridge.errors import BusError, ConfigError
-from bridge.zenoh_can import ZenohCanBus
-from tests.conftest import free_port
+from bridge.tools.dump import decode_lines
+from tests.helpers.net import free_port
 
 SOCKETCAN_OK, SOCKETCAN_REASON = socketcan_available("vcan0")
 needs_no_socketcan = pytest.mark.skipif(

@@ -19,8 +19,8 @@ from pathlib import Path
 import can
 import pytest
 
-from bridge.candump_log import CandumpWriter, ReceiveClock
-from bridge.vehicle import load_vehicle
+from bridge.can.candump import CandumpWriter, ReceiveClock
+from bridge.model.vehicle import load_vehicle
 from sim.bus_check import LimitChecker
 from sim.realtime import _bus_pump, _Recorder
 
@@ -102,7 +102,7 @@ def kids() -> Iterator[list[subprocess.Popen[bytes]]]:
 def test_a_two_sender_recording_on_the_zenoh_bus_is_non_decreasing(
         router_port: int, tmp_path: Path, kids: list[subprocess.Popen[bytes]]) -> None:
     """As in the demo: the recorder's pump on the zenoh bus, two sender processes at once."""
-    from bridge.zenoh_can import ZenohCanBus
+    from bridge.can.zenoh_bus import ZenohCanBus
 
     n = 1500
     log_path = tmp_path / "candump.log"

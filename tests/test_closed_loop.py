@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bridge.vehicle import load_vehicle
+from bridge.model.vehicle import load_vehicle
 from sim.closed_loop import run_lockstep
 from sim.metrics import evaluate
 from tests.test_follower import crab_arc_trajectory

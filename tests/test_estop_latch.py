@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from bridge.errors import ConfigError
-from bridge.estop_latch import LatchStore, latch_path, read_latch
+from bridge.shell.estop_latch import LatchStore, latch_path, read_latch
 
 
 def test_missing_is_clear_malformed_or_unreadable_is_latched(tmp_path: Path) -> None:

@@ -128,10 +128,10 @@ class Rig:
     """Client session, zenoh CAN bus and VCU status of a launched stack."""
 
     def __init__(self, port: int) -> None:
-        from bridge.can_codec import CanCodec
-        from bridge.canbus import open_bus
-        from bridge.topics import Keys
-        from bridge.zenoh_session import open_session
+        from bridge.can.bus import open_bus
+        from bridge.can.codec import CanCodec
+        from bridge.net.session import open_session
+        from bridge.net.topics import Keys
 
         self.keys = Keys("robot0")
         self.codec = CanCodec()
@@ -194,7 +194,7 @@ def test_huge_and_deep_payloads_are_counted_and_frames_keep_coming(rig: Rig) -> 
 
 
 def test_replayed_stale_and_future_twists_do_not_drive(rig: Rig) -> None:
-    from bridge.messages import Outbox
+    from bridge.model.messages import Outbox
 
     def twist(stamp: float, seq: int, src: str = "feedfacefeedface") -> bytes:
         return json.dumps({"schema": "caws.body_twist/1", "seq": seq, "stamp": stamp, "src": src,

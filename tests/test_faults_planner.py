@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridge.maps import parking_lot_pairs
-from bridge.messages import Outbox, validate
-from bridge.topics import Keys
+from bridge.model.maps import parking_lot_pairs
+from bridge.model.messages import Outbox, validate
+from bridge.net.topics import Keys
 from planner.cache import BoundedLru, map_memo
 from planner.service import Job, PlanRequest, RequestRejected, Scheduler, ServiceLimits, parse_plan_request
 from sim.stack_probe import descendants as _children
@@ -119,7 +119,7 @@ def test_bounded_lru_evicts_least_recent_by_count_and_bytes() -> None:
 
 
 def test_map_memo_bounds_the_maps_own_cache() -> None:
-    from bridge.maps import load_map, parking_lot_map_path
+    from bridge.model.maps import load_map, parking_lot_map_path
 
     grid = load_map(parking_lot_map_path())
     grid.cache()["old"] = np.zeros(10)
@@ -158,7 +158,7 @@ class Planner:
 @pytest.fixture
 def planner(request: pytest.FixtureRequest) -> Iterator[Any]:
     """Factory: ``planner(*flags)`` starts ``python -m planner`` with flags on a fresh router."""
-    from bridge.zenoh_session import host_router, open_session
+    from bridge.net.session import host_router, open_session
     from tests.conftest import free_port
 
     started: list[tuple[subprocess.Popen[str], list[int]]] = []

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS
+from bridge.can.codec import WHEEL_CMD, WHEEL_FB, WHEELS
 from bridge.pytest_plugin import free_loopback_port
 from sim.stack_probe import LaunchedStack, poll
 
@@ -97,7 +97,7 @@ def test_a_synchronised_spoofer_on_a_wheel_id_stops_the_robot_within_1_s(tmp_pat
         st.wait_ready()
         st.twist = (1.0, 0.3, 0.1)
         poll(lambda: max(_speeds_since(st, time.monotonic() - 0.5), default=0) > 0.5, 60, "driving")
-        from bridge.canbus import open_bus
+        from bridge.can.bus import open_bus
 
         spoof_bus = open_bus("zenoh:vcan0", robot=robot, zenoh_port=port)
         stop = threading.Event()

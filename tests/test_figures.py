@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bridge.maps import load_parking_lot
-from bridge.vehicle import load_vehicle
+from bridge.model.maps import load_parking_lot
+from bridge.model.vehicle import load_vehicle
 from sim import plots
 from sim.bench import METHODS, Trial, icm_figure, paths_figure
 

@@ -9,11 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bridge.kinematics import wheel_states, wheel_velocity
-from bridge.vehicle import load_vehicle
+from bridge.model.kinematics import wheel_states, wheel_velocity
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import load_vehicle
 from planner.follower import FollowerCore, FollowerParams, PoseSample
 from planner.mpc import MpcParams, MpcSolution
-from planner.path import Trajectory
 
 V = load_vehicle("baggage_carrier")
 #: The follower's parameters in these tests: IPOPT's wall-time limit far beyond any solve, so a real

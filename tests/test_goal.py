@@ -1,5 +1,5 @@
 """``caws goal`` and what it needs: the goal watcher's outcomes (pure), the pose helpers of
-``bridge.poses`` against hand-computed geometry, the planner waiting for a first pose, and the
+``bridge.model.poses`` against hand-computed geometry, the planner waiting for a first pose, and the
 README's acceptance run — ``caws launch --can zenoh:vcan0`` then ``caws goal 44,30,1.57 --wait``
 exits 0 with the robot at the goal — with real processes."""
 
@@ -23,8 +23,9 @@ import numpy as np
 import pytest
 
 from bridge.errors import ConfigError
-from bridge.maps import PARKING_LOT_DIR, OccupancyMap, load_map, parking_lot_map_path
-from bridge.poses import check_pose, default_start, inspect_pose, parse_pose
+from bridge.model.maps import PARKING_LOT_DIR, OccupancyMap, load_map, parking_lot_map_path
+from bridge.model.poses import check_pose, default_start, inspect_pose, parse_pose
+from bridge.model.vehicle import load_vehicle
 from bridge.tools.goal import (
     EXIT_BAD_INPUT,
     EXIT_FOLLOW_FAILED,
@@ -35,7 +36,6 @@ from bridge.tools.goal import (
     GoalWatch,
     missing_stack,
 )
-from bridge.vehicle import load_vehicle
 from sim.stack_probe import descendants as _children
 from sim.stack_probe import poll as _poll
 from sim.stack_probe import stop_process
@@ -212,7 +212,7 @@ def test_goal_command_line_errors_and_no_stack() -> None:
     assert out.returncode == 2 and "not finite" in out.stderr and "Traceback" not in out.stderr
     out = _caws("goal", "-5,2,0", "--wait", port=port)
     assert out.returncode == EXIT_NO_STACK and "no stack running" in out.stderr and "router" in out.stderr
-    from bridge.zenoh_session import host_router
+    from bridge.net.session import host_router
 
     with host_router(port):  # a router, but nothing on it
         out = _caws("goal", "44,30,1.57", port=port)
@@ -251,9 +251,9 @@ def planners(router_port: int) -> Iterator[Callable[..., subprocess.Popen[str]]]
 def test_planner_waits_for_the_first_pose_and_says_no_pose_only_when_none_comes(planners: Any) -> None:
     """Robot ``early``: a goal before any pose, the pose 1 s later → a trajectory from that pose.
     Robot ``lost``: a goal and no pose at all → ``no_pose``, only once its 2 s pose wait is over."""
-    from bridge.messages import Outbox
-    from bridge.topics import Keys
-    from bridge.zenoh_session import open_session
+    from bridge.model.messages import Outbox
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys
 
     procs = {"early": planners("early"), "lost": planners("lost", "--pose-wait", "2")}
     keys = {name: Keys(name) for name in procs}
@@ -311,10 +311,10 @@ def _caws_exe() -> list[str]:
 
 @pytest.mark.integration
 def test_readme_launch_then_goal_wait_arrives(tmp_path: Path) -> None:
-    from bridge.launch import find_launched_nodes
-    from bridge.messages import Inbox
-    from bridge.topics import Keys
-    from bridge.zenoh_session import open_session
+    from bridge.model.messages import Inbox
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys
+    from bridge.shell.launch import find_launched_nodes
     from tests.conftest import free_port
 
     port = free_port()

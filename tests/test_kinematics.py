@@ -9,15 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.kinematics import (
-    body_twist,
-    limit_product,
-    twist_feasible,
-    wheel_states,
-    wheel_velocity,
-    wrap_angle,
-)
-from bridge.vehicle import load_vehicle
+from bridge.model.kinematics import body_twist, limit_product, twist_feasible, wheel_states, wheel_velocity
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import load_vehicle
 
 CARRIER = load_vehicle("baggage_carrier")
 OMNI = load_vehicle("omni")

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from bridge.errors import ConfigError, StackError
-from bridge.launch import NODES, LaunchConfig, Launcher, select_nodes
+from bridge.shell.launch import NODES, LaunchConfig, Launcher, select_nodes
 
 BRIDGE_ARGS = {"bridge": ["--channel", "mirror0"]}
 
@@ -134,7 +134,7 @@ def test_caws_launch_sigint_stops_everything(tmp_path: Path) -> None:
 
 
 def test_launch_refuses_missing_socketcan_with_the_fix() -> None:
-    from bridge.canbus import socketcan_available
+    from bridge.can.bus import socketcan_available
 
     if socketcan_available("vcan0")[0]:
         pytest.skip("vcan0 exists on this host")
@@ -150,7 +150,7 @@ def test_launch_refuses_missing_socketcan_with_the_fix() -> None:
 # -- nodes die with their launcher; a launch refuses while nodes of the robot live (issue 10) --
 
 def test_guard_launcher_refuses_when_the_parent_is_not_the_launcher() -> None:
-    from bridge.node import guard_launcher
+    from bridge.shell.node import guard_launcher
 
     env = {"CAWS_LAUNCHER_PID": str(os.getppid() + 999_999)}  # not our parent: the launcher is gone
     assert guard_launcher(env) is False
@@ -171,7 +171,7 @@ def test_a_node_whose_launcher_is_gone_does_not_start() -> None:
 
 
 def test_find_launched_nodes_sees_a_process_with_the_launchers_environment() -> None:
-    from bridge.launch import _refusal, find_launched_nodes
+    from bridge.shell.launch import _refusal, find_launched_nodes
     from tests.conftest import free_port
 
     port = free_port()
@@ -193,7 +193,7 @@ def test_find_launched_nodes_sees_a_process_with_the_launchers_environment() -> 
 @pytest.mark.integration
 def test_launched_node_stops_when_the_launcher_token_goes(caws_router: int) -> None:
     """The liveliness watch alone (the parent, this test, stays alive, so no parent-death signal)."""
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
 
     with open_session(caws_router) as session:
         token = session.liveliness().declare_token("caws/robot0/alive/launcher")
@@ -250,7 +250,7 @@ def _launch_cli(*args: str, port: int, timeout: float = 120) -> subprocess.Compl
 def test_launch_refuses_a_bad_start_pose_before_starting_anything() -> None:
     """Outside the map, on an obstacle, malformed, a negative x: one line, exit 2, and no router
     (the "router on" line comes first when anything starts)."""
-    from bridge.launch import find_launched_nodes
+    from bridge.shell.launch import find_launched_nodes
     from tests.conftest import free_port
 
     port = free_port()
@@ -288,8 +288,8 @@ def test_launch_start_puts_the_simulated_robot_there(tmp_path: Path) -> None:
     """``caws launch --only sim,vcu --start X,Y,YAW``: the sim's pose stream starts at that pose."""
     import json
 
-    from bridge.topics import Keys
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys
     from tests.conftest import free_port
 
     port = free_port()
@@ -310,7 +310,7 @@ def test_launch_start_puts_the_simulated_robot_there(tmp_path: Path) -> None:
         while "caws launch: ready" not in "".join(lines) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         assert "caws launch: ready" in "".join(lines), "".join(lines)
-        from bridge.launch import find_launched_nodes
+        from bridge.shell.launch import find_launched_nodes
 
         pids |= {pid for pid, _ in find_launched_nodes("robot0", port)}
         poses: list[dict] = []

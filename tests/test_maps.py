@@ -13,8 +13,8 @@ from shapely.affinity import rotate, translate
 from shapely.ops import unary_union
 
 from bridge.errors import MapError
-from bridge.maps import OccupancyMap, load_map, load_parking_lot, parking_lot_pairs, parse_map_yaml
-from bridge.vehicle import load_vehicle
+from bridge.model.maps import OccupancyMap, load_map, load_parking_lot, parking_lot_pairs, parse_map_yaml
+from bridge.model.vehicle import load_vehicle
 
 
 def _write(tmp: Path, pixels: np.ndarray, yaml: str, name: str = "m.png", mode: str | None = None) -> Path:

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 
 from bridge.errors import MessageError
-from bridge.messages import MAX_PUBLISHERS, POLICIES, SCHEMAS, Inbox, Outbox, Rejected, decode, encode
+from bridge.model.messages import MAX_PUBLISHERS, POLICIES, SCHEMAS, Inbox, Outbox, Rejected, decode, encode
 
 
 def _twist(**over: object) -> dict[str, object]:

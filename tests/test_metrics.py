@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from bridge.kinematics import wheel_states
-from bridge.vehicle import load_vehicle
+from bridge.model.kinematics import wheel_states
+from bridge.model.vehicle import load_vehicle
 from sim.metrics import RunRecord, evaluate, reference_at, slide_ratio_paper, summarize
 
 V = load_vehicle("baggage_carrier")

@@ -8,9 +8,9 @@ import time
 import can
 import pytest
 
-from bridge.can_codec import CanCodec
+from bridge.can.codec import CanCodec
 from bridge.errors import ConfigError
-from bridge.mirror import MirrorCore
+from bridge.net.mirror import MirrorCore
 
 CMD = {"STEER_ANGLE": 12.5, "WHEEL_SPEED": 1.25, "ENABLE": 1}
 
@@ -47,7 +47,7 @@ def test_mirror_process_forwards_decodes_and_guards_writes(caws_stack) -> None: 
         nodes=("bridge",), can="zenoh:vcan0",
         node_args={"bridge": ["--channel", "mirror0", "--decode", "--allow-write", "ESTOP"]},
     )
-    from bridge.canbus import open_bus
+    from bridge.can.bus import open_bus
 
     source = stack.bus()  # on vcan0 (the "real" bus here)
     mirror = open_bus("zenoh:mirror0", zenoh_port=stack.port)

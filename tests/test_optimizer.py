@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from bridge.errors import PlannerError, SolverError
-from bridge.kinematics import wheel_states
-from bridge.vehicle import Vehicle, load_vehicle
+from bridge.model.kinematics import wheel_states
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.optimizer import OptimizerParams
-from planner.path import Trajectory
 
 # --------------------------------------------------------------------------- helpers (shared)
 
@@ -35,7 +35,7 @@ def search_like(
     max_turn: float = 0.35,
 ) -> Trajectory:
     """A search-like path: chained constant body twists, split into steps of ≤ ``step`` m contact
-    travel and ≤ ``max_turn`` rad, with wheel states from :func:`bridge.kinematics.wheel_states`.
+    travel and ≤ ``max_turn`` rad, with wheel states from :func:`bridge.model.kinematics.wheel_states`.
 
     ``segments`` are ``(vx, vy, wz, duration)``; a zero twist is a dwell at a phase boundary (its
     knot keeps the old phase, the next knot starts the new one) — like the search's zero-twist

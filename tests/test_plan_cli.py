@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bridge.messages import validate
+from bridge.model.messages import validate
 
 CAWS = str(Path(sys.executable).with_name("caws"))
 START = "12.407198,5.285072,-0.010012"  # the paper's start 0 and end 4

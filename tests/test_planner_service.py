@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from bridge.messages import Outbox, validate
-from bridge.topics import Keys
+from bridge.model.messages import Outbox, validate
+from bridge.net.topics import Keys
 
 pytestmark = pytest.mark.integration
 
@@ -40,7 +40,7 @@ def _wait_alive(session, proc: subprocess.Popen, timeout: float = 60.0) -> None:
 
 
 def test_service_answers_queries_and_goals(router_port: int) -> None:
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
 
     env = {**os.environ, "CAWS_ROBOT": "robot0"}
     proc = subprocess.Popen([sys.executable, "-m", "planner"], env=env, stdout=subprocess.PIPE,

@@ -23,9 +23,9 @@ from typing import Any
 import can
 import pytest
 
-from bridge.messages import Outbox
+from bridge.model.messages import Outbox
+from bridge.net.topics import Keys
 from bridge.tools.record import CAN_FRAME_SCHEMA, KEY_SCHEMAS, McapRecorder, can_frame_doc, json_schema
-from bridge.topics import Keys
 from sim.stack_probe import LaunchedStack, poll
 from tests.conftest import free_port
 
@@ -87,7 +87,7 @@ def test_json_schemas_accept_real_messages_and_reject_out_of_range_ones() -> Non
     for schema, fields in samples.items():
         doc = json.loads(Outbox(schema).make(**fields))
         assert _conforms(doc, json_schema(schema)) == [], schema
-    # ranges and enums come from bridge.messages: a state the decoder refuses is refused here too
+    # ranges and enums come from bridge.model.messages: a state the decoder refuses is refused here too
     bad = json.loads(Outbox("caws.follower_status/1").make(state="idle", progress=0.0, tracking_error_m=0.0,
                                                             heading_error_rad=0.0))
     bad["state"], bad["progress"] = "flying", 1.5

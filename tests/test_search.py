@@ -17,8 +17,9 @@ from shapely import Polygon, box, intersects, prepare
 from shapely.affinity import rotate, translate
 from shapely.ops import unary_union
 
-from bridge.maps import OccupancyMap, load_parking_lot
-from bridge.vehicle import Vehicle, load_vehicle
+from bridge.model.maps import OccupancyMap, load_parking_lot
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
 from planner import methods
 from planner.errors import (
     GoalOccupied,
@@ -30,7 +31,6 @@ from planner.errors import (
     StartOccupied,
 )
 from planner.methods import vehicle_for_method
-from planner.path import Trajectory
 from planner.search import SearchParams, search
 
 # These tests are about the search: every method's raw search path (the optimizer has its own).

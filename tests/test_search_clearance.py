@@ -12,11 +12,11 @@ from shapely.affinity import rotate, translate
 from shapely.ops import unary_union
 
 from bridge.errors import ConfigError
-from bridge.maps import OccupancyMap, load_parking_lot
+from bridge.model.maps import OccupancyMap, load_parking_lot
+from bridge.model.se2 import compose, se2_exp
+from bridge.model.trajectory import Trajectory
 from planner.collision import FootprintChecker
 from planner.heuristics import ObstacleHeuristic
-from planner.path import Trajectory
-from planner.primitives import compose, se2_exp
 from planner.search import SearchParams, search
 from tests.test_search import CARRIER, RES, _arc, _block, _grid, check
 

@@ -12,19 +12,17 @@ from shapely import Polygon, box
 from shapely.affinity import rotate, translate
 from shapely.ops import unary_union
 
-from bridge.kinematics import wheel_states
-from bridge.maps import OccupancyMap, load_parking_lot
-from bridge.vehicle import Wheel, load_vehicle
+from bridge.model.kinematics import wheel_states
+from bridge.model.maps import OccupancyMap, load_parking_lot
+from bridge.model.se2 import compose, se2_exp, se2_log
+from bridge.model.vehicle import Wheel, load_vehicle
 from planner.collision import FootprintChecker
 from planner.primitives import (
     build_table,
-    compose,
     connections,
     ends_at,
     min_duration,
     min_turn_radius,
-    se2_exp,
-    se2_log,
     wheel_reps,
     zeta_feasible,
 )

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, FrameReceiver
+from bridge.can.codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, FrameReceiver
 from bridge.errors import ConfigError
-from bridge.kinematics import wheel_states, wrap_angle
-from bridge.maps import OccupancyMap
-from bridge.vehicle import load_vehicle
+from bridge.model.kinematics import wheel_states
+from bridge.model.maps import OccupancyMap
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import load_vehicle
 from sim.plant import (
     Plant,
     SimCore,
@@ -81,7 +82,7 @@ def test_steering_servo_ramps_at_the_rate_limit_then_decays_exponentially() -> N
 def test_actuator_lags_come_from_the_vehicle_unless_the_params_set_them() -> None:
     """The plant's lags are the vehicle file's ``[actuators]`` (what the VCU matches), a SimParams
     value overrides them (a plant that differs from its description)."""
-    from bridge.vehicle import _replace
+    from bridge.model.vehicle import _replace
 
     slow = _replace(CARRIER, steer_time_constant=0.2, drive_time_constant=0.3)
     cmd = [WheelCommand(math.radians(10), 0.5)] * 4
@@ -398,7 +399,7 @@ def test_sim_core_runs_missed_ticks_and_skips_long_stalls() -> None:
 
 def test_adapter_needs_the_dbc_wheels_and_params_are_validated() -> None:
     bad = load_vehicle("baggage_carrier")
-    from bridge.vehicle import Wheel, _replace  # test-only access to build an odd vehicle
+    from bridge.model.vehicle import Wheel, _replace  # test-only access to build an odd vehicle
 
     odd = _replace(bad, wheels=(*bad.wheels[:3], Wheel("XX", -1.26, -0.55, -1.0, 1.0)))
     with pytest.raises(ConfigError):

@@ -1,7 +1,7 @@
 """``python -m sim`` as a real OS process on the zenoh virtual CAN bus.
 
 The test plays the VCU: it sends ``WHEEL_CMD_*`` frames (computed with
-:func:`bridge.kinematics.wheel_states` for a body twist) from its own bus instance, listens to the
+:func:`bridge.model.kinematics.wheel_states` for a body twist) from its own bus instance, listens to the
 sim's ``WHEEL_FB_*`` frames and ``caws/<robot>/state/pose``, and compares them with what it worked
 out by hand. Conditions are polled with generous deadlines; nothing waits on a fixed sleep.
 """
@@ -22,11 +22,11 @@ from typing import Any
 import can
 import pytest
 
-from bridge.can_codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, FrameReceiver
-from bridge.kinematics import wheel_states
-from bridge.messages import Inbox, Outbox
-from bridge.topics import Keys
-from bridge.vehicle import load_vehicle
+from bridge.can.codec import WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec, FrameReceiver
+from bridge.model.kinematics import wheel_states
+from bridge.model.messages import Inbox, Outbox
+from bridge.model.vehicle import load_vehicle
+from bridge.net.topics import Keys
 
 pytestmark = pytest.mark.integration
 
@@ -81,7 +81,7 @@ class Harness:
     """The test's side of the bus and of zenoh: WHEEL_CMD sender, FB and pose recorders."""
 
     def __init__(self, session: Any) -> None:
-        from bridge.canbus import open_bus
+        from bridge.can.bus import open_bus
 
         self.session = session
         self.codec = CanCodec()
@@ -189,7 +189,7 @@ class Harness:
 @pytest.fixture
 def stack(router_port: int) -> Iterator[Callable[..., tuple[SimProcess, Harness]]]:
     """Start a sim process (flags as arguments) plus the test's harness; both torn down at the end."""
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
 
     procs: list[SimProcess] = []
     harnesses: list[Harness] = []

@@ -31,7 +31,7 @@ from typing import Any
 
 import pytest
 
-from bridge.canbus import BusUnavailableError, open_bus, socketcan_available
+from bridge.can.bus import BusUnavailableError, open_bus, socketcan_available
 
 pytestmark = pytest.mark.socketcan
 
@@ -212,7 +212,7 @@ class Rig:
 
     def drive(self, vx: float, vy: float = 0.0, wz: float = 0.0) -> None:
         """Publish this twist at 10 Hz from now on (like a follower)."""
-        from bridge.messages import Outbox
+        from bridge.model.messages import Outbox
 
         self._twist = (vx, vy, wz)
         if self._pump is None:
@@ -244,8 +244,8 @@ class Rig:
 def launched(nodes: Sequence[str], can: str, node_args: dict[str, list[str]] | None = None,
              ready_timeout: float = 240.0) -> Iterator[Rig]:
     """Router + nodes on ``can``, each on a fresh loopback port; every child stopped at the end."""
-    from bridge.launch import NODES, LaunchConfig, Launcher
     from bridge.pytest_plugin import free_loopback_port
+    from bridge.shell.launch import NODES, LaunchConfig, Launcher
 
     output = Output()
     cfg = LaunchConfig(nodes=[NODES[n] for n in nodes], can=can, zenoh_port=free_loopback_port(),

@@ -110,10 +110,10 @@ def test_estop_and_clear_confirmed_and_status(caws_stack) -> None:  # type: igno
 
 
 def test_estop_without_a_vcu_says_so() -> None:
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
-    from bridge.zenoh_session import host_router
+    from bridge.net.session import host_router
 
     with host_router(port):
         out = _caws(port, "estop", "--wait", "1")
@@ -121,7 +121,7 @@ def test_estop_without_a_vcu_says_so() -> None:
 
 
 def test_twist_refuses_bad_numbers_and_no_router() -> None:
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     out = _caws(port, "twist", "nan", "0", "0")
@@ -155,8 +155,8 @@ def test_not_ready_names_each_missing_node_and_stream() -> None:
 
 
 def test_status_once_and_wait_exit_3_without_the_vcu_and_name_it() -> None:
-    from bridge.zenoh_session import host_router
-    from tests.conftest import free_port
+    from bridge.net.session import host_router
+    from tests.helpers.net import free_port
 
     port = free_port()
     out = _caws(port, "status", "--wait", "2")  # no router at all: waited for, then not ready

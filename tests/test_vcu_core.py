@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.can_codec import ESTOP, VCU_STATUS, WHEEL_FB, WHEELS, CanCodec
+from bridge.can.codec import ESTOP, VCU_STATUS, WHEEL_FB, WHEELS, CanCodec
 from bridge.errors import ConfigError
-from bridge.messages import Outbox, decode
-from bridge.vehicle import load_vehicle
+from bridge.model.messages import Outbox, decode
+from bridge.model.vehicle import load_vehicle
 from sim.bus_check import LimitChecker
 from vcu import stages
 from vcu.core import (

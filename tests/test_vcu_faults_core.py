@@ -9,8 +9,8 @@ import math
 import can
 import pytest
 
-from bridge.can_codec import VCU_STATUS, WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec
-from bridge.vehicle import load_vehicle
+from bridge.can.codec import VCU_STATUS, WHEEL_CMD, WHEEL_FB, WHEELS, CanCodec
+from bridge.model.vehicle import load_vehicle
 from sim.bus_check import LimitChecker
 from vcu.core import (
     CommandInput,

@@ -23,8 +23,8 @@ from typing import Any
 import can
 import pytest
 
-from bridge.can_codec import ESTOP, WHEEL_FB, WHEELS, CanCodec
-from bridge.messages import Inbox, Outbox
+from bridge.can.codec import ESTOP, WHEEL_FB, WHEELS, CanCodec
+from bridge.model.messages import Inbox, Outbox
 from sim.bus_check import LimitChecker
 
 pytestmark = pytest.mark.integration
@@ -307,9 +307,9 @@ def test_event_frames_keep_every_limit(caws_stack: Callable[..., Any]) -> None:
 
 COMMANDER = """
 import sys, time
-from bridge.messages import Outbox
-from bridge.topics import Keys
-from bridge.zenoh_session import open_session
+from bridge.model.messages import Outbox
+from bridge.net.topics import Keys
+from bridge.net.session import open_session
 keys = Keys(sys.argv[1])
 out = Outbox("caws.body_twist/1")
 with open_session(int(sys.argv[2])) as s:

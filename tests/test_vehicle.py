@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from bridge.errors import ConfigError
-from bridge.vehicle import PRESET_DIR, load_vehicle, preset_names
+from bridge.model.vehicle import PRESET_DIR, load_vehicle, preset_names
 
 BASE = (PRESET_DIR / "baggage_carrier.toml").read_text()
 

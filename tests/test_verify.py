@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from bridge.kinematics import wheel_states
-from bridge.vehicle import Vehicle, load_vehicle
-from planner.path import Trajectory
+from bridge.model.kinematics import wheel_states
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.verify import VerifyParams, sample, verify
 from tests.test_optimizer import edt_field
 

@@ -23,11 +23,11 @@ from typing import Any
 
 import pytest
 
-from bridge.messages import encode
+from bridge.model.messages import encode
+from bridge.model.vehicle import load_vehicle
 from bridge.tools.view import PathTrace, footprint_world, planned_path, wheel_outlines
-from bridge.vehicle import load_vehicle
 from sim.stack_probe import LaunchedStack, poll
-from tests.conftest import free_port
+from tests.helpers.net import free_port
 
 pytest.importorskip("foxglove")
 

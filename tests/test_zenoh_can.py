@@ -25,7 +25,7 @@ from pathlib import Path
 import can
 import pytest
 
-from bridge.zenoh_can import (
+from bridge.can.zenoh_bus import (
     FLAG_EXTENDED,
     FLAG_FD,
     HEADER_SIZE,
@@ -35,7 +35,7 @@ from bridge.zenoh_can import (
     decode_frame,
     encode_frame,
 )
-from bridge.zenoh_session import open_session
+from bridge.net.session import open_session
 from tests.conftest import free_port
 
 PEER = Path(__file__).parent / "helpers" / "zenoh_can_peer.py"
@@ -239,7 +239,7 @@ def test_encode_rejects_impossible_frames() -> None:
 
 def test_registered_as_python_can_interface(router_port: int, channel: str) -> None:
     eps = {ep.name: ep.value for ep in entry_points(group="can.interface")}
-    assert eps.get("zenoh") == "bridge.zenoh_can:ZenohCanBus"
+    assert eps.get("zenoh") == "bridge.can.zenoh_bus:ZenohCanBus"
     assert "zenoh" in can.interfaces.VALID_INTERFACES
     with can.Bus(interface="zenoh", channel=channel, bitrate=500000, single_handle=True) as bus:
         assert isinstance(bus, ZenohCanBus)
@@ -537,9 +537,9 @@ def test_a_sender_that_exits_after_a_burst_loses_nothing(peers: Peers, monkeypat
     """
     import zenoh
 
-    from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_can import decode_frame
-    from bridge.zenoh_session import open_session
+    from bridge.can.zenoh_bus import decode_frame
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys, resolve_robot
 
     n = 60_000
     seqs: list[int] = []

@@ -1,4 +1,4 @@
-"""Zenoh stays on loopback: the configs of bridge.zenoh_session, and the sockets a live session opens.
+"""Zenoh stays on loopback: the configs of bridge.net.session, and the sockets a live session opens.
 
 DESIGN §4: client mode to the stack's router on tcp/127.0.0.1:<port>, multicast scouting off;
 ``ZENOH_CONFIG`` overrides the defaults. The live check reads the kernel's socket tables
@@ -22,9 +22,9 @@ from typing import Any
 import can
 import pytest
 
+from bridge.can.zenoh_bus import ZenohCanBus
 from bridge.errors import ConfigError
-from bridge.zenoh_can import ZenohCanBus
-from bridge.zenoh_session import client_config, effective_config, open_session, router_config
+from bridge.net.session import client_config, effective_config, open_session, router_config
 
 LOOPBACK = "127.0.0.1"
 
@@ -279,7 +279,7 @@ def test_user_keys_beyond_the_hardening_are_applied(tmp_path: Path, monkeypatch:
 
 
 def test_proc_listener_parser() -> None:
-    from bridge.zenoh_session import parse_proc_listeners
+    from bridge.net.session import parse_proc_listeners
 
     table = (
         "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode\n"
@@ -295,8 +295,8 @@ def test_proc_listener_parser() -> None:
 def test_router_with_a_minimal_zenoh_config_binds_loopback_only(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from bridge.net.session import bound_tcp_listeners, host_router
     from bridge.pytest_plugin import free_loopback_port
-    from bridge.zenoh_session import bound_tcp_listeners, host_router
 
     port = free_loopback_port()
     path = tmp_path / "minimal.json5"
@@ -312,8 +312,8 @@ def test_router_with_a_minimal_zenoh_config_binds_loopback_only(
 
 def test_no_router_error_names_the_fix_without_rust_paths() -> None:
     from bridge.errors import ConfigError
+    from bridge.net.session import open_session
     from bridge.pytest_plugin import free_loopback_port
-    from bridge.zenoh_session import open_session
 
     with pytest.raises(ConfigError) as info:
         open_session(free_loopback_port())

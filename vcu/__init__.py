@@ -36,7 +36,7 @@ Decisions (why, not just what):
 * **Feedback**: CRC / COUNTER errors in WHEEL_FB raise ``FAULT_FB_CRC`` / ``FAULT_FB_COUNTER``
   (events, reported in the next VCU_STATUS) and are counted; they alone do not stop the vehicle —
   the frame is dropped and the next one replaces it. Losing feedback that had been seen (stale
-  after 10 cycles, or the counter hysteresis of :meth:`~bridge.can_codec.FrameReceiver.valid`), or
+  after 10 cycles, or the counter hysteresis of :meth:`~bridge.can.codec.FrameReceiver.valid`), or
   a module reporting STEER_FAULT / DRIVE_FAULT, is safety-relevant: a wheel that can no longer be
   observed, or says it cannot steer or drive, must not be driven → MODE FAULT (ramp to 0, hold
   steering), cleared when feedback is healthy again, then INIT until a fresh twist. A wheel never

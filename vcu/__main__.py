@@ -2,7 +2,7 @@
 
 import sys
 
-from bridge.node import node_main
+from bridge.shell.node import node_main
 from vcu.command import HELP
 from vcu.node import add_arguments, run
 

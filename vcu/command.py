@@ -14,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.node import setup_node_logging
+    from bridge.shell.node import setup_node_logging
     from vcu.node import NODE
     from vcu.node import run as run_node
 

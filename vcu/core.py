@@ -57,7 +57,7 @@ from types import MappingProxyType
 
 import can
 
-from bridge.can_codec import (
+from bridge.can.codec import (
     ESTOP,
     VCU_STATUS,
     WHEEL_CMD,
@@ -69,8 +69,8 @@ from bridge.can_codec import (
     FrameReceiver,
 )
 from bridge.errors import ConfigError
-from bridge.kinematics import direction_twist
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import direction_twist
+from bridge.model.vehicle import Vehicle
 from vcu import stages
 from vcu.stages import CommandBounds, RawLimits
 

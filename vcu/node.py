@@ -3,7 +3,7 @@
 Threads and why:
 
 * zenoh delivers twists and E-stop requests on its own threads; the callbacks only decode
-  (:class:`~bridge.messages.Inbox`: bad payloads counted, logged once per burst), stamp the receive
+  (:class:`~bridge.model.messages.Inbox`: bad payloads counted, logged once per burst), stamp the receive
   time and queue them (plus a wake-up of the cycle with ``--event-frames``);
 * one CAN reader thread does ``bus.recv`` and queues frames with their receive time. It is a plain
   thread rather than a ``can.Notifier``: a bus that fails persistently (router gone, interface
@@ -33,9 +33,9 @@ from typing import Any
 import can
 
 from bridge.errors import ConfigError
-from bridge.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
-from bridge.messages import Inbox, Outbox
-from bridge.topics import Keys
+from bridge.model.messages import Inbox, Outbox
+from bridge.net.topics import Keys
+from bridge.shell.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 from vcu.core import (
     DEFAULT_CMD_TIMEOUT_S,
     FAULT_NAMES,
@@ -71,7 +71,7 @@ RX_ERROR_BACKOFF_S = 0.05
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``python -m vcu`` and ``caws vcu`` (the launcher passes the common ones)."""
-    from bridge.node import add_common_arguments
+    from bridge.shell.node import add_common_arguments
 
     add_common_arguments(parser)
     parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
@@ -457,11 +457,11 @@ def run(args: argparse.Namespace) -> int:
 
     :raises ConfigError: bad flags, vehicle or bus spec (exit code 2 in the callers).
     """
-    from bridge.canbus import DEFAULT_SPEC, open_bus
-    from bridge.node import apply_common, declare_alive, stop_event
-    from bridge.sched import raise_priority
-    from bridge.vehicle import load_vehicle
-    from bridge.zenoh_session import open_session
+    from bridge.can.bus import DEFAULT_SPEC, open_bus
+    from bridge.model.vehicle import load_vehicle
+    from bridge.net.session import open_session
+    from bridge.shell.node import apply_common, declare_alive, stop_event
+    from bridge.shell.sched import raise_priority
 
     keys = apply_common(args)
     raise_priority()  # before any thread or session: they inherit it

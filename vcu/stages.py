@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.can_codec import WHEEL_CMD, WHEELS, CanCodec
+from bridge.can.codec import WHEEL_CMD, WHEELS, CanCodec
 from bridge.errors import ConfigError
-from bridge.kinematics import wheel_states
-from bridge.vehicle import Vehicle
+from bridge.model.kinematics import wheel_states
+from bridge.model.vehicle import Vehicle
 
 __all__ = [
     "EPS_RAW",
@@ -240,7 +240,7 @@ class WheelTargets:
 
 
 def wheel_targets(vehicle: Vehicle, vx: float, vy: float, wz: float, prev_steer: Sequence[float]) -> WheelTargets:
-    """Body twist → per-wheel targets (:func:`bridge.kinematics.wheel_states` with the guard on).
+    """Body twist → per-wheel targets (:func:`bridge.model.kinematics.wheel_states` with the guard on).
 
     ``wheel_states`` holds the heading of a wheel below its zero speed, uses the 180° flip to get
     inside the limits, and for an unreachable direction commands the nearest limit angle with the

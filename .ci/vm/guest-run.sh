@@ -76,9 +76,9 @@ thread_cpu() {
 
 if has ready; then
   stage_begin ready
-  python -c 'import numpy, can, cantools, zenoh, bridge.canbus, bridge.can_codec, vcu.core' \
+  python -c 'import numpy, can, cantools, zenoh, bridge.can.bus, bridge.can.codec, vcu.core' \
     || fail "ready: the stack's imports failed"
-  python -c 'from bridge.canbus import socketcan_available as a; ok, why = a("vcan0"); print(why); raise SystemExit(0 if ok else 1)' \
+  python -c 'from bridge.can.bus import socketcan_available as a; ok, why = a("vcan0"); print(why); raise SystemExit(0 if ok else 1)' \
     || fail "ready: socketcan_available(vcan0) is false"
   stage_end ready
   echo "boot-to-ready $(uptime_s) s" >> "$OUT/timings.txt"

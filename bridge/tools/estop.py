@@ -18,9 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.messages import Inbox, Outbox
-    from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import flush_to_router, open_session
+    from bridge.model.messages import Inbox, Outbox
+    from bridge.net.session import flush_to_router, open_session
+    from bridge.net.topics import Keys, resolve_robot
 
     keys = Keys(resolve_robot(args.robot))
     engage = not args.clear

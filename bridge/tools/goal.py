@@ -224,7 +224,7 @@ def _timeout(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.messages import METHODS
+    from bridge.model.messages import METHODS
 
     parser._negative_number_matcher = _POSE_LIKE  # "-5,2,0" is the goal, not an option (see above)
     parser.add_argument("pose", metavar="X,Y,YAW", help="goal pose (m, m, rad)")
@@ -258,11 +258,11 @@ def _say(text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from bridge.errors import ConfigError
-    from bridge.messages import Inbox, Outbox
-    from bridge.node import stop_event
-    from bridge.poses import format_pose, parse_pose
-    from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import flush_to_router, open_session
+    from bridge.model.messages import Inbox, Outbox
+    from bridge.model.poses import format_pose, parse_pose
+    from bridge.net.session import flush_to_router, open_session
+    from bridge.net.topics import Keys, resolve_robot
+    from bridge.shell.node import stop_event
 
     goal = parse_pose(args.pose, "goal")
     keys = Keys(resolve_robot(args.robot))

@@ -5,12 +5,12 @@ MCAP is the log format of ROS 2 bags and of Foxglove, so a recording opens in Fo
 
 * every JSON key of the stack (goal, trajectory, body twist, E-stop, sim reset, pose, VCU status,
   follower status) on a channel whose topic is the zenoh key, message encoding ``json``, with a
-  JSON Schema derived from :data:`bridge.messages.SCHEMAS` (so the schema and the decoder cannot
+  JSON Schema derived from :data:`bridge.model.messages.SCHEMAS` (so the schema and the decoder cannot
   drift apart). The payload is stored byte for byte as zenoh carried it, after the stateless
-  schema check of :func:`bridge.messages.decode` (a payload that fails it is counted and left out:
+  schema check of :func:`bridge.model.messages.decode` (a payload that fails it is counted and left out:
   a channel's messages always match its schema);
 * the raw CAN frames of one bus (default the stack's ``zenoh:vcan0``; any spec of
-  :func:`bridge.canbus.open_bus`) on one channel ``caws/<robot>/can/<channel>/frames`` with the
+  :func:`bridge.can.bus.open_bus`) on one channel ``caws/<robot>/can/<channel>/frames`` with the
   JSON schema ``caws.can_frame/1`` (id, data hex, dlc, flags, the frame's own timestamp).
 
 Message times: ``log_time`` is this host's receive time, ``publish_time`` the sender's stamp (the
@@ -44,7 +44,7 @@ HELP = "record the stack's zenoh keys and CAN frames to an MCAP file (Foxglove, 
 
 INSTALL_HINT = "pip install 'caws-stack[record]'"
 CAN_FRAME_SCHEMA = "caws.can_frame/1"
-#: Stack key (a :class:`bridge.topics.Keys` property) → the schema its payloads carry.
+#: Stack key (a :class:`bridge.net.topics.Keys` property) → the schema its payloads carry.
 KEY_SCHEMAS: dict[str, str] = {
     "goal": "caws.goal/1",
     "trajectory": "caws.trajectory/1",
@@ -67,12 +67,12 @@ _JSON_TYPES = {"float": "number", "int": "integer", "bool": "boolean", "str": "s
 
 
 def json_schema(schema: str) -> dict[str, Any]:
-    """A JSON Schema (draft 2020-12) of one stack schema, derived from :data:`bridge.messages.SCHEMAS`.
+    """A JSON Schema (draft 2020-12) of one stack schema, derived from :data:`bridge.model.messages.SCHEMAS`.
 
     Types, required fields, numeric ranges, enums and nullability come from the field specs; the
     deep checks of a trajectory's knots are described structurally (the decoder stays the authority).
     """
-    from bridge.messages import SCHEMAS
+    from bridge.model.messages import SCHEMAS
 
     if schema == CAN_FRAME_SCHEMA:
         return can_frame_schema()
@@ -176,7 +176,7 @@ class McapRecorder:
     def __init__(self, out: str | Path | IO[bytes], *, robot: str = "robot0", can_channel: str | None = "vcan0",
                  metadata: Mapping[str, str] | None = None) -> None:
         writer_mod = _require_mcap()
-        from bridge.topics import Keys
+        from bridge.net.topics import Keys
 
         self.keys = Keys(robot)
         self._lock = threading.Lock()
@@ -222,7 +222,7 @@ class McapRecorder:
 
     def write_json(self, topic: str, payload: Any, log_time: float | None = None) -> bool:
         """Write one zenoh payload (bytes-like or ``ZBytes``) on ``topic``; False if left out."""
-        from bridge.messages import MessageError, decode
+        from bridge.model.messages import MessageError, decode
 
         schema = self.schemas.get(topic)
         if schema is None:
@@ -317,10 +317,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.canbus import open_bus, parse_bus_spec
-    from bridge.node import stop_event
-    from bridge.topics import resolve_robot
-    from bridge.zenoh_session import open_session, resolve_port
+    from bridge.can.bus import open_bus, parse_bus_spec
+    from bridge.net.session import open_session, resolve_port
+    from bridge.net.topics import resolve_robot
+    from bridge.shell.node import stop_event
 
     _require_mcap()
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):

@@ -121,7 +121,7 @@ class _View:
     """What the subscriptions have seen (zenoh threads write, the main thread reads)."""
 
     def __init__(self, keys: Any) -> None:
-        from bridge.messages import Inbox
+        from bridge.model.messages import Inbox
 
         self.lock = threading.Lock()
         self.alive: set[str] = set()
@@ -165,7 +165,7 @@ class _View:
 def _open_until(port: int | None, deadline: float, stop: threading.Event) -> tuple[Any, str]:
     """A session, retried until ``deadline`` (a stack being launched has no router yet); else the reason."""
     from bridge.errors import ConfigError
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
 
     while True:
         try:
@@ -215,9 +215,9 @@ def _snapshot(args: argparse.Namespace, keys: Any, need: tuple[str, ...], stop: 
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.node import stop_event
-    from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import open_session
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys, resolve_robot
+    from bridge.shell.node import stop_event
 
     keys = Keys(resolve_robot(args.robot))
     need = parse_need(args.need)

@@ -37,10 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.messages import Outbox
-    from bridge.node import stop_event
-    from bridge.topics import Keys, resolve_robot
-    from bridge.zenoh_session import flush_to_router, open_session
+    from bridge.model.messages import Outbox
+    from bridge.net.session import flush_to_router, open_session
+    from bridge.net.topics import Keys, resolve_robot
+    from bridge.shell.node import stop_event
 
     if args.duration < 0 or args.rate <= 0:
         raise ConfigError("--for must be >= 0 and --rate > 0")

@@ -231,12 +231,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.maps import load_map, parking_lot_map_path
-    from bridge.messages import Inbox
-    from bridge.node import stop_event
-    from bridge.topics import Keys, resolve_robot
-    from bridge.vehicle import load_vehicle
-    from bridge.zenoh_session import open_session
+    from bridge.model.maps import load_map, parking_lot_map_path
+    from bridge.model.messages import Inbox
+    from bridge.model.vehicle import load_vehicle
+    from bridge.net.session import open_session
+    from bridge.net.topics import Keys, resolve_robot
+    from bridge.shell.node import stop_event
 
     fg = _require_foxglove()
     if not 0 <= args.port < 65536:

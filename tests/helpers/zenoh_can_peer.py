@@ -20,7 +20,7 @@ import time
 
 import can
 
-from bridge.zenoh_can import ZenohCanBus
+from bridge.can.zenoh_bus import ZenohCanBus
 
 PAYLOAD = struct.Struct("<II")
 
@@ -89,7 +89,7 @@ def router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from bridge.zenoh_session import host_router
+    from bridge.net.session import host_router
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -5,7 +5,7 @@ Why a spec and not raw python-can arguments: every process and command of the st
 
 * ``socketcan:<ifname>`` (default ``socketcan:vcan0``) - the real thing on Linux hosts with vcan or
   a CAN adapter.
-* ``zenoh:<channel>`` - the cross-process virtual bus of :mod:`bridge.zenoh_can`, for hosts without
+* ``zenoh:<channel>`` - the cross-process virtual bus of :mod:`bridge.can.zenoh_bus`, for hosts without
   SocketCAN (containers, WSL, CI); needs the stack's zenoh router.
 * ``virtual:<channel>`` - python-can's in-process bus (unit tests, lockstep runs).
 
@@ -166,7 +166,7 @@ def _open_socketcan(channel: str, kwargs: dict[str, Any]) -> can.BusABC:
 
 
 def _open_zenoh(channel: str, kwargs: dict[str, Any]) -> can.BusABC:
-    from bridge.zenoh_can import ZenohCanBus  # imports zenoh: only when asked for
+    from bridge.can.zenoh_bus import ZenohCanBus  # imports zenoh: only when asked for
 
     try:
         return ZenohCanBus(channel, **kwargs)

@@ -1,7 +1,7 @@
 """Shared shell of every node process: common flags, signals, the periodic loop, liveliness.
 
 A node's ``__main__`` parses its flags with :func:`add_common_arguments`, opens its zenoh session
-with :func:`bridge.zenoh_session.open_session`, does its set-up, then declares its liveliness token
+with :func:`bridge.net.session.open_session`, does its set-up, then declares its liveliness token
 ``caws/<robot>/alive/<node>`` (:func:`declare_alive`) — the launcher treats the token as "ready".
 SIGINT and SIGTERM set a stop event (:func:`stop_event`) so the node leaves its loop, closes its
 bus and session, and exits 0.
@@ -27,8 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from bridge.topics import Keys, resolve_robot
-from bridge.zenoh_session import PORT_ENV, resolve_port
+from bridge.net.session import PORT_ENV, resolve_port
+from bridge.net.topics import Keys, resolve_robot
 
 log = logging.getLogger(__name__)
 

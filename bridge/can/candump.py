@@ -1,7 +1,7 @@
 """A candump ``-L`` log as one observer sees the bus: its receive order, its clock.
 
 Why not the frames' own timestamps: on the zenoh virtual bus a frame carries its *sender's* send
-time (``bridge.zenoh_can``), and with several senders (the VCU, the sim's wheel modules) on a busy
+time (``bridge.can.zenoh_bus``), and with several senders (the VCU, the sim's wheel modules) on a busy
 machine a frame sent earlier by one process can arrive after a frame sent later by another. Written
 as they arrive, those stamps go backwards (measured: 78 lines in one demo, by up to 3.0 ms), which
 a candump log never does — candump stamps each frame when *its* socket receives it, and tools that

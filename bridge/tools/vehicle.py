@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from bridge.vehicle import load_vehicle, preset_names
+from bridge.model.vehicle import load_vehicle, preset_names
 
 HELP = "list vehicle presets, or validate and show a vehicle (preset name or .toml file)"
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, TextIO
 
-from bridge.candump_log import CandumpWriter
+from bridge.can.candump import CandumpWriter
 from bridge.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -118,7 +118,7 @@ def _sigterm_as_exception() -> Iterator[None]:
 def _channel_name(bus: can.BusABC, spec: str | None) -> str:
     """The channel to print: the spec's, else what the bus calls itself (python-can config path)."""
     if spec is not None:
-        from bridge.canbus import parse_bus_spec
+        from bridge.can.bus import parse_bus_spec
 
         return parse_bus_spec(spec).channel
     for attr in ("channel_id", "channel"):  # VirtualBus keeps its name in channel_id
@@ -164,7 +164,7 @@ def _dump(bus: can.BusABC, channel: str, out: TextIO, logfile: TextIO | None, db
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.canbus import open_bus
+    from bridge.can.bus import open_bus
 
     if args.count is not None and args.count < 1:
         raise ConfigError(f"-n/--count must be at least 1, not {args.count}")
@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
             logfile.close()
 
 
-def main(argv: list[str] | None = None) -> Any:  # pragma: no cover - `python -m bridge.dump`
+def main(argv: list[str] | None = None) -> Any:  # pragma: no cover - `python -m bridge.tools.dump`
     from bridge.cli import main as cli_main
 
     return cli_main(["dump", *(sys.argv[1:] if argv is None else argv)])

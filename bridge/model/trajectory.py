@@ -122,7 +122,7 @@ class Trajectory:
     def from_json(cls, doc: dict[str, Any]) -> Trajectory:
         """Inverse of :meth:`to_json` (yaw unwrapped again so it is continuous along the path).
 
-        The document should have been validated (``bridge.messages``) first.
+        The document should have been validated (``bridge.model.messages``) first.
         """
         knots = doc["knots"]
         names = tuple(w["name"] for w in knots[0]["wheels"])

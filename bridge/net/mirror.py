@@ -21,11 +21,11 @@ from typing import Any
 
 import can
 
-from bridge.can_codec import CanCodec
+from bridge.can.codec import CanCodec
 from bridge.errors import CodecError, ConfigError
 
 HELP = "mirror a CAN bus onto zenoh (read-only unless --allow-write lists DBC messages)"
-log = logging.getLogger("bridge.mirror")
+log = logging.getLogger("bridge.net.mirror")
 
 
 @dataclass
@@ -70,7 +70,7 @@ class MirrorCore:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.node import add_common_arguments
+    from bridge.shell.node import add_common_arguments
 
     add_common_arguments(parser)
     parser.add_argument("--channel", default=None,
@@ -101,10 +101,10 @@ def _forward(src: can.BusABC, dst: can.BusABC, stop: threading.Event, on_frame: 
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.canbus import open_bus, parse_bus_spec
-    from bridge.messages import Outbox
-    from bridge.node import apply_common, declare_alive, setup_node_logging, stop_event
-    from bridge.zenoh_session import open_session
+    from bridge.can.bus import open_bus, parse_bus_spec
+    from bridge.model.messages import Outbox
+    from bridge.net.session import open_session
+    from bridge.shell.node import apply_common, declare_alive, setup_node_logging, stop_event
 
     setup_node_logging("bridge", args.verbose)
     keys = apply_common(args)
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m bridge``."""
-    from bridge.node import node_main
+    from bridge.shell.node import node_main
 
     return node_main("bridge", HELP, add_arguments, run, argv)
 

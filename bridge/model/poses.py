@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from bridge.errors import ConfigError, MapError
-from bridge.maps import OccupancyMap, load_poses
-from bridge.vehicle import Vehicle
+from bridge.model.maps import OccupancyMap, load_poses
+from bridge.model.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

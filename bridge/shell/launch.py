@@ -7,7 +7,7 @@ its output is prefixed with the node name, and it counts as *ready* once its liv
 says otherwise the launcher then stops the rest and exits non-zero. On SIGINT/SIGTERM every child
 gets SIGINT, then SIGTERM, then SIGKILL (each after a grace period): no orphans, no hang.
 
-When the launcher itself dies (``kill -9``) its children follow (see :mod:`bridge.node`): they get
+When the launcher itself dies (``kill -9``) its children follow (see :mod:`bridge.shell.node`): they get
 ``CAWS_LAUNCHER_PID`` and watch the launcher's liveliness token ``caws/<robot>/alive/launcher``.
 Children are forked from one long-lived thread, since the kernel's parent-death signal fires when
 the forking *thread* ends. A launcher refuses to start while nodes of the same robot and port
@@ -33,9 +33,7 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 from bridge.errors import ConfigError, StackError
-from bridge.node import LAUNCHER_NODE, LAUNCHER_PID_ENV
-from bridge.topics import ROBOT_ENV, Keys
-from bridge.zenoh_session import (
+from bridge.net.session import (
     PORT_ENV,
     bound_tcp_listeners,
     host_router,
@@ -43,6 +41,8 @@ from bridge.zenoh_session import (
     resolve_port,
     router_config,
 )
+from bridge.net.topics import ROBOT_ENV, Keys
+from bridge.shell.node import LAUNCHER_NODE, LAUNCHER_PID_ENV
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ class Launcher:
             new = [e for e in bound if e not in before] if bound is not None else []
             self.endpoints = new or listen_endpoints(router_config(self.port))
         else:
-            from bridge.zenoh_session import open_session
+            from bridge.net.session import open_session
 
             self._router = open_session(self.port)
         try:

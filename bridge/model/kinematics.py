@@ -23,7 +23,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from bridge.vehicle import Vehicle, _ik_matrix
+from bridge.model.se2 import wrap_angle
+from bridge.model.vehicle import Vehicle, _ik_matrix
 
 T = TypeVar("T")
 
@@ -47,7 +48,7 @@ def limit_product(vwx: T, vwy: T, steer_min: Any, steer_max: Any) -> T:
     """The paper's G_δlim: ``(v ⊗ u(δ_min))·(v ⊗ u(δ_max))`` — ≤ 0 iff v's line is within limits.
 
     Valid for limit ranges narrower than π (wider ranges reach every direction with the flip;
-    see :attr:`bridge.vehicle.Wheel.unlimited`). ``steer_min``/``steer_max`` are plain numbers,
+    see :attr:`bridge.model.vehicle.Wheel.unlimited`). ``steer_min``/``steer_max`` are plain numbers,
     so the expression is a quadratic form in (vwx, vwy): numpy or CasADi alike.
     """
     if isinstance(steer_min, (int, float)) and isinstance(steer_max, (int, float)):
@@ -60,11 +61,6 @@ def limit_product(vwx: T, vwy: T, steer_min: Any, steer_max: Any) -> T:
     c_lo = vwx * s_lo - vwy * c_lo_  # type: ignore[operator]
     c_hi = vwx * s_hi - vwy * c_hi_  # type: ignore[operator]
     return c_lo * c_hi  # type: ignore[no-any-return]
-
-
-def wrap_angle(a: Any) -> Any:
-    """Wrap angles to [−π, π) for any finite input (also far below −π, unlike ``fmod(a+π, 2π)−π``)."""
-    return np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True, slots=True)

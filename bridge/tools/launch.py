@@ -40,7 +40,7 @@ def check_can_spec(spec: str) -> bool:
 
     :raises ConfigError: malformed spec, in-process-only bus, or SocketCAN missing (with the fix).
     """
-    from bridge.canbus import parse_bus_spec, socketcan_available
+    from bridge.can.bus import parse_bus_spec, socketcan_available
 
     parsed = parse_bus_spec(spec)
     if parsed.interface == "virtual":
@@ -67,9 +67,9 @@ def resolve_start(start: str | None, map_path: str | None, vehicle: str | None) 
         an occupied cell (one line saying which and how to fix it).
     """
     from bridge.errors import MapError
-    from bridge.maps import load_map, parking_lot_map_path
-    from bridge.poses import check_pose, default_start, parse_pose
-    from bridge.vehicle import load_vehicle
+    from bridge.model.maps import load_map, parking_lot_map_path
+    from bridge.model.poses import check_pose, default_start, parse_pose
+    from bridge.model.vehicle import load_vehicle
 
     pose = parse_pose(start, "--start") if start is not None else None
     path = map_path or str(parking_lot_map_path())
@@ -86,10 +86,10 @@ def resolve_start(start: str | None, map_path: str | None, vehicle: str | None) 
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.launch import LaunchConfig, Launcher, select_nodes
-    from bridge.node import stop_event
-    from bridge.poses import format_pose
-    from bridge.topics import check_chunk
+    from bridge.model.poses import format_pose
+    from bridge.net.topics import check_chunk
+    from bridge.shell.launch import LaunchConfig, Launcher, select_nodes
+    from bridge.shell.node import stop_event
 
     check_chunk(args.robot, "robot name")
     socketcan = check_can_spec(args.can)

@@ -61,8 +61,8 @@ from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
 from bridge.errors import StackError
-from bridge.topics import Keys, resolve_robot
-from bridge.zenoh_session import LOOPBACK, flush_to_router, open_session, resolve_port
+from bridge.net.session import LOOPBACK, flush_to_router, open_session, resolve_port
+from bridge.net.topics import Keys, resolve_robot
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ the signal names ``COUNTER`` and ``CHECKSUM``, never in application code):
   statistics. Time is always passed in (no clock reads), so it runs in lockstep simulations and
   tests deterministically.
 
-Frame CRC: CRC-8 SAE J1850 (:mod:`bridge.crc`) over the 11-bit ID as 2 bytes big-endian followed by
+Frame CRC: CRC-8 SAE J1850 (:mod:`bridge.can.crc`) over the 11-bit ID as 2 bytes big-endian followed by
 every payload byte except the CHECKSUM byte (the last one).
 """
 
@@ -37,7 +37,7 @@ import can
 import cantools
 from cantools.database.can import Database, Message, Signal
 
-from bridge.crc import CRC8_J1850_INIT, CRC8_J1850_TABLE, CRC8_J1850_XOROUT, crc8_j1850_update, id_bytes
+from bridge.can.crc import CRC8_J1850_INIT, CRC8_J1850_TABLE, CRC8_J1850_XOROUT, crc8_j1850_update, id_bytes
 from bridge.errors import CodecError
 
 __all__ = [
