@@ -203,7 +203,7 @@ def _caws(*args: str, port: int, timeout: float = 60.0, env: dict[str, str] | No
 
 
 def test_goal_command_line_errors_and_no_stack() -> None:
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     out = _caws("goal", "1,2", port=port)
@@ -315,7 +315,7 @@ def test_readme_launch_then_goal_wait_arrives(tmp_path: Path) -> None:
     from bridge.net.session import open_session
     from bridge.net.topics import Keys
     from bridge.shell.launch import find_launched_nodes
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     env = {**os.environ, "CAWS_STATE_DIR": str(tmp_path / "state"), "CAWS_ZENOH_PORT": str(port)}

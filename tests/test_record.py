@@ -27,7 +27,7 @@ from bridge.model.messages import Outbox
 from bridge.net.topics import Keys
 from bridge.tools.record import CAN_FRAME_SCHEMA, KEY_SCHEMAS, McapRecorder, can_frame_doc, json_schema
 from sim.stack_probe import LaunchedStack, poll
-from tests.conftest import free_port
+from tests.helpers.net import free_port
 
 mcap_reader = pytest.importorskip("mcap.reader")
 

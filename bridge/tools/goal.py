@@ -38,6 +38,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.model.se2 import wrap_angle
+
 log = logging.getLogger(__name__)
 
 HELP = "send the running stack to a goal pose X,Y,YAW; --wait: until the robot arrives"
@@ -66,10 +68,6 @@ GOAL_MATCH_RAD = 1e-3
 # argparse takes "-5,2,0" for an option (its negative-number rule knows only plain numbers): on this
 # command's parser, which has no option that starts with "-<digit>", such a token is a value.
 _POSE_LIKE = re.compile(r"^-\.?\d")
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -119,7 +117,7 @@ class GoalWatch:
         k = knots[-1]
         gx, gy, gyaw = self.goal
         return (math.hypot(k["x"] - gx, k["y"] - gy) <= GOAL_MATCH_M
-                and abs(_wrap(k["yaw"] - gyaw)) <= GOAL_MATCH_RAD)
+                and abs(wrap_angle(k["yaw"] - gyaw)) <= GOAL_MATCH_RAD)
 
     def on_trajectory(self, doc: dict[str, Any], now: float) -> None:
         if self.outcome is not None:
@@ -390,6 +388,6 @@ def _watch(watch: GoalWatch, lock: threading.Lock, wake: threading.Event, stop: 
                 gx, gy, gyaw = watch.goal
                 msg += (f"; at ({here['x']:.3f}, {here['y']:.3f}, {here['yaw']:.3f}), "
                         f"{math.hypot(here['x'] - gx, here['y'] - gy):.3f} m and "
-                        f"{abs(_wrap(here['yaw'] - gyaw)):.3f} rad from the goal")
+                        f"{abs(wrap_angle(here['yaw'] - gyaw)):.3f} rad from the goal")
             _say(msg if outcome.code == EXIT_OK else f"error: {msg}")
             return outcome.code

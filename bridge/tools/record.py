@@ -337,7 +337,7 @@ def run(args: argparse.Namespace) -> int:
     with open_session(port) as session:
         bus = None
         if spec is not None:
-            kwargs = {"zenoh_port": port, "robot": robot} if spec.interface == "zenoh" else {}
+            kwargs: dict[str, Any] = {"zenoh_port": port, "robot": robot} if spec.interface == "zenoh" else {}
             bus = open_bus(str(spec), **kwargs)
         try:
             with McapRecorder(out, robot=robot, can_channel=spec.channel if spec else None,

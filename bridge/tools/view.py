@@ -27,7 +27,7 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from bridge.errors import ConfigError, StackError
@@ -275,7 +275,10 @@ def run(args: argparse.Namespace) -> int:
             server = fg.start_server(name=f"caws {keys.robot}", host=HOST, port=args.port, context=view.context)
         except Exception as exc:  # the SDK raises its own error type when the port is taken
             raise StackError(f"cannot serve on {HOST}:{args.port}: {exc}; choose another --port") from None
-        subs = [session.declare_subscriber(k, lambda s, k=k: on_sample(k, s)) for k in inboxes]
+        def handler(key: str) -> Callable[[Any], None]:
+            return lambda sample: on_sample(key, sample)
+
+        subs = [session.declare_subscriber(k, handler(k)) for k in inboxes]
         print(f"caws view: Foxglove WebSocket on ws://{HOST}:{server.port} for {keys.root} "
               "(Foxglove: Open connection → Foxglove WebSocket)", file=sys.stderr, flush=True)
         try:
