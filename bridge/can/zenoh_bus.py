@@ -540,7 +540,10 @@ class ZenohCanBus(can.BusABC):
 
     def has_peers(self) -> bool:
         """Whether at least one other bus instance (any process) is subscribed to this channel."""
-        return self._publisher is not None and bool(self._publisher.matching_status.matching)
+        if self._publisher is None:
+            return False
+        # zenoh 1.x's stub types matching_status as bool; at runtime it is a MatchingStatus
+        return bool(self._publisher.matching_status.matching)  # type: ignore[attr-defined]
 
     def wait_for_peers(self, timeout: float = 5.0) -> bool:
         """Wait until another instance listens on the channel (zenoh matching status).
