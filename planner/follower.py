@@ -20,16 +20,24 @@ import logging
 import math
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bridge.errors import ConfigError
 from bridge.model.kinematics import direction_twist, wheel_states
+from bridge.model.methods import follower_kind
 from bridge.model.se2 import wrap_angle
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.mpc import Mpc, MpcParams, world_to_body
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from bridge.net.topics import Keys
 
 log = logging.getLogger("planner.follower")
 HELP = "run the 10 Hz MPC trajectory follower (zenoh node)"
@@ -178,7 +186,7 @@ class FollowerCore:
         """
         traj = self.trajectory
         assert traj is not None
-        if j == 0 or traj.method == "search":
+        if j == 0 or follower_kind(traj.method) == "piecewise":
             return np.asarray(traj.twist[j], dtype=float)
         th = float(traj.pose[j - 1, 2])
         c, s = math.cos(th), math.sin(th)
@@ -321,22 +329,23 @@ class FollowerCore:
         pos = (p.period_s + p.command_lead_s) / p.mpc.dt
         i = min(int(pos), states.shape[0] - 2)
         f = min(pos - i, 1.0)
-        return (1.0 - f) * states[i] + f * states[i + 1]
+        return np.asarray((1.0 - f) * states[i] + f * states[i + 1], dtype=float)
 
 
 def _moving_knots(traj: Trajectory, still: float = 1e-9) -> np.ndarray:
     """(K,) bool: the knots whose twist is not zero."""
-    return np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1)
+    return np.asarray(np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1), dtype=bool)
 
 
 def _rest_spans(traj: Trajectory) -> list[tuple[float, float, int]]:
     """(t_begin, t_end, j) of every stretch at rest followed by a move, j its first moving knot.
 
     Knots k..j-1 at rest and knot j moving. An optimized trajectory's twist is the state
-    velocity, so the robot leaves at t_{j-1}; a raw search path's twist is piecewise constant
-    (knot k's twist drives the interval after it), so it leaves at t_j.
+    velocity, so the robot leaves at t_{j-1}; a piecewise trajectory's (a raw search path's: the
+    method's registry record says which) twist is piecewise constant (knot k's twist drives the
+    interval after it), so it leaves at t_j.
     """
-    piecewise = traj.method == "search"
+    piecewise = follower_kind(traj.method) == "piecewise"
     moving = _moving_knots(traj)
     out = []
     k, n = 0, traj.n_knots
@@ -364,34 +373,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=10.0, help="control rate in Hz (default 10)")
 
 
-def run(args: argparse.Namespace) -> int:
-    import time
+class _Inputs:
+    """The latest pose and the newest unconsumed trajectory, filled by zenoh's callback threads."""
 
-    from bridge.model.messages import Inbox, Outbox
-    from bridge.net.session import open_session
-    from bridge.shell.node import apply_common, declare_alive, run_periodic, setup_node_logging, stop_event
+    def __init__(self, keys: Keys, vehicle: Vehicle, clock: Callable[[], float]) -> None:
+        from bridge.model.messages import Inbox
 
-    setup_node_logging("follower", args.verbose)
-    keys = apply_common(args)
-    if not 1.0 <= args.rate <= 100.0:
-        raise ConfigError(f"--rate {args.rate}: must be within 1..100 Hz")
-    period = 1.0 / args.rate
-    vehicle = load_vehicle(args.vehicle)
-    core = FollowerCore(vehicle, FollowerParams(period_s=period, mpc=MpcParams(dt=period)))
-    lock = threading.Lock()
-    latest: dict[str, object] = {"pose": None, "traj": None}
-    pose_in = Inbox("caws.pose/1", keys.pose)
-    traj_in = Inbox("caws.trajectory/1", keys.trajectory)
+        self._vehicle = vehicle
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._pose_in = Inbox("caws.pose/1", keys.pose)
+        self._traj_in = Inbox("caws.trajectory/1", keys.trajectory)
+        self._pose: PoseSample | None = None
+        self._traj: Trajectory | None = None
 
-    def on_pose(sample: object) -> None:
-        msg = pose_in.decode_sample(sample)
+    def on_pose(self, sample: zenoh.Sample) -> None:
+        msg = self._pose_in.decode_sample(sample)
         if msg is not None:
-            ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], time.monotonic())
-            with lock:
-                latest["pose"] = ps
+            ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], self._clock())
+            with self._lock:
+                self._pose = ps
 
-    def on_traj(sample: object) -> None:
-        msg = traj_in.decode_sample(sample)
+    def on_traj(self, sample: zenoh.Sample) -> None:
+        msg = self._traj_in.decode_sample(sample)
         if msg is None:
             return
         if not msg["ok"]:
@@ -402,56 +406,89 @@ def run(args: argparse.Namespace) -> int:
         except (ValueError, KeyError) as exc:
             log.warning("unusable trajectory: %s", exc)
             return
-        if len(traj.wheel_names) != vehicle.n_wheels:
-            log.warning("trajectory has %d wheels, the vehicle %d: ignored", len(traj.wheel_names), vehicle.n_wheels)
+        if len(traj.wheel_names) != self._vehicle.n_wheels:
+            log.warning("trajectory has %d wheels, the vehicle %d: ignored", len(traj.wheel_names),
+                        self._vehicle.n_wheels)
             return
-        with lock:
-            latest["traj"] = traj
+        with self._lock:
+            self._traj = traj
 
+    def take(self) -> tuple[Trajectory | None, PoseSample | None]:
+        """(the trajectory received since the last call or None, the latest pose or None)."""
+        with self._lock:
+            traj, self._traj = self._traj, None
+            return traj, self._pose
+
+
+class _Outputs:
+    """Publishes one step's twist and status (after arriving or failing: zero for 1 s, then quiet)."""
+
+    def __init__(self, pub_twist: zenoh.Publisher, pub_status: zenoh.Publisher, period: float) -> None:
+        from bridge.model.messages import Outbox
+
+        self._pub_twist = pub_twist
+        self._pub_status = pub_status
+        self._twist_out = Outbox("caws.body_twist/1")
+        self._status_out = Outbox("caws.follower_status/1")
+        self._period = period
+        self._zero_left = 0
+
+    def publish(self, out: FollowerOutput, has_trajectory: bool) -> None:
+        if out.twist is not None:
+            # after arriving/failing, keep sending zero for 1 s, then go quiet (the VCU holds)
+            if out.state == "tracking":
+                self._zero_left = int(1.0 / self._period)
+            if out.state == "tracking" or self._zero_left > 0:
+                vx, vy, wz = out.twist
+                extra = {"align": True} if out.align else {}
+                self._pub_twist.put(self._twist_out.make(vx=vx, vy=vy, wz=wz, **extra))
+                if out.state != "tracking":
+                    self._zero_left -= 1
+        if out.state != "idle" or has_trajectory:
+            self._pub_status.put(self._status_out.make(
+                state=out.state, progress=out.progress, tracking_error_m=out.tracking_error_m,
+                heading_error_rad=out.heading_error_rad, reason=out.reason,
+                solve_ms=None if out.solve_s is None else 1000.0 * out.solve_s,
+            ))
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from bridge.net.session import open_session
+    from bridge.shell.node import apply_common, declare_alive, run_periodic, setup_node_logging, stop_event
+
+    setup_node_logging("follower", args.verbose)
+    keys = apply_common(args)
+    if not 1.0 <= args.rate <= 100.0:
+        raise ConfigError(f"--rate {args.rate}: must be within 1..100 Hz")
+    period = 1.0 / args.rate
+    vehicle = load_vehicle(args.vehicle)
+    core = FollowerCore(vehicle, FollowerParams(period_s=period, mpc=MpcParams(dt=period)))
+    inputs = _Inputs(keys, vehicle, time.monotonic)
     stop = stop_event()
-    twist_out = Outbox("caws.body_twist/1")
-    status_out = Outbox("caws.follower_status/1")
     with open_session() as session:
-        subs = [session.declare_subscriber(keys.pose, on_pose),
-                session.declare_subscriber(keys.trajectory, on_traj)]
-        pub_twist = session.declare_publisher(keys.body_twist)
-        pub_status = session.declare_publisher(keys.follower_status)
+        subs = [session.declare_subscriber(keys.pose, inputs.on_pose),
+                session.declare_subscriber(keys.trajectory, inputs.on_traj)]
+        outputs = _Outputs(session.declare_publisher(keys.body_twist),
+                           session.declare_publisher(keys.follower_status), period)
         token = declare_alive(session, keys, "follower")
-        zero_left = 0
 
         def step(now: float) -> None:
-            nonlocal zero_left
-            with lock:
-                new_traj, latest["traj"] = latest["traj"], None
-                pose = latest["pose"]
+            new_traj, pose = inputs.take()
             if new_traj is not None:
-                log.info("following a %.1f s trajectory (%d knots)", new_traj.duration, new_traj.n_knots)  # type: ignore[attr-defined]
-                core.start(new_traj, now)  # type: ignore[arg-type]
+                log.info("following a %.1f s trajectory (%d knots)", new_traj.duration, new_traj.n_knots)
+                core.start(new_traj, now)
             prev_state = core.state
-            out = core.step(now, pose)  # type: ignore[arg-type]
+            out = core.step(now, pose)
             if out.state != prev_state:
                 log.info("state %s%s", out.state, f": {out.reason}" if out.reason else "")
-            if out.twist is not None:
-                # after arriving/failing, keep sending zero for 1 s, then go quiet (the VCU holds)
-                if out.state == "tracking":
-                    zero_left = int(1.0 / period)
-                if out.state == "tracking" or zero_left > 0:
-                    vx, vy, wz = out.twist
-                    extra = {"align": True} if out.align else {}
-                    pub_twist.put(twist_out.make(vx=vx, vy=vy, wz=wz, **extra))
-                    if out.state != "tracking":
-                        zero_left -= 1
-            if out.state != "idle" or core.trajectory is not None:
-                pub_status.put(status_out.make(
-                    state=out.state, progress=out.progress, tracking_error_m=out.tracking_error_m,
-                    heading_error_rad=out.heading_error_rad, reason=out.reason,
-                    solve_ms=None if out.solve_s is None else 1000.0 * out.solve_s,
-                ))
+            outputs.publish(out, core.trajectory is not None)
 
         run_periodic(period, step, stop)
         token.undeclare()
         for s in subs:
-            s.undeclare()
+            s.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub leaves undeclare untyped
     return 0
 
 

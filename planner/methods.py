@@ -1,42 +1,48 @@
-"""The planning methods of the paper's comparison, as vehicle variants, and the one ``plan`` entry point.
+"""The one ``plan`` entry point, and how a method's registry record becomes search and optimizer settings.
 
-=========  =====================================================================================
-method     vehicle used by the search (and, later, the optimizer)
-=========  =====================================================================================
-c-aws      the vehicle as described (its own steering limits: the paper's C-AWS)
-omni       the same vehicle without steering limits (``with_steer_limits(−π, π)``: the paper's OMNI)
-s-aws      the same vehicle with symmetric steering (front and rear mirrored, vy = 0 at the centre:
-           the paper's S-AWS, a bicycle with half the wheelbase)
-search     the raw search path with the vehicle's own limits (the paper's "W/O Smooth")
-=========  =====================================================================================
+The methods themselves are data: :mod:`bridge.model.methods` holds one record per method (vehicle
+variant, search overrides, optimizer options or none, follower kind, label). This module looks a
+record up by name and applies it; it never branches on a method's name, so a method with the
+existing kinds of options is one registry entry. A bicycle layout is a vehicle, not a method:
+``--vehicle bicycle``.
 
-A bicycle layout is a vehicle, not a method: ``--vehicle bicycle``.
+:func:`plan` is the single place where search and optimizer are chained: a method with optimizer
+options runs the CasADi optimizer (:mod:`planner.optimizer`) on the search path, with the map's
+distance field for obstacle avoidance; a method without (``search``) returns the raw search path.
 
-:func:`plan` is the single place where search and optimizer are chained: every method but
-``search`` runs the CasADi optimizer (:mod:`planner.optimizer`) on the search path, with the map's
-distance field for obstacle avoidance; ``search`` returns the raw search path.
+This module is also the ``planner`` core of the ``caws.cores`` entry points (sim finds
+:func:`plan`, :func:`plan_detailed` and :func:`is_bad_input` here without importing planner).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from bridge.errors import ConfigError
 from bridge.model.maps import OccupancyMap
+from bridge.model.methods import DEFAULT_METHOD, NAMES, Method, get_method
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
+from planner.errors import is_bad_input
 from planner.search import SearchParams, SearchResult, search
 
 if TYPE_CHECKING:
     from planner.optimizer import OptimizerParams
 
-METHODS = ("c-aws", "omni", "s-aws", "search")
-DEFAULT_METHOD = "c-aws"
+__all__ = [
+    "DEFAULT_METHOD", "METHODS", "PlanResult", "is_bad_input", "optimizer_params", "plan", "plan_detailed",
+    "search_params", "vehicle_for_method",
+]
+
+#: Method names, in registry order (:data:`bridge.model.methods.NAMES`).
+METHODS = NAMES
+
+#: A pose (x m, y m, yaw rad) or a measured start state (x, y, yaw, vx, vy, wz, body-frame twist).
+PoseLike = Sequence[float]
 
 
 def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
@@ -44,35 +50,57 @@ def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
 
     :raises ConfigError: unknown method, or S-AWS for a vehicle that cannot steer symmetrically.
     """
-    if method in ("c-aws", "search"):
-        return vehicle
-    if method == "omni":
-        return vehicle.with_steer_limits(-math.pi, math.pi, name=f"{vehicle.name}+omni")
-    if method == "s-aws":
-        if vehicle.symmetric:
-            return vehicle
-        if vehicle.n_wheels != 4:
-            raise ConfigError(f"s-aws needs a 4-wheel vehicle (FL, FR, RL, RR), {vehicle.name} has {vehicle.n_wheels}")
-        return dataclasses.replace(vehicle, steering_mode="symmetric", name=f"{vehicle.name}+s-aws")
-    raise ConfigError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+    return get_method(method).variant(vehicle)
+
+
+def search_params(method: str, params: SearchParams | None = None) -> SearchParams | None:
+    """The search settings of a method: ``params`` (None: the search's defaults) with the record's
+    overrides applied; ``params`` itself when the record has none.
+
+    :raises ConfigError: unknown method, or an override naming no ``SearchParams`` field.
+    """
+    overrides = get_method(method).search
+    if not overrides:
+        return params
+    known = {f.name for f in dataclasses.fields(SearchParams)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigError(f"method {method!r}: no search parameter(s) {', '.join(unknown)}")
+    return dataclasses.replace(params or SearchParams(), **overrides)  # type: ignore[arg-type]
 
 
 def optimizer_params(method: str) -> OptimizerParams:
-    """The optimizer settings of a method.
+    """The optimizer settings of a method (the defaults with its record's options applied).
 
-    OMNI is the paper's mass-point baseline ("the steering constraint is ignored"; in the
-    authors' code ``wheel_constrain=False``): its variant has no steering-angle limits, and here
-    the steering-rate rows (and the re-steer time at stops) are off too, in the NLP and in the
-    verifier. Its trajectories then ask for steering the VCU will rate-limit — the effect the
-    comparison is about. (With the rate rows on, 14 of 100 car-park OMNI trajectories failed
-    verification: an unlimited wheel's velocity swinging past zero between samples.)
+    :raises ConfigError: unknown method, or a method that has no optimizer stage.
     """
     from planner.optimizer import OptimizerParams
     from planner.verify import VerifyParams
 
-    if method == "omni":
-        return OptimizerParams(disable=("rate", "rate_i", "dwell"), verify=VerifyParams(skip=("steer_rate",)))
-    return OptimizerParams()
+    options = get_method(method).optimizer
+    if options is None:
+        raise ConfigError(f"method {method!r} has no optimizer stage")
+    base = OptimizerParams()
+    if not options.disable and not options.verify_skip:
+        return base
+    return dataclasses.replace(base, disable=options.disable,
+                               verify=dataclasses.replace(VerifyParams(), skip=options.verify_skip))
+
+
+def _optimize(record: Method, grid: OccupancyMap, path: Trajectory, variant: Vehicle,
+              start_state: PoseLike | None, should_cancel: Callable[[], bool] | None) -> Trajectory:
+    """The paper's second stage: smooth the search path into a time-optimal trajectory that keeps
+    every constraint (and, beyond the paper, the footprint clear of obstacles). The optimizer
+    verifies its result independently and raises SolverError rather than return a trajectory that
+    fails the check."""
+    from planner.optimizer import optimize as run_optimizer
+
+    field = grid.distance_field()
+    return run_optimizer(
+        path, variant, start_state=start_state,
+        distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=record.name,
+        params=optimizer_params(record.name), should_cancel=should_cancel,
+    )
 
 
 @dataclass(frozen=True)
@@ -87,56 +115,43 @@ class PlanResult:
 
 def plan_detailed(
     grid: OccupancyMap,
-    start: Any,
-    goal: Any,
+    start: PoseLike,
+    goal: PoseLike,
     vehicle: Vehicle,
     method: str = DEFAULT_METHOD,
     params: SearchParams | None = None,
     *,
     should_cancel: Callable[[], bool] | None = None,
-    start_state: Any = None,
+    start_state: PoseLike | None = None,
     optimize: bool = True,
 ) -> PlanResult:
     """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
-    variant = vehicle_for_method(vehicle, method)
+    record = get_method(method)
+    variant = record.variant(vehicle)
     t0 = time.perf_counter()
-    found = search(grid, variant, start, goal, params, should_cancel=should_cancel, method=method)
+    found = search(grid, variant, start, goal, search_params(method, params), should_cancel=should_cancel,
+                   method=method)
     search_s = time.perf_counter() - t0
     trajectory = found.trajectory
     optimize_s = headless_s = 0.0
-    if method != "search" and optimize:
-        # The paper's second stage: smooth the search path into a time-optimal trajectory that
-        # keeps every constraint (and, beyond the paper, the footprint clear of obstacles). The
-        # optimizer verifies its result independently and raises SolverError rather than
-        # return a trajectory that fails the check.
-        from planner.optimizer import optimize as run_optimizer
-
-        field = grid.distance_field()
-        trajectory = run_optimizer(
-            trajectory, variant, start_state=start_state,
-            distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=method,
-            params=optimizer_params(method), should_cancel=should_cancel,
-        )
+    if record.optimizer is not None and optimize:
+        trajectory = _optimize(record, grid, trajectory, variant, start_state, should_cancel)
         optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
     timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s)
-    trajectory = Trajectory(
-        t=trajectory.t, pose=trajectory.pose, twist=trajectory.twist, steer=trajectory.steer,
-        speed=trajectory.speed, direction=trajectory.direction, phase=trajectory.phase,
-        wheel_names=trajectory.wheel_names, method=method, vehicle=vehicle.name, timing=timing,
-    )
+    trajectory = dataclasses.replace(trajectory, method=method, vehicle=vehicle.name, timing=timing)
     return PlanResult(trajectory, found, method, variant)
 
 
 def plan(
     grid: OccupancyMap,
-    start: Any,
-    goal: Any,
+    start: PoseLike,
+    goal: PoseLike,
     vehicle: Vehicle,
     method: str = DEFAULT_METHOD,
     params: SearchParams | None = None,
     *,
     should_cancel: Callable[[], bool] | None = None,
-    start_state: Any = None,
+    start_state: PoseLike | None = None,
     optimize: bool = True,
 ) -> Trajectory:
     """Plan a trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) for ``vehicle`` by ``method``.

@@ -14,6 +14,7 @@ from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import load_vehicle
 from planner.follower import FollowerCore, FollowerParams, PoseSample
 from planner.mpc import MpcParams, MpcSolution
+from tests.helpers.reference_paths import search_like
 
 V = load_vehicle("baggage_carrier")
 #: The follower's parameters in these tests: IPOPT's wall-time limit far beyond any solve, so a real
@@ -212,12 +213,6 @@ def test_wheels_are_turned_before_a_move_from_rest() -> None:
     """Before leaving a rest (the start, or a stop inside the plan) the follower sends an align
     command along the coming move, so the VCU turns the wheels without driving them (a zero
     twist makes it hold them)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from test_optimizer import search_like
-
     from planner.optimizer import optimize
 
     ref = search_like(V, [(1.5, 0.0, 0.0, 2.0), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.5, 2.0)])
@@ -314,12 +309,6 @@ def test_align_aims_at_the_direction_the_plan_leaves_the_rest_with() -> None:
     along knot 1's world velocity seen from the rest pose — the heading the optimizer gives the
     rest knot (κ-shifted) — not along knot 1's body twist, which the body's turn over the first
     interval has rotated."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from test_optimizer import search_like
-
     from planner.optimizer import optimize
 
     traj = optimize(search_like(V, [(1.0, 0.6, 0.45, 3.0)]), V)  # crab and turn from rest
