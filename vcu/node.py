@@ -35,6 +35,7 @@ import can
 from bridge.errors import ConfigError
 from bridge.model.messages import Inbox, Outbox
 from bridge.net.topics import Keys
+from bridge.shell.burst_log import BurstLog
 from bridge.shell.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 from vcu.core import (
     DEFAULT_CMD_TIMEOUT_S,
@@ -102,26 +103,6 @@ def _drain(q: deque[Any]) -> tuple[Any, ...]:
             out.append(q.popleft())
         except IndexError:
             return tuple(out)
-
-
-class _BurstLog:
-    """At most one warning per ``interval`` seconds per key, with the number suppressed since."""
-
-    def __init__(self, interval: float = 5.0) -> None:
-        self._interval = interval
-        self._state: dict[str, tuple[float, int]] = {}
-
-    def warning(self, key: str, fmt: str, *args: object) -> None:
-        now = time.monotonic()
-        last, suppressed = self._state.get(key, (-math.inf, 0))
-        if now - last < self._interval:
-            self._state[key] = (last, suppressed + 1)
-            return
-        if suppressed:
-            fmt += " (%d similar not logged)"
-            args = (*args, suppressed)
-        self._state[key] = (now, 0)
-        log.warning(fmt, *args)
 
 
 @dataclass
@@ -195,7 +176,7 @@ class VcuNode:
         self._status_out = Outbox("caws.vcu_status/1")
         self._twist_inbox = Inbox("caws.body_twist/1", keys.body_twist)
         self._estop_inbox = Inbox("caws.estop/1", keys.estop)
-        self._burst = _BurstLog()
+        self._burst = BurstLog(log)
         self._last_published_mode: Mode | None = None
         self._acc_limits = dict.fromkeys(LIMIT_NAMES, False)
         self._acc_faults = dict.fromkeys(FAULT_NAMES, False)
@@ -363,9 +344,9 @@ class VcuNode:
                                     self.counters.tx_errors)
             else:
                 self.counters.tx_frames += 1
-                name = self.core.codec.message_name(msg.arbitration_id)
-                if name is not None:
-                    tx_times[name] = self.clock()  # the next frame's limits count from here
+                sent_name = self.core.codec.message_name(msg.arbitration_id)
+                if sent_name is not None:
+                    tx_times[sent_name] = self.clock()  # the next frame's limits count from here
         self._tx_failed = frozenset(failed)
         self._tx_times = tx_times
         if cyclic:

@@ -96,10 +96,12 @@ class RawLimits:
             )
         specs = codec.signal_specs(WHEEL_CMD[WHEELS[0]])
         angle, speed = specs["STEER_ANGLE"], specs["WHEEL_SPEED"]
-        for w in WHEELS[1:]:
-            other = codec.signal_specs(WHEEL_CMD[w])
+        for wheel_name in WHEELS[1:]:
+            other = codec.signal_specs(WHEEL_CMD[wheel_name])
             if (other["STEER_ANGLE"], other["WHEEL_SPEED"]) != (angle, speed):
-                raise ConfigError(f"the DBC scales {WHEEL_CMD[w]} differently from {WHEEL_CMD[WHEELS[0]]}")
+                raise ConfigError(
+                    f"the DBC scales {WHEEL_CMD[wheel_name]} differently from {WHEEL_CMD[WHEELS[0]]}"
+                )
         res_a, res_s = angle.resolution, speed.resolution
         lo_raw: list[int] = []
         hi_raw: list[int] = []

@@ -63,6 +63,7 @@ from can.typechecking import AutoDetectedConfig, CanFilters
 from bridge.errors import StackError
 from bridge.net.session import LOOPBACK, flush_to_router, open_session, resolve_port
 from bridge.net.topics import Keys, resolve_robot
+from bridge.shell.burst_log import BurstLog
 
 log = logging.getLogger(__name__)
 
@@ -246,31 +247,6 @@ class ZenohCanStats:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-class _BurstLog:
-    """Log the first event of a burst at WARNING, then at most one line per ``interval`` seconds.
-
-    A flood of bad payloads or gaps must stay visible without drowning the log.
-    """
-
-    def __init__(self, logger: logging.Logger, interval: float = 5.0) -> None:
-        self._log = logger
-        self._interval = interval
-        self._last = -math.inf
-        self._suppressed = 0
-
-    def warning(self, fmt: str, *args: object) -> None:
-        now = time.monotonic()
-        if now - self._last < self._interval:
-            self._suppressed += 1
-            return
-        if self._suppressed:
-            fmt += " (%d similar events in the last %.0f s not logged)"
-            args = (*args, self._suppressed, now - self._last)
-        self._last = now
-        self._suppressed = 0
-        self._log.warning(fmt, *args)
-
-
 _CLOSED = object()
 
 
@@ -324,9 +300,7 @@ class ZenohCanBus(can.BusABC):
         self._sender_id = secrets.randbits(64)
         self._last_seq: dict[int, int] = {}
         self._stats = ZenohCanStats()
-        self._malformed_log = _BurstLog(log)
-        self._gap_log = _BurstLog(log)
-        self._overrun_log = _BurstLog(log)
+        self._burst_log = BurstLog(log)  # keys: "malformed", "gap", "overrun"
         self.receive_own_messages = bool(receive_own_messages)
         ignored = {k: v for k, v in kwargs.items() if v is not None}
         if ignored:
@@ -395,7 +369,7 @@ class ZenohCanBus(can.BusABC):
             msg, sender, seq = decode_frame(payload, self.channel)
         except WireFormatError as exc:
             self._stats.malformed += 1
-            self._malformed_log.warning("%s: dropped malformed payload: %s", self.key, exc)
+            self._burst_log.warning("malformed", "%s: dropped malformed payload: %s", self.key, exc)
             return
         except Exception:  # pragma: no cover - defensive: a callback must not die
             self._stats.malformed += 1
@@ -425,7 +399,8 @@ class ZenohCanBus(can.BusABC):
             self._stats.seq_gaps += 1
             self._stats.frames_missing += step - 1
             self._last_seq[sender] = seq
-            self._gap_log.warning(
+            self._burst_log.warning(
+                "gap",
                 "%s: %d frame(s) from sender %016x lost before seq %d (total gaps %d, missing %d)",
                 self.key, step - 1, sender, seq, self._stats.seq_gaps, self._stats.frames_missing,
             )
@@ -446,7 +421,8 @@ class ZenohCanBus(can.BusABC):
             return
         if self._queue_limit and self._queue.qsize() >= self._queue_limit:
             self._stats.rx_overruns += 1
-            self._overrun_log.warning(
+            self._burst_log.warning(
+                "overrun",
                 "%s: receive queue full (%d frames): reader too slow, %d frame(s) dropped so far",
                 self.key, self._queue_limit, self._stats.rx_overruns,
             )
