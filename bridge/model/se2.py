@@ -5,32 +5,73 @@ Poses are ``(x, y, yaw)``; a *relative pose* is expressed in the body frame of i
 map turns ζ into the relative pose at the end of that constant-twist arc, the log map is its
 inverse (the unique single-ICM manoeuvre between two poses). Every package (planner, sim, tools)
 uses these, so none keeps a private copy whose thresholds could drift.
+
+Shared formulas (as in :mod:`bridge.model.kinematics`): :func:`compose_terms` and
+:func:`exp_terms` use only ``+ − ×`` on their arguments, so the same formula runs on floats, numpy
+arrays (broadcasting) and CasADi symbols. The callers supply cos/sin (``math``, ``numpy`` or
+``casadi``) and, for the exponential, the two arc coefficients (:func:`arc_coefficients` for numpy;
+a CasADi caller builds them with ``if_else`` or a series). The array functions below are built on
+them, and the search's inner loop calls :func:`compose_terms` with ``math.cos``/``math.sin`` of a
+scalar heading (the same arithmetic, without numpy's per-call cost).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+T = TypeVar("T")
+
+#: Below this yaw change (rad) the arc coefficients use their Taylor expansions.
+SMALL_ANGLE = 1e-9
+_TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(a: Any) -> Any:
     """Wrap angles to [−π, π) for any finite input (also far below −π, unlike ``fmod(a+π, 2π)−π``)."""
-    return np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi) - math.pi
+    return np.mod(np.asarray(a, dtype=float) + math.pi, _TWO_PI) - math.pi
+
+
+def wrap_scalar(a: float) -> float:
+    """:func:`wrap_angle` for one Python float (the same floored modulo, a float result, no numpy call)."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def compose_terms(px: T, py: T, c: Any, s: Any, qx: Any, qy: Any) -> tuple[T, T]:
+    """Position of the body-frame point (qx, qy) of a body at (px, py) with heading cos/sin (c, s).
+
+    ``+ − ×`` only: floats, numpy arrays and CasADi symbols alike (the position part of a pose
+    composition, and the world position of a body point).
+    """
+    return px + c * qx - s * qy, py + s * qx + c * qy  # type: ignore[operator, return-value]
+
+
+def exp_terms(zx: T, zy: T, s: Any, c: Any) -> tuple[T, T]:
+    """Translation of the SE(2) exponential of (zx, zy, θ) given ``s = sin θ/θ`` and ``c = (1−cos θ)/θ``.
+
+    ``+ − ×`` only (see :func:`compose_terms`); the yaw part of the exponential is θ itself.
+    """
+    return s * zx - c * zy, c * zx + s * zy  # type: ignore[operator, return-value]
+
+
+def arc_coefficients(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(sin θ/θ, (1 − cos θ)/θ)`` elementwise, with their Taylor expansions below :data:`SMALL_ANGLE`."""
+    small = np.abs(th) < SMALL_ANGLE
+    safe = np.where(small, 1.0, th)
+    s = np.where(small, 1.0 - th * th / 6.0, np.sin(safe) / safe)
+    c = np.where(small, th / 2.0, (1.0 - np.cos(safe)) / safe)
+    return s, c
 
 
 def se2_exp(zeta: np.ndarray) -> np.ndarray:
     """Integrated body twist (..., 3) → relative pose (dx, dy, dθ) (..., 3) in the start body frame."""
     z = np.asarray(zeta, dtype=float)
-    zx, zy, th = z[..., 0], z[..., 1], z[..., 2]
-    small = np.abs(th) < 1e-9
-    safe = np.where(small, 1.0, th)
-    s = np.where(small, 1.0 - th * th / 6.0, np.sin(safe) / safe)  # sin θ / θ
-    c = np.where(small, th / 2.0, (1.0 - np.cos(safe)) / safe)  # (1 − cos θ) / θ
+    th = z[..., 2]
+    s, c = arc_coefficients(th)
     out = np.empty(z.shape)
-    out[..., 0] = s * zx - c * zy
-    out[..., 1] = c * zx + s * zy
+    out[..., 0], out[..., 1] = exp_terms(z[..., 0], z[..., 1], s, c)
     out[..., 2] = th
     return out
 
@@ -44,11 +85,8 @@ def se2_log(rel: np.ndarray) -> np.ndarray:
     r = np.asarray(rel, dtype=float)
     dx, dy = r[..., 0], r[..., 1]
     th = wrap_angle(r[..., 2])
-    small = np.abs(th) < 1e-9
-    safe = np.where(small, 1.0, th)
     # Inverse of the 2x2 matrix [[s, -c], [c, s]] of se2_exp: (1/(s²+c²)) [[s, c], [-c, s]].
-    s = np.where(small, 1.0 - th * th / 6.0, np.sin(safe) / safe)
-    c = np.where(small, th / 2.0, (1.0 - np.cos(safe)) / safe)
+    s, c = arc_coefficients(th)
     det = s * s + c * c
     out = np.empty(r.shape)
     out[..., 0] = (s * dx + c * dy) / det
@@ -63,8 +101,7 @@ def compose(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
     q = np.asarray(rel, dtype=float)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
     out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = p[..., 0] + c * q[..., 0] - s * q[..., 1]
-    out[..., 1] = p[..., 1] + s * q[..., 0] + c * q[..., 1]
+    out[..., 0], out[..., 1] = compose_terms(p[..., 0], p[..., 1], c, s, q[..., 0], q[..., 1])
     out[..., 2] = p[..., 2] + q[..., 2]
     return out
 
