@@ -329,3 +329,54 @@ def test_replays_keep_a_publisher_remembered() -> None:
         wall.t += 1.0
         assert inbox.decode(_twist_at(wall.t, 49)) is None
     assert inbox.reasons == {"replay": 10}
+
+
+def _dbc_status_message() -> Any:
+    """VCU_STATUS read straight from the DBC file with cantools (independent of the codec)."""
+    import cantools
+
+    from dbc import DBC_PATH
+
+    return cantools.database.load_file(str(DBC_PATH), strict=True).get_message_by_name("VCU_STATUS")
+
+
+def test_vcu_modes_and_flags_are_the_dbcs() -> None:
+    from bridge.model.messages import vcu_modes, vcu_status_flags
+
+    msg = _dbc_status_message()
+    table = msg.get_signal_by_name("MODE").choices
+    assert vcu_modes() == tuple(str(table[k]) for k in sorted(table))
+    assert "FAULT" in vcu_modes() and "INIT" in vcu_modes()
+    flags = vcu_status_flags()
+    assert flags["limits"] == tuple(s.name[6:].lower() for s in msg.signals if s.name.startswith("LIMIT_"))
+    assert flags["faults"] == tuple(s.name[6:].lower() for s in msg.signals if s.name.startswith("FAULT_"))
+    assert {"fb_crc", "foreign_cmd", "fb_mismatch"} <= set(flags["faults"])
+
+
+def test_vcu_status_mode_is_checked_against_the_dbc() -> None:
+    base = {"limits": {}, "faults": {}, "cmd_age_s": None, "counters": {}}
+    for mode in _dbc_status_message().get_signal_by_name("MODE").choices.values():
+        assert decode("caws.vcu_status/1", Outbox("caws.vcu_status/1").make(mode=str(mode), **base))["mode"] == mode
+    doc = {"schema": "caws.vcu_status/1", "seq": 0, "stamp": 1.0, "mode": "DRIVING", **base}
+    with pytest.raises(MessageError, match="mode: must be one of INIT, ACTIVE, TIMEOUT, ESTOP, FAULT, got 'DRIVING'"):
+        decode("caws.vcu_status/1", json.dumps(doc).encode())
+
+
+def test_the_vcu_reports_every_dbc_flag_on_zenoh() -> None:
+    """The zenoh status names every flag the DBC's VCU_STATUS has (it may add finer ones)."""
+    from bridge.model.messages import vcu_status_flags
+    from vcu.core import FAULT_NAMES, LIMIT_NAMES
+
+    flags = vcu_status_flags()
+    assert set(flags["limits"]) <= set(LIMIT_NAMES)
+    assert set(flags["faults"]) <= set(FAULT_NAMES)
+
+
+def test_method_fields_take_the_registry_names() -> None:
+    from bridge.model.methods import NAMES
+
+    for name in NAMES:
+        assert decode("caws.goal/1", Outbox("caws.goal/1").make(x=0.0, y=0.0, yaw=0.0, method=name))["method"] == name
+    doc = {"schema": "caws.goal/1", "seq": 0, "stamp": 1.0, "x": 0.0, "y": 0.0, "yaw": 0.0, "method": "fast"}
+    with pytest.raises(MessageError, match="method: must be one of"):
+        decode("caws.goal/1", json.dumps(doc).encode())

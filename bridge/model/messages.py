@@ -11,6 +11,11 @@ enforces each schema's freshness and replay policy (stamp window on the wall clo
 bad, oversized or replayed messages is never fatal nor noisy.
 
 JSON keeps every message readable with any zenoh tool and any language; the rates are low.
+
+Vocabularies come from their one home, not from lists here: the planning methods from the method
+registry (:mod:`bridge.model.methods`), the VCU's mode names and status flags from the DBC's
+``VCU_STATUS`` message through the CAN model (:func:`vcu_modes`, :func:`vcu_status_flags`; loaded on
+first use, so a process that never sees a VCU status does not load the DBC).
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Any
 
 from bridge.errors import MessageError
+from bridge.model.methods import NAMES as METHODS
 
 log = logging.getLogger(__name__)
 
@@ -37,9 +44,30 @@ MAX_COORD = 1.0e6  # m
 MAX_PAYLOAD = 16 * 1024 * 1024  # bytes (a trajectory of thousands of knots fits)
 MAX_SRC_LEN = 64  # characters of a publisher id
 
-MODES = ("INIT", "ACTIVE", "TIMEOUT", "ESTOP", "FAULT")
 FOLLOWER_STATES = ("idle", "tracking", "arrived", "failed", "stopped")
-METHODS = ("c-aws", "omni", "s-aws", "search")
+
+
+@cache
+def vcu_modes() -> tuple[str, ...]:
+    """The VCU's mode names in raw order: the DBC's ``VAL_`` table of ``VCU_STATUS.MODE``."""
+    from bridge.can.dbc_model import VCU_STATUS, value_table
+
+    return tuple(value_table(VCU_STATUS, "MODE"))
+
+
+@cache
+def vcu_status_flags() -> dict[str, tuple[str, ...]]:
+    """The status flags of the DBC's ``VCU_STATUS``, by group: ``{"limits": (...), "faults": (...)}``,
+    each the signal name after its ``LIMIT_`` / ``FAULT_`` prefix, lower case, in bit order (e.g.
+    ``FAULT_FB_CRC`` → ``fb_crc``). A ``caws.vcu_status/1`` message carries at least these names in
+    its ``limits`` and ``faults`` objects; the VCU may add finer ones that CAN reports on the
+    nearest bit (``yaw_rate`` on ``LIMIT_WHEEL_SPEED``, ``vy_dropped`` on ``LIMIT_STEER_ANGLE``,
+    ``fb_wheel_fault``)."""
+    from bridge.can.dbc_model import VCU_STATUS, shipped_model
+
+    names = tuple(shipped_model().signal_specs(VCU_STATUS))
+    return {group: tuple(n[len(prefix):].lower() for n in names if n.startswith(prefix))
+            for group, prefix in (("limits", "LIMIT_"), ("faults", "FAULT_"))}
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +101,12 @@ _TWIST = {
     "vy": _num(-MAX_SPEED, MAX_SPEED),
     "wz": _num(-MAX_YAW_RATE, MAX_YAW_RATE),
 }
+
+
+def _check_mode(value: Any, where: str) -> None:
+    modes = vcu_modes()
+    if value not in modes:
+        raise MessageError(f"{where}: must be one of {', '.join(modes)}, got {value!r}")
 
 
 def _check_pose_obj(value: Any, where: str) -> None:
@@ -155,9 +189,9 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "caws.sim_reset/1": {**_COMMON, **_POSE},
     "caws.vcu_status/1": {
         **_COMMON,
-        "mode": Field("str", choices=MODES),
-        "limits": Field("dict"),  # name → bool: steer_angle, steer_rate, wheel_speed, wheel_accel
-        "faults": Field("dict"),  # name → bool: cmd_invalid, fb_crc, fb_counter, fb_stale, can_tx
+        "mode": Field("str", check=_check_mode),  # vcu_modes(): the DBC's VCU_STATUS.MODE names
+        "limits": Field("dict"),  # name → bool: vcu_status_flags()["limits"] (+ the VCU's finer ones)
+        "faults": Field("dict"),  # name → bool: vcu_status_flags()["faults"] (+ the VCU's finer ones)
         "cmd_age_s": _num(0.0, 1.0e9, nullable=True),
         "counters": Field("dict"),  # name → int: rejected commands, bad frames, tx errors ...
         "wheels": Field("list", required=False),  # [{name, steer, speed}] as last sent

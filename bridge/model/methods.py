@@ -23,10 +23,12 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from bridge.errors import ConfigError
-from bridge.model.vehicle import Vehicle
+
+if TYPE_CHECKING:  # only annotations: the message schemas import this module, and stay light
+    from bridge.model.vehicle import Vehicle
 
 #: How the follower reads a method's trajectory: ``"smooth"`` (the optimizer's: the twist at a
 #: knot is the state velocity there) or ``"piecewise"`` (a raw search path: knot k's twist drives
@@ -34,7 +36,7 @@ from bridge.model.vehicle import Vehicle
 FollowerKind = Literal["smooth", "piecewise"]
 
 #: The vehicle a method plans for, derived from the described one.
-VehicleVariant = Callable[[Vehicle], Vehicle]
+VehicleVariant = Callable[["Vehicle"], "Vehicle"]
 
 
 def as_described(vehicle: Vehicle) -> Vehicle:
