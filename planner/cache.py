@@ -67,7 +67,7 @@ def _default_sizer(key: Hashable, value: Any) -> int:
     return estimate_bytes(value)
 
 
-class BoundedLru(OrderedDict):  # type: ignore[type-arg]
+class BoundedLru(OrderedDict[Hashable, Any]):
     """A dict-compatible LRU cache bounded by entry count and estimated bytes.
 
     Reading an entry (``cache[key]``, :meth:`get`) makes it the most recent; inserting evicts the
@@ -166,7 +166,7 @@ class BoundedLru(OrderedDict):  # type: ignore[type-arg]
     def __eq__(self, other: object) -> bool:
         return self is other
 
-    __hash__ = object.__hash__
+    __hash__ = object.__hash__  # type: ignore[assignment]  # identity, like __eq__ (dict sets None)
 
     # -- bounds --------------------------------------------------------------------------------
 

@@ -58,7 +58,7 @@ class ClearancePolicy:
         zone2 = self.zone ** 2
         sx, sy = self.start_xy
         gx, gy = self.goal_xy
-        return ((x - sx) ** 2 + (y - sy) ** 2 <= zone2) | ((x - gx) ** 2 + (y - gy) ** 2 <= zone2)  # type: ignore[no-any-return]
+        return ((x - sx) ** 2 + (y - sy) ** 2 <= zone2) | ((x - gx) ** 2 + (y - gy) ** 2 <= zone2)
 
     def floor_at(self, poses: np.ndarray) -> np.ndarray:
         """(S,) m, the smallest clearance allowed at each pose (S, 3): −inf in the exempt zones."""
@@ -72,7 +72,7 @@ class ClearancePolicy:
     def shortfall(self, clr: np.ndarray | float) -> np.ndarray:
         """φ(c) = (1 − c/c_des)₊², elementwise."""
         short = np.clip(1.0 - np.asarray(clr) * (1.0 / self.desired), 0.0, 1.0)
-        return short * short  # type: ignore[no-any-return]
+        return short * short
 
     def pose_clearance(self, checker: FootprintChecker, pose: np.ndarray) -> float:
         """m, the capped clearance estimate of one pose (0 when the policy is off)."""

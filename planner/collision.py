@@ -30,7 +30,7 @@ combines it with the rigorous swept test: one pass over the sweep samples decide
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +55,7 @@ class FootprintChecker:
     outline: np.ndarray  #: (B, 2) body-frame points on the polygon's boundary (clearance estimates)
 
     @classmethod
-    def build(cls, field: DistanceField, polygon: np.ndarray | list[tuple[float, float]],
+    def build(cls, field: DistanceField, polygon: np.ndarray | Sequence[tuple[float, float]],
               sample_spacing: float, edge_spacing: float = 0.3) -> FootprintChecker:
         """Tile ``polygon`` (body frame) with squares of side ≤ ``sample_spacing`` (m); sample its
         outline every ≤ ``edge_spacing`` (m) for clearance estimates."""

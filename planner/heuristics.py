@@ -102,7 +102,7 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
            (clearance_desired, clearance_weight) if weighted else None)
     cache = map_memo(grid)
     if key in cache:
-        return cache[key]  # type: ignore[no-any-return]
+        return cache[key]
     from scipy.sparse import csr_matrix
 
     rows = max(1, math.ceil(grid.height / resolution - 1e-9))
@@ -186,7 +186,7 @@ class ObstacleHeuristic:
                 d = d.reshape(gg.rows, gg.cols)
                 d.setflags(write=False)
                 cache[key] = d
-            return cache[key]  # type: ignore[no-any-return]
+            return cache[key]
 
         dist = run(gg.graph, None)
         penalty = None

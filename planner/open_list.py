@@ -6,8 +6,9 @@ one Python object per node (most generated nodes are never popped).
 
 Why an open list of *sibling batches*: the successors of one expansion are sorted by f once, and
 only the best not-yet-popped member of each batch sits in the heap; popping it pushes its next
-sibling. An expansion then costs one heap push instead of P. Ties are broken by insertion order
-(a sequence number), which makes the search deterministic.
+sibling. An expansion then costs one heap push instead of P. Ties are broken by the order in which
+entries entered the heap (a sequence number; a sibling enters when its predecessor is popped),
+which makes the search deterministic.
 
 :func:`one_per_cell` is the batch-level part of Hybrid-A*'s per-cell pruning: of several siblings
 landing in the same lattice cell only one may claim it.
@@ -131,4 +132,4 @@ def one_per_cell(keys: np.ndarray, g: np.ndarray, likely_blocked: np.ndarray | N
     dup[1:] = keys[order[1:]] == keys[order[:-1]]
     if not dup.any():
         return None
-    return order[~dup]  # type: ignore[no-any-return]
+    return order[~dup]

@@ -34,7 +34,7 @@ from functools import lru_cache
 import numpy as np
 
 from bridge.model.kinematics import limit_product, wheel_velocity
-from bridge.model.se2 import compose, relative, se2_exp, se2_log, wrap_angle
+from bridge.model.se2 import compose, relative, se2_exp, se2_log, wrap_angle, wrap_scalar
 from bridge.model.vehicle import Vehicle
 
 #: Below this (rad) a yaw change is a pure translation; below ``_TINY_ICM`` (m) an ICM is the centre.
@@ -51,16 +51,6 @@ _LIMIT_TOL = 1e-12
 # --------------------------------------------------------------------------- SE(2)
 
 
-def icm_of(zeta: np.ndarray) -> np.ndarray:
-    """ICM (..., 2) in the start body frame; NaN for translations."""
-    z = np.asarray(zeta, dtype=float)
-    th = z[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cx = np.where(np.abs(th) > _TINY_YAW, -z[..., 1] / th, np.nan)
-        cy = np.where(np.abs(th) > _TINY_YAW, z[..., 0] / th, np.nan)
-    return np.stack([cx, cy], axis=-1)
-
-
 def icm_zeta(icm: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
     """Integrated twist of a rotation by ``dtheta`` about ``icm`` (body frame): ``(θ c_y, −θ c_x, θ)``."""
     c = np.asarray(icm, dtype=float)
@@ -69,12 +59,6 @@ def icm_zeta(icm: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- wheels
-
-
-def continuous_steering(vehicle: Vehicle) -> np.ndarray:
-    """(N,) True for wheels whose servo can turn all the way round (range ≥ 2π): angles wrap."""
-    lim = vehicle.steer_limits
-    return (lim[:, 1] - lim[:, 0]) >= 2.0 * math.pi - 1e-9
 
 
 @dataclass(frozen=True)
@@ -469,18 +453,21 @@ def _nonzero(segments: list[np.ndarray]) -> list[np.ndarray]:
     return [z for z in segments if math.hypot(z[0], z[1]) > 1e-9 or abs(z[2]) > 1e-9]
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def arc_connection(start: np.ndarray, goal: np.ndarray) -> Connection:
     """The single constant twist from ``start`` to ``goal`` (a rotation about their common ICM)."""
     return Connection("arc", (se2_log(relative(start, goal)),))
 
 
 def _rtr_raw(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, keep: int = 2) -> list[Connection]:
+    """Rotate in place, translate, rotate in place — with the intermediate heading chosen so the
+    translation's body-frame direction is feasible, and as little rotation as possible.
+
+    The optimum of ``|θm − θs| + |θg − θm|`` over the feasible θm is either the start or goal
+    heading or a boundary of the feasible translation set (:func:`translation_directions`); the
+    ``keep`` candidates with the least rotation whose translation is feasible are returned.
+    """
     th_s = float(start[2])
-    d_total = _wrap(float(goal[2]) - th_s)
+    d_total = wrap_scalar(float(goal[2]) - th_s)
     dx, dy = float(goal[0] - start[0]), float(goal[1] - start[1])
     dist = math.hypot(dx, dy)
     if dist < 1e-9:
@@ -494,15 +481,15 @@ def _rtr_raw(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, keep: int = 
     cands += [phi - a for a in feasible_translation_boundaries(vehicle)]
     scored = []
     for th_m in cands:
-        r1 = _wrap(th_m - th_s)
+        r1 = wrap_scalar(th_m - th_s)
         th_m = th_s + r1
-        r2 = _wrap(th_s + d_total - th_m)
+        r2 = wrap_scalar(th_s + d_total - th_m)
         scored.append((abs(r1) + abs(r2), r1, th_m, r2))
     scored.sort(key=lambda t: t[0])
     out: list[Connection] = []
     seen: list[float] = []
     for _, r1, th_m, r2 in scored:
-        if any(abs(_wrap(th_m - o)) < 1e-6 for o in seen):
+        if any(abs(wrap_scalar(th_m - o)) < 1e-6 for o in seen):
             continue
         seen.append(th_m)
         alpha = phi - th_m
@@ -513,17 +500,6 @@ def _rtr_raw(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, keep: int = 
         if len(out) >= keep:
             break
     return out
-
-
-def rtr_connections(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, keep: int = 2) -> list[Connection]:
-    """Rotate in place, translate, rotate in place — with the intermediate heading chosen so the
-    translation's body-frame direction is feasible, and as little rotation as possible.
-
-    The optimum of ``|θm − θs| + |θg − θm|`` over the feasible θm is either the start or goal
-    heading or a boundary of the feasible translation set (:func:`translation_directions`); the
-    ``keep`` feasible candidates with the least rotation are returned.
-    """
-    return _feasible(vehicle, _rtr_raw(vehicle, start, goal, keep))
 
 
 def _dubins_forward(p: np.ndarray, g: np.ndarray, rho: float) -> list[list[np.ndarray]]:
@@ -576,6 +552,9 @@ def _dubins_forward(p: np.ndarray, g: np.ndarray, rho: float) -> list[list[np.nd
 
 
 def _dubins_raw(start: np.ndarray, goal: np.ndarray, rho: float) -> list[Connection]:
+    """CSC connections with turning radius ``rho``, all forward or all backward (unchecked for the
+    wheels). They need only ICMs on the body y axis, so they exist for car-like layouts (S-AWS, the
+    bicycle) that can neither crab nor rotate in place."""
     if not math.isfinite(rho):
         return []
     p = np.asarray(start, dtype=float)
@@ -591,15 +570,6 @@ def _dubins_raw(start: np.ndarray, goal: np.ndarray, rho: float) -> list[Connect
         if segs:
             out.append(Connection("dubins", tuple(segs)))
     return out
-
-
-def dubins_connections(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, rho: float) -> list[Connection]:
-    """CSC connections with turning radius ``rho``, all forward or all backward.
-
-    They need only ICMs on the body y axis, so they exist for car-like layouts (S-AWS, the
-    bicycle) that can neither crab nor rotate in place.
-    """
-    return _feasible(vehicle, _dubins_raw(start, goal, rho))
 
 
 def _feasible(vehicle: Vehicle, cands: list[Connection]) -> list[Connection]:

@@ -346,7 +346,8 @@ class _Run:
         self.k_h = params.heuristic_weight
         self.inv_yaw_rate = 1.0 / vehicle.max_yaw_rate
         self.goal_yaw = float(goal[2])
-        self.ends = tuple(np.ascontiguousarray(self.table.end[:, k]) for k in range(3))
+        end = self.table.end
+        self.ends = (np.ascontiguousarray(end[:, 0]), np.ascontiguousarray(end[:, 1]), np.ascontiguousarray(end[:, 2]))
         self.centre = (float(self.checker.centre[0]), float(self.checker.centre[1]))
         self.nodes = Nodes(vehicle.n_wheels)
         self.open = OpenList()
@@ -392,7 +393,7 @@ class _Run:
         """Push node ``i``'s successors: every primitive, timed from its wheel state, one per cell."""
         n, policy, best_g = self.nodes, self.policy, self.best_g
         # 1. Where every primitive ends, and in which cell.
-        sx, sy, sth = successor_poses(n.pose[i], self.ends)  # type: ignore[arg-type]
+        sx, sy, sth = successor_poses(n.pose[i], self.ends)
         keys, cell, inside = self.lattice.keys(sx, sy, sth)
         # 2. What it costs from this node's wheel state; keep those that improve an open cell.
         eb = self.model.step(self.state_of(i), self.table.moves)

@@ -18,7 +18,7 @@ from bridge.model.trajectory import Trajectory
 from planner.collision import FootprintChecker
 from planner.heuristics import ObstacleHeuristic
 from planner.search import SearchParams, search
-from tests.test_search import CARRIER, RES, _arc, _block, _grid, check
+from tests.helpers.search_grids import CARRIER, RES, arc_pose, block, check, grid_array
 
 PLAIN = SearchParams(clearance_weight=0.0, clearance_min=0.0)  #: the search without clearance terms
 
@@ -41,7 +41,7 @@ def clearances(traj: Trajectory, grid: OccupancyMap, step: float = 0.05) -> tupl
     for k in range(traj.n_knots - 1):
         vx, vy, wz = traj.twist[k] * dt[k]
         n = max(1, math.ceil((abs(wz) * far + math.hypot(vx, vy)) / step))
-        poses += [_arc(traj.pose[k], traj.twist[k], dt[k] * s) for s in np.linspace(0.0, 1.0, n, endpoint=False)]
+        poses += [arc_pose(traj.pose[k], traj.twist[k], dt[k] * s) for s in np.linspace(0.0, 1.0, n, endpoint=False)]
     p = np.array(poses)
     polys = [translate(rotate(fp, th, origin=(0, 0), use_radians=True), x, y) for x, y, th in p]
     return p, distance(np.array(polys, dtype=object), _blocked(grid))
@@ -55,9 +55,9 @@ def outside_zones(poses: np.ndarray, start: tuple, goal: tuple, zone: float) -> 
 @pytest.fixture(scope="module")
 def corridor() -> OccupancyMap:
     """40 m × 5 m of free lane between two walls."""
-    occ = _grid(40, 6)
-    _block(occ, 0, 0, 40, 0.5)
-    _block(occ, 0, 5.5, 40, 6)
+    occ = grid_array(40, 6)
+    block(occ, 0, 0, 40, 0.5)
+    block(occ, 0, 5.5, 40, 6)
     return OccupancyMap.from_array(occ, RES)
 
 
@@ -67,12 +67,12 @@ BAY = 2.5  #: m, bay width: 0.15 m either side of the 2.2 m wide carrier
 @pytest.fixture(scope="module")
 def bays() -> OccupancyMap:
     """A lane (y 0.5..8) below a row of parked blocks with two 2.5 m × 4 m perpendicular bays."""
-    occ = _grid(30, 14)
-    _block(occ, 0, 0, 30, 0.5)
+    occ = grid_array(30, 14)
+    block(occ, 0, 0, 30, 0.5)
     for x0, x1 in ((0, 6), (6 + BAY, 20), (20 + BAY, 30)):
-        _block(occ, x0, 8, x1, 14)
+        block(occ, x0, 8, x1, 14)
     for x0 in (6, 20):
-        _block(occ, x0, 12, x0 + BAY, 14)
+        block(occ, x0, 12, x0 + BAY, 14)
     return OccupancyMap.from_array(occ, RES)
 
 
@@ -80,9 +80,9 @@ def bays() -> OccupancyMap:
 def gates() -> OccupancyMap:
     """A wall across a 30 m × 20 m hall with a narrow gate on the straight line (2.7 m: 0.25 m either
     side of the carrier) and a wide one (6 m) 6 m to the side."""
-    occ = _grid(30, 20)
+    occ = grid_array(30, 20)
     for y0, y1 in ((0, 6.65), (9.35, 12), (18, 20)):
-        _block(occ, 14.5, y0, 15.5, y1)
+        block(occ, 14.5, y0, 15.5, y1)
     return OccupancyMap.from_array(occ, RES)
 
 

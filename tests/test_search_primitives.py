@@ -17,6 +17,7 @@ from bridge.model.maps import OccupancyMap, load_parking_lot
 from bridge.model.se2 import compose, se2_exp, se2_log
 from bridge.model.vehicle import Wheel, load_vehicle
 from planner.collision import FootprintChecker
+from planner.expansion import EdgeModel, WheelState
 from planner.primitives import (
     build_table,
     connections,
@@ -26,7 +27,7 @@ from planner.primitives import (
     wheel_reps,
     zeta_feasible,
 )
-from planner.search import EdgeModel, SearchParams, WheelState
+from planner.search import SearchParams
 
 CARRIER = load_vehicle("baggage_carrier")
 AUTHORS = {"max_arc": math.sqrt(2) / 2}  # the authors' arc cap; every other table setting is theirs

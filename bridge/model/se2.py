@@ -39,13 +39,13 @@ def wrap_scalar(a: float) -> float:
     return (a + math.pi) % _TWO_PI - math.pi
 
 
-def compose_terms(px: T, py: T, c: Any, s: Any, qx: Any, qy: Any) -> tuple[T, T]:
+def compose_terms(px: Any, py: Any, c: Any, s: Any, qx: T, qy: T) -> tuple[T, T]:
     """Position of the body-frame point (qx, qy) of a body at (px, py) with heading cos/sin (c, s).
 
     ``+ − ×`` only: floats, numpy arrays and CasADi symbols alike (the position part of a pose
     composition, and the world position of a body point).
     """
-    return px + c * qx - s * qy, py + s * qx + c * qy  # type: ignore[operator, return-value]
+    return px + c * qx - s * qy, py + s * qx + c * qy
 
 
 def exp_terms(zx: T, zy: T, s: Any, c: Any) -> tuple[T, T]:
@@ -53,7 +53,7 @@ def exp_terms(zx: T, zy: T, s: Any, c: Any) -> tuple[T, T]:
 
     ``+ − ×`` only (see :func:`compose_terms`); the yaw part of the exponential is θ itself.
     """
-    return s * zx - c * zy, c * zx + s * zy  # type: ignore[operator, return-value]
+    return s * zx - c * zy, c * zx + s * zy
 
 
 def arc_coefficients(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
