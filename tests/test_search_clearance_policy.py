@@ -88,7 +88,7 @@ def _half_width() -> float:
 
 
 def test_path_penalty_along_a_wall(wall) -> None:
-    grid, checker = wall
+    _, checker = wall
     pol = ClearancePolicy(1.0, 4.0, 0.2, 0.0, (-50.0, -50.0), (-50.0, -50.0), CARRIER.max_wheel_speed)
     seg = (np.array([10.0, 0.0, 0.0]),)
     # 0.5 m from the wall: φ = 0.25 on the whole 10 m, penalty 4/v_max · 10 · 0.25 (estimates to ~field spacing).
@@ -101,7 +101,7 @@ def test_path_penalty_along_a_wall(wall) -> None:
 
 
 def test_edge_ok_with_and_without_floor(wall) -> None:
-    grid, checker = wall
+    _, checker = wall
     zeta = np.array([1.0, 0.0, 0.0])
     end = lambda p: p + zeta  # noqa: E731 - a translation along x from heading 0
     samples = checker.sweep_samples(zeta, 0.3)

@@ -95,7 +95,8 @@ def test_connect_refuses_a_shot_beyond_the_bound(open_map: OccupancyMap) -> None
     goal = (14.0, 11.0, 0.5)
     strict = ShotRules(25.0, 2.0, cost_ratio=0.5, cost_slack=0.0, penalty_slack=1.0, candidates=6, sight_slack=1.0,
                        sweep_step=0.3, max_arc=1.0, yaw_max=math.pi / 4)
-    assert _connector(_paper(goal), False, open_map, goal, strict).connect(np.array([8.0, 9.0, 0.2]), AT_REST, 0) is None
+    gc = _connector(_paper(goal), False, open_map, goal, strict)
+    assert gc.connect(np.array([8.0, 9.0, 0.2]), AT_REST, 0) is None
 
 
 def test_connect_refuses_a_blocked_shot() -> None:
