@@ -32,8 +32,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bridge.can.codec import VCU_STATUS, cycle_time_s
+
 ROBOT = "bench"
-VCU_PERIOD_S = 0.02
+VCU_PERIOD_S = cycle_time_s(VCU_STATUS)  #: the DBC's cycle of the VCU's frames (20 ms)
 
 
 def free_port() -> int:

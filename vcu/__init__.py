@@ -1,7 +1,10 @@
 """VCU emulator: body twist → per-wheel steer/speed on CAN, within every limit of the vehicle file.
 
 Modules: :mod:`vcu.stages` (the limiting pipeline, one pure function per stage), :mod:`vcu.core`
-(:class:`~vcu.core.VcuCore`, the deterministic cycle), :mod:`vcu.node` (the real-time shell: zenoh,
+(:class:`~vcu.core.VcuCore`, the deterministic cycle, and the entry point ``caws.cores: vcu``) with
+:mod:`vcu.interface` (inputs, outputs, modes and status names from the DBC), :mod:`vcu.config`
+(tunables, the cycle from the DBC), :mod:`vcu.supervisor` (E-stop, faults, mode) and
+:mod:`vcu.transmit` (sent-frame reference, encoding); :mod:`vcu.node` (the real-time shell: zenoh,
 CAN, clock), :mod:`vcu.command` (``caws vcu``); ``python -m vcu`` runs the node.
 
 Decisions (why, not just what):

@@ -59,6 +59,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
 import can
 
@@ -524,3 +525,14 @@ class VcuCore:
         if sent.t is None:
             return self.config.period_s
         return max(0.0, min(t - sent.t, self.config.period_s))
+
+
+if TYPE_CHECKING:
+    # The contract of the ``caws.cores`` entry point ``vcu`` (bridge.model.cores): mypy checks here
+    # that this module and its core offer what the lockstep runner uses, so a refactor of the core
+    # cannot break sim/closed_loop.py unseen.
+    import vcu.core as _this_module
+    from bridge.model.cores import VcuCoreLike, VcuModule
+
+    _module_contract: VcuModule[TwistCommand, RxFrame, CommandInput, FeedbackInput] = _this_module
+    _core_contract: type[VcuCoreLike[CommandInput, FeedbackInput]] = VcuCore

@@ -39,6 +39,7 @@ from bridge.shell.burst_log import BurstLog
 from bridge.shell.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 from vcu.core import (
     DEFAULT_CMD_TIMEOUT_S,
+    DEFAULT_PERIOD_S,
     FAULT_NAMES,
     LIMIT_NAMES,
     STATE_FAULTS,
@@ -56,7 +57,7 @@ from vcu.core import (
 log = logging.getLogger(__name__)
 
 NODE = "vcu"
-DEFAULT_RATE_HZ = 50.0
+DEFAULT_RATE_HZ = 1.0 / DEFAULT_PERIOD_S  #: the DBC's cycle of WHEEL_CMD_* / VCU_STATUS (50 Hz)
 DEFAULT_STATUS_RATE_HZ = 10.0
 #: Longest a single ``bus.send`` may block (s): a full socket buffer must not stall the cycle.
 SEND_TIMEOUT_S = 0.002
@@ -76,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_common_arguments(parser)
     parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
-                        help=f"cycle rate in Hz (default {DEFAULT_RATE_HZ:g}, the DBC's 20 ms cycle)")
+                        help=f"cycle rate in Hz (default {DEFAULT_RATE_HZ:g}, the DBC's {DEFAULT_PERIOD_S * 1000:g} ms cycle)")
     parser.add_argument("--timeout", type=float, default=DEFAULT_CMD_TIMEOUT_S, metavar="SECONDS",
                         help=f"command watchdog: a twist older than this stops the vehicle "
                              f"(default {DEFAULT_CMD_TIMEOUT_S:g} s)")
