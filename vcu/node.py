@@ -77,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_common_arguments(parser)
     parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
-                        help=f"cycle rate in Hz (default {DEFAULT_RATE_HZ:g}, the DBC's {DEFAULT_PERIOD_S * 1000:g} ms cycle)")
+                        help=f"cycle rate in Hz (default {DEFAULT_RATE_HZ:g}, "
+                             f"the DBC's {DEFAULT_PERIOD_S * 1000:g} ms cycle)")
     parser.add_argument("--timeout", type=float, default=DEFAULT_CMD_TIMEOUT_S, metavar="SECONDS",
                         help=f"command watchdog: a twist older than this stops the vehicle "
                              f"(default {DEFAULT_CMD_TIMEOUT_S:g} s)")
