@@ -93,7 +93,7 @@ def bench_fuzz(n: int = 30_000) -> None:
 
     from bridge.model.vehicle import load_vehicle
     from sim.bus_check import LimitChecker
-    from vcu.core import CommandInput, FeedbackInput, TwistCommand, VcuConfig, VcuCore
+    from vcu.core import DEFAULT_PERIOD_S, CommandInput, FeedbackInput, TwistCommand, VcuConfig, VcuCore
 
     logging.getLogger("vcu").setLevel(logging.ERROR)  # rejections are the point here, not news
     rng = random.Random(7)
@@ -103,7 +103,7 @@ def bench_fuzz(n: int = 30_000) -> None:
     t = 0.0
     t0 = time.perf_counter()
     for i in range(n):
-        t += 0.02 if rng.random() < 0.9 else rng.uniform(0.0, 0.05)
+        t += DEFAULT_PERIOD_S if rng.random() < 0.9 else rng.uniform(0.0, 0.05)
         if rng.random() < 0.2:
             vx, vy, wz = (rng.choice(hostile) for _ in range(3))
         else:
