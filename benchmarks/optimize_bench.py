@@ -47,7 +47,7 @@ from bridge.model.trajectory import Trajectory  # noqa: E402
 from bridge.model.vehicle import Vehicle, load_vehicle  # noqa: E402
 from planner import ocp  # noqa: E402
 from planner.optimizer import OptimizerParams, optimize_detailed  # noqa: E402
-from tests.test_optimizer import edt_field, search_like  # noqa: E402
+from tests.helpers.paths import edt_field, search_like  # noqa: E402
 
 METHODS = {"c-aws": "baggage_carrier", "omni": "omni", "s-aws": "s_aws"}
 log = logging.getLogger("optimize_bench")

@@ -23,30 +23,26 @@ that interval's box) a vertex can bulge out of the chord by at most ``|P̈|·(dt
 shrunk by :attr:`planner.optimizer.OptimizerParams.corridor_margin` for that, and the verifier checks
 the footprint densely against the distance field itself.
 
-The distance field is any callable ``f(xy: (M, 2) array) → (M,) array`` of metres of clearance in
-world coordinates (≤ 0 inside obstacles), e.g. a map's Euclidean distance transform;
-:class:`GridDistanceField` adapts a grid.
+The distance field is any :class:`bridge.model.maps.ClearanceField`: a callable
+``f(xy: (M, 2) array) → (M,) array`` of metres of clearance in world coordinates (≤ 0 inside
+obstacles), e.g. a map's :class:`bridge.model.maps.DistanceField`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bridge.errors import PlannerError
+from bridge.model.maps import ClearanceField
 from bridge.model.vehicle import Vehicle
-
-if TYPE_CHECKING:
-    from planner.optimizer import OptimizerParams, _Problem
+from planner.ocp_stage import footprint_hull
+from planner.problem import OptimizerParams, Problem, arc_poses
 
 log = logging.getLogger(__name__)
-
-DistanceField = Callable[[np.ndarray], np.ndarray]
 
 
 class CorridorError(PlannerError):
@@ -55,63 +51,6 @@ class CorridorError(PlannerError):
     def __init__(self, message: str, intervals: np.ndarray) -> None:
         super().__init__(message)
         self.intervals = np.asarray(intervals, dtype=int)  #: the grid intervals without a box
-
-
-@dataclass(frozen=True)
-class GridDistanceField:
-    """A distance field on a regular grid, bilinearly interpolated (world coordinates).
-
-    ``values[i, j]`` is the clearance in metres at the centre of cell (row i, column j), i.e. at
-    ``(origin_x + (j + ½)·res, origin_y + (i + ½)·res)`` (row 0 at the *bottom*; flip a ROS image
-    first). Bilinear interpolation of a 1-Lipschitz field can overestimate the clearance between
-    centres by up to ``res/√2``; that is subtracted (:attr:`conservative`) so the result is a lower
-    bound as the optimizer and verifier require. Points outside the grid get ``outside``.
-    """
-
-    values: np.ndarray
-    origin: tuple[float, float]
-    resolution: float
-    outside: float = -1.0
-    conservative: bool = True
-
-    @classmethod
-    def from_occupancy(
-        cls, occupied: np.ndarray, origin: tuple[float, float], resolution: float, outside: float = -1.0
-    ) -> GridDistanceField:
-        """Signed clearance of an occupancy grid (True = occupied): distance from each free cell's
-        centre to the nearest occupied cell's *square* (≥ centre distance − res/√2), negative inside."""
-        from scipy.ndimage import distance_transform_edt
-
-        occ = np.asarray(occupied, dtype=bool)
-        half = resolution / math.sqrt(2.0)
-        free_d = distance_transform_edt(~occ) * resolution - half if occ.any() else np.full(occ.shape, 1e3)
-        in_d = distance_transform_edt(occ) * resolution - half if (~occ).any() else np.full(occ.shape, 1e3)
-        vals = np.where(occ, -np.maximum(in_d, 0.0) - 1e-9, free_d)
-        return cls(vals.astype(float), (float(origin[0]), float(origin[1])), float(resolution), outside)
-
-    def __call__(self, xy: np.ndarray) -> np.ndarray:
-        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
-        res = self.resolution
-        gx = (pts[:, 0] - self.origin[0]) / res - 0.5
-        gy = (pts[:, 1] - self.origin[1]) / res - 0.5
-        ny, nx = self.values.shape
-        inside = (gx >= 0.0) & (gy >= 0.0) & (gx <= nx - 1) & (gy <= ny - 1)
-        j0 = np.clip(np.floor(gx).astype(int), 0, max(nx - 2, 0))
-        i0 = np.clip(np.floor(gy).astype(int), 0, max(ny - 2, 0))
-        fx = np.clip(gx - j0, 0.0, 1.0)
-        fy = np.clip(gy - i0, 0.0, 1.0)
-        v = self.values
-        j1 = np.minimum(j0 + 1, nx - 1)
-        i1 = np.minimum(i0 + 1, ny - 1)
-        d = (
-            v[i0, j0] * (1 - fx) * (1 - fy)
-            + v[i0, j1] * fx * (1 - fy)
-            + v[i1, j0] * (1 - fx) * fy
-            + v[i1, j1] * fx * fy
-        )
-        if self.conservative:
-            d = d - res / math.sqrt(2.0)
-        return np.where(inside, d, self.outside)
 
 
 @dataclass(frozen=True)
@@ -140,12 +79,6 @@ class Corridor:
              [self.u_lo[k], self.v_hi[k]]]
         )
         return np.column_stack([c * uv[:, 0] - s * uv[:, 1], s * uv[:, 0] + c * uv[:, 1]])
-
-
-def _hull_vertices(vehicle: Vehicle) -> np.ndarray:
-    from planner.ocp import _footprint_vertices
-
-    return _footprint_vertices(vehicle)
 
 
 def _to_uv(pts: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -178,7 +111,7 @@ def _grid_points(
 
 
 def _free(
-    field: DistanceField, u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, phi: np.ndarray,
+    field: ClearanceField, u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, phi: np.ndarray,
     spacing: float, clearance: float,
 ) -> np.ndarray:
     """Per rectangle: certified obstacle-free (every covering disc inside the free space)."""
@@ -191,7 +124,7 @@ def _free(
 
 
 def build_corridor(
-    prob: _Problem, vehicle: Vehicle, distance_field: DistanceField, prm: OptimizerParams
+    prob: Problem, vehicle: Vehicle, distance_field: ClearanceField, prm: OptimizerParams
 ) -> Corridor:
     """Grow one certified-free oriented box per interval around the reference footprints.
 
@@ -208,15 +141,12 @@ def build_corridor(
 
     :raises PlannerError: if the reference footprint itself cannot be certified free somewhere.
     """
-    from planner.optimizer import _arc_pose
-
     H = prob.H
-    verts = _hull_vertices(vehicle)
+    verts = footprint_hull(vehicle)
     poses = np.zeros((H, 3, 3))
-    for k in range(H):
-        poses[k, 0] = prob.ref_pose[k]
-        poses[k, 1] = _arc_pose(prob.ref_pose[k], prob.ref_twist[k], 0.5 * prob.ref_dt[k])
-        poses[k, 2] = prob.ref_pose[k + 1]
+    poses[:, 0] = prob.ref_pose[:H]
+    poses[:, 1] = arc_poses(prob.ref_pose[:H], prob.ref_twist, 0.5 * prob.ref_dt)
+    poses[:, 2] = prob.ref_pose[1 : H + 1]
     c, s = np.cos(poses[..., 2])[..., None], np.sin(poses[..., 2])[..., None]
     wx = poses[..., 0:1] + c * verts[None, None, :, 0] - s * verts[None, None, :, 1]
     wy = poses[..., 1:2] + s * verts[None, None, :, 0] + c * verts[None, None, :, 1]

@@ -10,10 +10,8 @@ bounded; and the steering rate is bounded against the wheels' *actual* state: at
 wheel's rolling line lies within ``ω·(t_k − lead)`` of the angle it was last commanded to (a
 cone on the line, so it holds through the 180° flip and says nothing at rest). Without it, the
 first command of a start from rest (or after a stop) is free to point anywhere the position
-correction wants, and the wheels turn while the drives already push (car park s7-e0, with the
-actuator lags matched: 96 % of the run's slide ratio; on 15 pairs the rows cut C-AWS's slide
-ratio 1.85e-6 → 5.9e-7 there, and 5.8e-6 → 5.3e-6 with the VCU as it was; OMNI's plans, which
-ask for steering faster than the wheels turn, now leave the tolerance tube less often).
+correction wants, and the wheels turn while the drives already push (tyre scrub, which the
+lockstep runs' slide ratio measures).
 
 Wheel constraints are *soft* (L1 slack with a large weight): the measured state of a real robot
 can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz would leave the
@@ -30,11 +28,12 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from bridge.model.kinematics import limit_product, wheel_velocity
+from bridge.model.kinematics import contact_acceleration, limit_product, wheel_velocity
 from bridge.model.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
@@ -57,7 +56,7 @@ class MpcParams:
     max_iter: int = 200  #: bounded in time by max_wall_s anyway
     tol: float = 1e-6  #: IPOPT tol
     acceptable_tol: float = 1e-4  #: IPOPT acceptable_tol (after acceptable_iter such iterations)
-    acceptable_iter: int = 1  #: measured: p99 solve 16.5 → 8.3 ms in lockstep, tracking unchanged
+    acceptable_iter: int = 1  #: one acceptable iteration suffices at 10 Hz (tracking unchanged)
     margin: float = 0.98  #: fraction of each limit the MPC plans with (room for tracking)
     #: s, how far ahead of "now" the knot lies whose angles the wheels were last commanded to
     #: (the follower sends the state one period plus its command lead ahead, and sets this to its
@@ -80,6 +79,20 @@ class MpcSolution:
     max_slack: float
 
 
+class _Rows:
+    """Constraint rows with their bounds, in the order they are added."""
+
+    def __init__(self) -> None:
+        self.g: list[Any] = []
+        self.lb: list[float] = []
+        self.ub: list[float] = []
+
+    def add(self, row: Any, lb: float, ub: float, count: int = 1) -> None:
+        self.g.append(row)
+        self.lb += [lb] * count
+        self.ub += [ub] * count
+
+
 class Mpc:
     """Build once; :meth:`solve` each cycle with the measured state and the reference window."""
 
@@ -90,82 +103,91 @@ class Mpc:
         self.n = n
         s = ca.SX.sym("s", 6, n + 1)
         u = ca.SX.sym("u", 3, n)
-        n_w = vehicle.n_wheels
         # per knot k ≥ 1: one slack per wheel-constraint family
         e = ca.SX.sym("e", 4, n)
         s0 = ca.SX.sym("s0", 6)
         ref = ca.SX.sym("ref", 6, n + 1)
         # per wheel: the unit vector of the rolling line it was last commanded to (body frame)
         line = ca.SX.sym("line", 2, vehicle.n_wheels)
-        dt = p.dt
-        g: list[ca.SX] = []
-        lbg: list[float] = []
-        ubg: list[float] = []
-        cost = 0
-        g.append(s[:, 0] - s0)
-        lbg += [0.0] * 6
-        ubg += [0.0] * 6
-        vmax = p.margin * vehicle.max_wheel_speed
-        amax = p.margin * vehicle.max_wheel_accel
-        for k in range(n):
+        rows = _Rows()
+        rows.add(s[:, 0] - s0, 0.0, 0.0, 6)
+        cost = self._dynamics(rows, s, u)
+        for k in range(1, n + 1):
+            self._wheel_rows(rows, k, s, u, e[:, k - 1], line)
+            cost += p.w_slack * ca.sum1(e[:, k - 1])
+        cost = self._add_tracking_cost(cost, s, ref)
+        x = ca.vertcat(ca.vec(s), ca.vec(u), ca.vec(e))
+        self._nx = int(x.shape[0])
+        self._n_s = 6 * (n + 1)
+        self._lbx, self._ubx = self._variable_bounds()
+        self._lbg, self._ubg = np.array(rows.lb), np.array(rows.ub)
+        nlp = {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*rows.g)}
+        self._cold, self._warm = self._solvers(nlp)
+        self._last: MpcSolution | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def _dynamics(self, rows: _Rows, s: Any, u: Any) -> Any:
+        """The zero-order-hold double integrator as equality rows; returns the control cost."""
+        p, dt = self.params, self.params.dt
+        cost: Any = 0
+        for k in range(self.n):
             pos, vel = s[0:3, k], s[3:6, k]
             acc = u[:, k]
             nxt = ca.vertcat(pos + vel * dt + 0.5 * acc * dt * dt, vel + acc * dt)
-            g.append(s[:, k + 1] - nxt)
-            lbg += [0.0] * 6
-            ubg += [0.0] * 6
+            rows.add(s[:, k + 1] - nxt, 0.0, 0.0, 6)
             cost += p.w_acc * (acc[0] ** 2 + acc[1] ** 2) + p.w_yaw_acc * acc[2] ** 2
-        for k in range(1, n + 1):
-            th, vx_w, vy_w, om = s[2, k], s[3, k], s[4, k], s[5, k]
-            c, si = ca.cos(th), ca.sin(th)
-            vbx, vby = c * vx_w + si * vy_w, -si * vx_w + c * vy_w
-            slack = e[:, k - 1]
-            acc = u[:, min(k, n - 1)] if k < n else u[:, n - 1]
-            turn = self._turn_bound(k)
-            for i, w in enumerate(vehicle.wheels):
-                wx_, wy_ = wheel_velocity(vbx, vby, om, w.x, w.y)
-                g.append(wx_**2 + wy_**2 - slack[0])
-                lbg.append(-ca.inf)
-                ubg.append(vmax**2)
-                if turn is not None:
-                    # Steering rate against the wheels' actual state: the rolling line at knot k
-                    # lies within ω·(t_k − lead) of the commanded line, either direction
-                    # (|h × u|² ≤ sin²(bound)·|h|², flip-free, vacuous at rest). The optimizer's
-                    # rate rows bound the change between samples and say nothing at zero speed,
-                    # where a start's tracking corrections would otherwise pick any direction and
-                    # the wheels turn while the drives already push (tyre scrub).
-                    cross = wx_ * line[1, i] - wy_ * line[0, i]
-                    g.append(cross**2 - math.sin(turn) ** 2 * (wx_**2 + wy_**2) - slack[3])
-                    lbg.append(-ca.inf)
-                    ubg.append(0.0)
-                if not w.unlimited:
-                    # normalised by the speed scale so the slack is comparable across speeds
-                    g.append(limit_product(wx_, wy_, w.steer_min, w.steer_max) - slack[1])
-                    lbg.append(-ca.inf)
-                    ubg.append(0.0)
-                # contact acceleration (eq. 7): a + θ̈·K·w − θ̇²·w, w rotated to the world frame
-                wxw, wyw = c * w.x - si * w.y, si * w.x + c * w.y
-                ax = acc[0] - acc[2] * wyw - om**2 * wxw
-                ay = acc[1] + acc[2] * wxw - om**2 * wyw
-                g.append(ax**2 + ay**2 - slack[2])
-                lbg.append(-ca.inf)
-                ubg.append(amax**2)
-            if vehicle.symmetric:
-                g.append(vby)
-                lbg.append(0.0)
-                ubg.append(0.0)
-            cost += p.w_slack * ca.sum1(slack)
+        return cost
+
+    def _wheel_rows(self, rows: _Rows, k: int, s: Any, u: Any, slack: Any, line: Any) -> None:
+        """Knot k's soft wheel rows: speed, steering rate against the commanded lines, steering
+        limit, contact acceleration (eq. 7); S-AWS: no lateral velocity (hard)."""
+        p, vehicle, n = self.params, self.vehicle, self.n
+        vmax = p.margin * vehicle.max_wheel_speed
+        amax = p.margin * vehicle.max_wheel_accel
+        th, vx_w, vy_w, om = s[2, k], s[3, k], s[4, k], s[5, k]
+        c, si = ca.cos(th), ca.sin(th)
+        vbx, vby = c * vx_w + si * vy_w, -si * vx_w + c * vy_w
+        acc = u[:, min(k, n - 1)] if k < n else u[:, n - 1]
+        turn = self._turn_bound(k)
+        for i, w in enumerate(vehicle.wheels):
+            wx_, wy_ = wheel_velocity(vbx, vby, om, w.x, w.y)
+            rows.add(wx_**2 + wy_**2 - slack[0], -ca.inf, vmax**2)
+            if turn is not None:
+                # Steering rate against the wheels' actual state: the rolling line at knot k
+                # lies within ω·(t_k − lead) of the commanded line, either direction
+                # (|h × u|² ≤ sin²(bound)·|h|², flip-free, vacuous at rest). The optimizer's
+                # rate rows bound the change between samples and say nothing at zero speed,
+                # where a start's tracking corrections would otherwise pick any direction and
+                # the wheels turn while the drives already push (tyre scrub).
+                cross = wx_ * line[1, i] - wy_ * line[0, i]
+                rows.add(cross**2 - math.sin(turn) ** 2 * (wx_**2 + wy_**2) - slack[3], -ca.inf, 0.0)
+            if not w.unlimited:
+                # normalised by the speed scale so the slack is comparable across speeds
+                rows.add(limit_product(wx_, wy_, w.steer_min, w.steer_max) - slack[1], -ca.inf, 0.0)
+            # contact acceleration (eq. 7) in the world frame: the wheel offset rotated into it
+            wxw, wyw = c * w.x - si * w.y, si * w.x + c * w.y
+            ax, ay = contact_acceleration(acc[0], acc[1], acc[2], om, wxw, wyw)
+            rows.add(ax**2 + ay**2 - slack[2], -ca.inf, amax**2)
+        if vehicle.symmetric:
+            rows.add(vby, 0.0, 0.0)
+
+    def _add_tracking_cost(self, cost: Any, s: Any, ref: Any) -> Any:
+        """``cost`` plus the pose and velocity error against the reference at every knot (the last
+        one weighted up)."""
+        p, n = self.params, self.n
         for k in range(n + 1):
             wt = p.w_terminal if k == n else 1.0
             d = s[:, k] - ref[:, k]
             cost += wt * (p.w_pos * (d[0] ** 2 + d[1] ** 2) + p.w_yaw * d[2] ** 2)
             cost += wt * p.w_vel * (d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
-        x = ca.vertcat(ca.vec(s), ca.vec(u), ca.vec(e))
-        self._nx = x.shape[0]
+        return cost
+
+    def _variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Yaw rate on the states, yaw acceleration on the controls, slack ≥ 0."""
+        p, vehicle, n, n_s = self.params, self.vehicle, self.n, self._n_s
         lbx = np.full(self._nx, -np.inf)
         ubx = np.full(self._nx, np.inf)
-        # bounds: yaw rate on states, yaw acceleration on controls, slack ≥ 0
-        n_s = 6 * (n + 1)
         for k in range(1, n + 1):
             lbx[6 * k + 5] = -p.margin * vehicle.max_yaw_rate
             ubx[6 * k + 5] = p.margin * vehicle.max_yaw_rate
@@ -173,11 +195,12 @@ class Mpc:
             lbx[n_s + 3 * k + 2] = -vehicle.max_yaw_accel
             ubx[n_s + 3 * k + 2] = vehicle.max_yaw_accel
         lbx[n_s + 3 * n :] = 0.0
-        self._lbx, self._ubx = lbx, ubx
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._n_s = n_s
-        del n_w
-        opts = {
+        return lbx, ubx
+
+    def _solvers(self, nlp: dict[str, Any]) -> tuple[ca.Function, ca.Function]:
+        """(cold, warm) IPOPT instances of the one NLP."""
+        p = self.params
+        opts: dict[str, Any] = {
             "ipopt.print_level": 0,
             "print_time": False,
             "ipopt.sb": "yes",
@@ -190,19 +213,14 @@ class Mpc:
             "ipopt.mu_init": 1e-3,
             "ipopt.linear_solver": "mumps",
         }
-        nlp = {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}
         #: from scratch (a new trajectory, after a rest): a moderate barrier
-        self._cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, opts)
+        cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, opts)
         # Warm-started from the shifted previous solution and its multipliers: start the barrier
-        # near the previous one's end and keep the iterate where it was. Measured in lockstep on
-        # 3 car-park C-AWS runs (727 solves): 6.7 → 1.5 iterations, p50 4.6 → 1.9 ms, slide ratio
-        # and tracking unchanged; from scratch this barrier struggled (OMNI p99 > 100 ms).
-        warm = {**opts, "ipopt.mu_init": 1e-5, "ipopt.warm_start_bound_push": 1e-6,
+        # near the previous one's end and keep the iterate where it was (far fewer iterations
+        # than a cold start, tracking unchanged); from scratch this barrier struggles.
+        warm: dict[str, Any] = {**opts, "ipopt.mu_init": 1e-5, "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6}
-        self._warm = ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
-        self._last: MpcSolution | None = None
-        self._lam_x: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
+        return cold, ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
 
     def initial_guess(self, s0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """Warm start: the previous solution shifted by one interval, else the reference."""
@@ -238,7 +256,7 @@ class Mpc:
         pv = np.concatenate([s0, ref.T.reshape(-1), np.column_stack([np.cos(ang), np.sin(ang)]).reshape(-1)])
         args = {"x0": x0, "p": pv, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         solver = self._cold
-        if self._lam_x is not None:
+        if self._lam_x is not None and self._lam_g is not None:
             args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
             solver = self._warm
         t0 = time.perf_counter()

@@ -1,71 +1,10 @@
-"""The C-AWS trajectory NLP (the paper's "Trajectory Optimization" section) in CasADi.
+"""The C-AWS trajectory NLP in CasADi: assembled from the stage function, compiled, cached, solved.
 
-This module builds and runs the nonlinear program; preparing its data from a search path and
-turning the solution into a :class:`~bridge.model.trajectory.Trajectory` is :mod:`planner.optimizer`.
+The formulation — variables, constraint rows, objective — is one interval's, in
+:mod:`planner.ocp_stage`; preparing a problem from a search path is :mod:`planner.problem`, its
+solver inputs and outputs :mod:`planner.nlp_io`, and the whole optimize-and-verify loop
+:mod:`planner.optimizer`. This module holds the NLP's assembly, its solvers and its caches.
 
-Formulation (H intervals, knots 0..H; world frame, SI units)
---------------------------------------------------------------
-
-*Variables.* Per knot the paper's state ``x = [x, y, θ, ẋ, ẏ, θ̇]`` plus a 4-element dwell memory
-``m = [ẍ', ÿ', θ̈', τ]``; per interval the control ``u = [ẍ, ÿ, θ̈]`` and its length ``dt`` (a decision
-variable, paper's G_t; it is the 4th control of the stage, as fatrop's stage structure needs).
-
-*G_c.* ``x_{k+1} = RK4(x_k, u_k, dt_k)``. For this double integrator with piecewise-constant input
-RK4 is exact (the motion is a quadratic in time), which the verifier exploits independently.
-
-*Samples.* Every interval is checked inside its own stage (stage-local for fatrop) at its start
-(knot k), middle, end (knot k+1 via RK4) and a late sample at ``λ·dt`` (λ = 0.9 where the interval
-ends at rest — a wheel's heading can swing there while the body comes to a stop — else 0.75).
-Rows that would merely repeat the next knot's (limits at the end) use the late sample instead:
-duplicated rows make the constraint Jacobian rank deficient.
-
-*Wheels* use the body-frame contact velocity of :func:`bridge.model.kinematics.wheel_velocity` on
-``R(−θ)·(ẋ, ẏ), θ̇`` — the one vehicle model shared with the VCU and the verifier. Three kinds:
-
-- limited (range < π): paper G_δlim, ``limit_product(h, lo, hi)/sin(hi − lo) + δ·|h|² ≤ 0`` at the
-  start, middle and λ samples. The scaling makes the row read ≈ −|h|²·(angle inside the limit) near
-  either limit for any range; the steering margin δ is a parameter, so retries need no rebuild. A
-  half-plane row ``D·(h·u_mid) ≥ 0`` ties the search's direction flag D_w to the in-range heading.
-- fixed (range < :attr:`ModelOptions.fixed_steer_range`, e.g. a bicycle's ±0.001° rear wheel):
-  rolling along the range middle, an equality at the knot (the product would be a cone of 3·10⁻⁵ rad
-  that interior-point solvers crawl along) plus slip cones ``|h×u| ≤ σ·|h·u|`` at the middle and λ.
-  Wheels giving identical rows (both rear wheels) contribute them once.
-- unlimited (range ≥ π, OMNI): no limit rows.
-
-*G_δ̇lim* (paper, vector angle) between consecutive samples: ``D·D'·(a·b) ≥ cos(ω·dt/2)·S(|a|²|b|²)``
-with the smooth product norm ``S(q) = sqrt(q + ε⁴) − ε²`` — C^∞, equal to |a||b| up to ε², exactly 0
-when a or b vanishes: vacuous at zero speed (a stopped wheel has no heading), never 0/0 or NaN (the
-authors' ``D = v_x/|v_x|`` was). D·D' = D_k·D_{k+1} on the second half of an interval (a reversal
-through zero speed). Unlimited wheels take the nearer rolling direction, so for them only the
-angle between rolling *lines* counts: ``(a·b)² ≥ cos²(·)·|a|²|b|²`` (polynomial, flip-free).
-The vector angle bounds the change between samples but not its distribution — at low speed a
-small change of acceleration direction swings the heading fast — so the instantaneous rate
-``|h × ḣ| ≤ ω·|h|²`` is bounded at all four samples too (polynomial, exact at the sample).
-
-*Zero speed.* At a knot where the body is at rest (phase keyframe G_M, start from rest, goal) a
-wheel's heading is the direction of its acceleration (``v ≈ v̇·(t − t_k)``): the sample vectors
-there are ``h = v ± κ·v̇`` (``ḣ = v̇ ± κ·v̈``) with κ = 1 s at such knots only (a parameter), so the
-limit and rate rows act on the heading the wheel really leaves or stops with. Re-steering *while
-stopped* takes time too: a dwell interval (both ends at rest) carries the last moving control and
-the time spent at rest in the memory ``m``, and the interval that moves again requires
-``angle(D_in·h_stop, D_out·h_go) ≤ ω·max(τ − τ_settle, 0)`` — stage-local, so fatrop keeps its
-structure. τ_settle (:attr:`ModelOptions.dwell_settle_s`) is the time real drives take to stop
-rolling before a wheel may turn without scrubbing.
-
-*Limits.* Wheel speed ``|v_w|² ≤ v_max²`` (start, middle); contact acceleration, paper eq. 7 with
-the centripetal term, ``|a + θ̈·K(θ)w − θ̇²·R(θ)w|² ≤ a_max²`` at start, middle and end (all with
-u_k); yaw rate and yaw acceleration as bounds (exact: θ̇ is affine between knots, θ̈ constant).
-S-AWS (symmetric): zero lateral velocity of the centre at the knot (κ-shifted: "no lateral
-acceleration" at rest) plus the slip cones. Margins on all limits are bounds or parameters.
-
-*Obstacles.* The footprint hull's vertices at the start, middle and end of interval k stay in its
-oriented box B_k (:mod:`planner.corridor`): rows linear in the vertex positions, box edges as bounds.
-
-*Objective.* ``Σ (uᵀAu + w_t)·dt + Σ (w_p·|p − p_ref|² + w_θ·(θ − θ_ref)²)`` — control effort,
-time, and the paper's task term (L2 distance to the search path's poses).
-
-Assembly, reuse and speed
--------------------------
 
 The NLP of any horizon is assembled in MX from six *stage* functions (constraints, cost, their
 Jacobian block, gradient, Lagrangian gradient and Hessian blocks) mapped over the intervals; the
@@ -73,21 +12,20 @@ dynamics rows' ``+I`` on x_{k+1} is the only coupling, so the NLP Jacobian and H
 structured and passed to the solvers ready-made (IPOPT options / fatrop's function cache). The
 stage functions are generated C, compiled once per vehicle and model into a shared library cached
 on disk (``$CAWS_CACHE_DIR``, default ``~/.cache/caws-stack/ocp``, keyed by the hash of the source):
-evaluation runs at native speed (Hessian ≈ 10 µs/stage vs ≈ 70 µs in the SX VM) and a new horizon
+evaluation runs at native speed instead of in the SX virtual machine, and a new horizon
 costs milliseconds to build instead of the seconds of an expanded SX graph. Everything that
 differs between problems of one shape is a solver input: start, goal, rest knots and dt ranges are
 variable bounds, limits, margins and box edges constraint bounds, reference poses, κ, λ, dwell and
 direction flags, box orientations and steering margins parameters — so an NLP is built once per
 ``(vehicle, horizon, model, solver options)`` and cached (:func:`get_ocp`) in a bounded LRU
-(:data:`NLP_CACHE_ENTRIES` entries, :data:`NLP_CACHE_BYTES` estimated by :func:`nlp_bytes`; unbounded,
-a service grew by ~24 MB per new horizon).
+(:data:`NLP_CACHE_ENTRIES` entries, :data:`NLP_CACHE_BYTES` estimated by :func:`nlp_bytes`: a
+long-running service meets new horizons without end).
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import os
 import shutil
 import subprocess
@@ -101,17 +39,35 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bridge.model.kinematics import limit_product, wheel_velocity
 from bridge.model.vehicle import Vehicle
 from planner.cache import MB, BoundedLru, release_memory
+from planner.ocp_stage import (
+    NM,
+    NS,
+    NU,
+    NX,
+    P_BOX,
+    P_FIXED,
+    P_KE,
+    P_KS,
+    P_LAM,
+    P_REF,
+    P_RESUME,
+    P_Z,
+    ModelOptions,
+    n_global_params,
+    n_stage_params,
+    stage_function,
+    wheel_kinds,
+)
+
+__all__ = [
+    "NM", "NS", "NU", "NX", "NZ", "P_BOX", "P_FIXED", "P_KE", "P_KS", "P_LAM", "P_REF", "P_RESUME", "P_Z",
+    "Layout", "ModelOptions", "Ocp", "SolverOptions", "StageFunctions", "bucket_horizon", "build_ocp",
+    "cache_stats", "clear_cache", "configure_cache", "get_ocp", "get_stage_functions", "nlp_bytes", "wheel_kinds",
+]
 
 log = logging.getLogger(__name__)
-
-NX = 6  #: physical state [x, y, θ, ẋ, ẏ, θ̇]
-NM = 4  #: dwell memory [ẍ', ÿ', θ̈', τ]
-NS = NX + NM  #: stage state
-NU = 4  #: stage control [ẍ, ÿ, θ̈, dt]
-INF = math.inf
 
 
 @dataclass(frozen=True)
@@ -145,34 +101,6 @@ class SolverOptions:
     assembly: str = "stage"
 
 
-@dataclass(frozen=True)
-class ModelOptions:
-    """The structural and weighting knobs of the NLP (hashable: part of the cache key)."""
-
-    w_acc: float = 0.2  #: A for ẍ, ÿ ((m/s²)⁻² per s)
-    w_yaw_acc: float = 0.5  #: A for θ̈ ((rad/s²)⁻² per s)
-    w_time: float = 0.3  #: weight of the total time (per s)
-    w_pos: float = 0.5  #: task term: squared position distance to the search path (per m², per knot)
-    w_yaw: float = 0.5  #: task term: squared yaw distance to the search path (per rad², per knot)
-    rate_smoothing: float = 1e-4  #: ε of S(q) = sqrt(q + ε⁴) − ε², m/s (see module docstring)
-    keyframe_kappa: float = 1.0  #: κ, s: weight of v̇ in the heading vector at knots at rest
-    #: rad: a wheel whose steering range is narrower than this (e.g. a bicycle's locked rear wheel,
-    #: ±0.001°) rolls along the middle of its range: an equality instead of a degenerate cone
-    fixed_steer_range: float = 1e-3
-    #: rad: between knots a fixed wheel (and an S-AWS centre) may slip sideways by at most this
-    #: angle at the interval midpoint — the paper's world-frame double integrator cannot roll
-    #: exactly between knots, and an equality there would over-constrain each interval's control
-    #: 5e-3 → 8e-3 (verifier: 1e-2): 4 of the 7 S-AWS car-park failures (LocalInfeasibility) solved
-    slip: float = 8e-3
-    obstacles: bool = False  #: build the corridor rows
-    dwell: bool = False  #: build the dwell memory coupling (only needed with phase keyframes)
-    #: s: at a stop the wheels start re-steering only this long after the body reached rest — the
-    #: drives lag their commands and the VCU turns a wheel only once every wheel has stopped
-    #: rolling (turning a rolling wheel scrubs it). The dwell budget is ω·max(τ − this, 0).
-    #: Measured in lockstep (sim drive lag 0.1 s, VCU "still" at 0.002 m/s): the turn began up to
-    #: 0.55 s after the plan's rest began (0.41 s with "still" at 0.01 m/s).
-    dwell_settle_s: float = 0.7
-
 
 @dataclass
 class Layout:
@@ -190,277 +118,6 @@ class Layout:
     ng: int = 0
     np_: int = 0
 
-
-# --------------------------------------------------------------------------- model pieces
-
-
-def _rk4(s: Any, u: Any, h: Any) -> Any:
-    """One RK4 step of ``d/dt [p, θ, v, θ̇] = [v, θ̇, u]`` (exact for this double integrator)."""
-
-    def f(z: Any) -> Any:
-        return ca.vertcat(z[3], z[4], z[5], u[0], u[1], u[2])
-
-    k1 = f(s)
-    k2 = f(s + 0.5 * h * k1)
-    k3 = f(s + 0.5 * h * k2)
-    k4 = f(s + h * k3)
-    return s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
-def _body(s: Any, u: Any) -> tuple[Any, Any, Any, Any, Any, Any]:
-    """Body-frame velocity (vx, vy, ω) and the body-frame components of the world acceleration."""
-    c, sn = ca.cos(s[2]), ca.sin(s[2])
-    vx = c * s[3] + sn * s[4]
-    vy = -sn * s[3] + c * s[4]
-    ax = c * u[0] + sn * u[1]
-    ay = -sn * u[0] + c * u[1]
-    return vx, vy, s[5], ax, ay, u[2]
-
-
-def _smooth_prod(a2: Any, b2: Any, eps: float) -> Any:
-    """S(|a|²|b|²) = sqrt(|a|²|b|² + ε⁴) − ε²: a C^∞ stand-in for |a||b|, exactly 0 at zero speed."""
-    e2 = eps * eps
-    return ca.sqrt(a2 * b2 + e2 * e2) - e2
-
-
-# --------------------------------------------------------------------------- parameters
-
-# Stage parameter layout (per interval k).
-P_REF = slice(0, 3)  # reference pose at knot k
-P_KS = 3  # κ at the start of the interval (knot k at rest), s
-P_KE = 4  # κ at the end of the interval (knot k+1 at rest), s
-P_Z = 5  # 1: interval k is a dwell (memory holds), 0: memory takes u_k
-P_BOX = slice(6, 8)  # corridor box orientation (cos φ, sin φ)
-P_LAM = 8  # λ: where in the interval the late sample lies (0.9 if it ends at rest, else 0.75)
-P_RESUME = 9  # 1: interval k resumes motion after a dwell (the dwell coupling row is active)
-P_FIXED = 10  # number of wheel-independent stage parameters; then per wheel: d_k, d_in, d_k·d_k+1
-
-
-def n_stage_params(n_wheels: int) -> int:
-    return P_FIXED + 3 * n_wheels
-
-
-def n_global_params(n_wheels: int) -> int:
-    # per wheel: the steering margin δ (rad); then the steering-rate limit ω used in the rows
-    return n_wheels + 1
-
-
-# --------------------------------------------------------------------------- stage function
-
-
-def wheel_kinds(vehicle: Vehicle, opts: ModelOptions) -> list[str]:
-    """Per wheel: "unlimited" (range ≥ π: no limit rows), "fixed" (range below
-    :attr:`ModelOptions.fixed_steer_range`: rolls along its middle) or "limited"."""
-    out = []
-    for w in vehicle.wheels:
-        if w.unlimited:
-            out.append("unlimited")
-        elif w.steer_range < opts.fixed_steer_range:
-            out.append("fixed")
-        else:
-            out.append("limited")
-    return out
-
-
-def _footprint_vertices(vehicle: Vehicle) -> np.ndarray:
-    """Convex hull of the footprint (body frame): a convex box contains the polygon iff it
-    contains these vertices."""
-    from shapely.geometry import MultiPoint
-
-    hull = MultiPoint([tuple(p) for p in vehicle.footprint]).convex_hull
-    pts = np.asarray(hull.exterior.coords)[:-1]
-    return pts
-
-
-def _stage_function(vehicle: Vehicle, opts: ModelOptions) -> tuple[ca.Function, dict[str, int]]:
-    """The SX function of one interval: (x_k, u_k, p_stage, p_global) → (x_next, g_rows, cost).
-
-    Every row is meaningful for every data pattern (no row is switched off by infinite bounds,
-    which would still cost a KKT row): at rest knots the κ-shifted heading vectors take over.
-    """
-    n = vehicle.n_wheels
-    pos = vehicle.positions
-    lim = vehicle.steer_limits
-    kind = wheel_kinds(vehicle, opts)
-    seen_fixed: set[tuple[float, float]] = set()
-    xs = ca.SX.sym("x", NS)
-    us = ca.SX.sym("u", NU)
-    ps = ca.SX.sym("p", n_stage_params(n))
-    pg = ca.SX.sym("pg", n_global_params(n))
-    s0 = xs[:NX]
-    mem = xs[NX:]
-    acc = us[:3]
-    dt = us[3]
-    eps = opts.rate_smoothing
-    kap_s, kap_e = ps[P_KS], ps[P_KE]
-    z = ps[P_Z]
-    lam = ps[P_LAM]
-    resume = ps[P_RESUME]
-    cphi, sphi = ps[P_BOX.start], ps[P_BOX.start + 1]
-    omega = pg[n]
-
-    s_mid = _rk4(s0, acc, 0.5 * dt)
-    s_end = _rk4(s0, acc, dt)
-    s_lam = _rk4(s0, acc, lam * dt)
-    x_next = ca.vertcat(s_end, z * mem[:3] + (1.0 - z) * acc, z * (mem[3] + dt))
-
-    samples = {"s": s0, "m": s_mid, "e": s_end, "l": s_lam}
-    body = {k: _body(v, acc) for k, v in samples.items()}
-    rows: dict[str, list[Any]] = {
-        "speed": [], "accel": [], "rate": [], "rate_i": [], "limit": [], "fixed": [], "slip": [],
-        "half": [], "dwell": [], "lateral": [], "corridor": [],
-    }
-    c_rate = ca.cos(omega * 0.5 * dt)
-    for i in range(n):
-        wx, wy = float(pos[i, 0]), float(pos[i, 1])
-        d_k = ps[P_FIXED + i]
-        d_in = ps[P_FIXED + n + i]
-        dd = ps[P_FIXED + 2 * n + i]  # D_k·D_{k+1}: −1 where the wheel reverses at knot k+1
-        vel, vd1, vd2, acw = {}, {}, {}, {}
-        for key, (vx, vy, om, ax, ay, al) in body.items():
-            vel[key] = ca.vertcat(*wheel_velocity(vx, vy, om, wx, wy))
-            # 1st and 2nd time derivative of the body-frame contact velocity (the frame turns with
-            # ω; the world acceleration and θ̈ are constant over the interval).
-            vd1[key] = ca.vertcat(*wheel_velocity(ax + om * vy, ay - om * vx, al, wx, wy))
-            vd2[key] = ca.vertcat(
-                *wheel_velocity(2 * om * ay + al * vy - om * om * vx, -2 * om * ax - al * vx - om * om * vy, 0, wx, wy)
-            )
-            # Inertial contact acceleration (paper eq. 7) in body coordinates, incl. −θ̇²·w.
-            acw[key] = ca.vertcat(*wheel_velocity(ax, ay, al, wx, wy)) - om * om * ca.DM([wx, wy])
-        # Heading vectors: the velocity, shifted by κ·v̇ where the body is at rest (κ = 0 elsewhere).
-        h = {
-            "s": (vel["s"] + kap_s * vd1["s"], vd1["s"] + kap_s * vd2["s"]),
-            "m": (vel["m"], vd1["m"]),
-            "e": (vel["e"] - kap_e * vd1["e"], vd1["e"] - kap_e * vd2["e"]),
-            "l": (vel["l"], vd1["l"]),
-        }
-        # The heading the wheel stops with (end of an interval ending at rest) or, elsewhere, the
-        # λ sample: a parametric choice, so the limit rows never duplicate the next knot's.
-        rho = kap_e / opts.keyframe_kappa
-        h["x"] = (rho * h["e"][0] + (1.0 - rho) * h["l"][0], rho * h["e"][1] + (1.0 - rho) * h["l"][1])
-        rows["speed"] += [ca.sumsqr(vel["s"]), ca.sumsqr(vel["m"])]
-        rows["accel"] += [ca.sumsqr(acw["s"]), ca.sumsqr(acw["m"]), ca.sumsqr(acw["e"])]
-        hs, hm, he = h["s"][0], h["m"][0], h["e"][0]
-        a2s, a2m, a2e = ca.sumsqr(hs), ca.sumsqr(hm), ca.sumsqr(he)
-        # Paper G_δ̇lim between consecutive samples. The flag is constant from the start to the
-        # middle; the second half may contain a reversal through zero speed (D_k·D_{k+1} = −1:
-        # the wheel keeps its line and rolls the other way), which only an unlimited wheel can do
-        # while the body moves (a limited wheel's flip becomes a dwell in planner.optimizer).
-        if kind[i] == "unlimited":
-            # An unlimited wheel takes whichever rolling direction is nearer (the flip is free),
-            # so only the angle between the rolling *lines* counts: (a·b)² ≥ cos²(ω·dt/2)·|a|²|b|²,
-            # a polynomial, exact and vacuous at zero speed; the search's D_w plays no role.
-            rows["rate"] += [
-                ca.dot(hs, hm) ** 2 - c_rate**2 * a2s * a2m,
-                ca.dot(hm, he) ** 2 - c_rate**2 * a2m * a2e,
-            ]
-        else:
-            rows["rate"] += [
-                ca.dot(hs, hm) - c_rate * _smooth_prod(a2s, a2m, eps),
-                dd * ca.dot(hm, he) - c_rate * _smooth_prod(a2m, a2e, eps),
-            ]
-        # Instantaneous heading rate, |h × ḣ| ≤ ω·|h|² (two rows per sample, also at the late
-        # sample): polynomial, exact at the sample. The vector-angle rows bound the heading change between samples but
-        # not how
-        # it is distributed: at low speed a small change of acceleration direction swings the
-        # heading fast. At a rest knot h = κ·v̇ and the row bounds the rate the wheel leaves with.
-        for key in ("s", "m", "l", "e"):
-            v, vd = h[key]
-            cr = v[0] * vd[1] - v[1] * vd[0]
-            q = omega * ca.sumsqr(v)
-            rows["rate_i"] += [q - cr, q + cr]
-        mid = 0.5 * float(lim[i, 0] + lim[i, 1])
-        um = ca.DM([math.cos(mid), math.sin(mid)])
-        if kind[i] == "limited":
-            lo, hi = float(lim[i, 0]), float(lim[i, 1])
-            # Scaled so that near either limit the row reads ≈ −|h|²·(angle inside the limit);
-            # adding δ·|h|² (δ = steering margin, a parameter) then keeps the heading δ inside.
-            scale = 1.0 / math.sin(hi - lo)
-            margin = pg[i]
-            # Samples: start, mid and λ·dt (λ = 1 at an end at rest: the stop heading; else an
-            # extra interior sample — the true end is the next interval's start).
-            for key in ("s", "m", "x"):
-                hv = h[key][0]
-                rows["limit"].append(scale * limit_product(hv[0], hv[1], lo, hi) + margin * ca.sumsqr(hv))
-        elif kind[i] == "fixed":
-            # Rolls along the range middle: h × u_mid = 0, linear in the twist. Wheels that give the
-            # same row (the two rear wheels of a bicycle) contribute it once: duplicated equalities
-            # would make the constraint Jacobian rank deficient.
-            dup = (round(mid, 12), round(wx * math.cos(mid) + wy * math.sin(mid), 9))
-            if dup not in seen_fixed:
-                seen_fixed.add(dup)
-                # At the knot only: a second sample in the same interval constrains the same
-                # (lateral) component of the same control again, nearly linearly dependent — the
-                # multipliers explode and IPOPT/fatrop crawl. Between knots the world-frame double
-                # integrator deviates by O(|v|·Δθ²) (see the verifier's interpolation tolerance).
-                hv = h["s"][0]
-                rows["fixed"].append(hv[0] * um[1] - hv[1] * um[0])
-                # ... and a slip cone at the midpoint: |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|).
-                # ... and slip cones |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|) at the midpoint and at
-                # λ·dt (the heading the wheel stops with, where the interval ends at rest).
-                for key in ("m", "x"):
-                    hv = h[key][0]
-                    cr = hv[0] * um[1] - hv[1] * um[0]
-                    along = ca.sqrt(ca.dot(hv, um) ** 2 + eps * eps)
-                    rows["slip"] += [opts.slip * along - cr, opts.slip * along + cr]
-        if kind[i] != "unlimited":
-            # Half plane of the range middle, signed by the direction flag: makes D·h the in-range
-            # heading (needed where the dwell coupling compares headings across a stop; elsewhere
-            # strictly satisfied, since |heading − middle| ≤ half range < 90°).
-            rows["half"] += [d_k * ca.dot(hs, um), d_k * ca.dot(h["x"][0], um)]
-        if opts.dwell:
-            # Heading the wheel had when it stopped (−v̇ of the remembered control, body at rest)
-            # against the heading it starts with now; budget ω·τ (τ = dwell time so far). Where no
-            # dwell ends (resume = 0) the row is the constant 1 ≥ 0.
-            c, sn = ca.cos(s0[2]), ca.sin(s0[2])
-            axm = c * mem[0] + sn * mem[1]
-            aym = -sn * mem[0] + c * mem[1]
-            h_stop = -opts.keyframe_kappa * ca.vertcat(*wheel_velocity(axm, aym, mem[2], wx, wy))
-            c_dw = ca.cos(omega * ca.fmax(mem[3] - opts.dwell_settle_s, 0.0))
-            if kind[i] == "unlimited":  # lines: a quarter turn at most; fmax keeps it C¹
-                c_dw = ca.fmax(c_dw, 0.0)
-                coupling = ca.dot(h_stop, hs) ** 2 - c_dw**2 * ca.sumsqr(h_stop) * a2s
-            else:
-                coupling = d_in * d_k * ca.dot(h_stop, hs) - c_dw * _smooth_prod(ca.sumsqr(h_stop), a2s, eps)
-            rows["dwell"].append(resume * coupling + (1.0 - resume))
-    if vehicle.symmetric:
-        # Zero lateral velocity at the control centre, at the knot only (as for fixed wheels), and
-        # κ-shifted like the headings: at a knot at rest the row says "no lateral acceleration"
-        # instead of being an identically zero equality (a rank-deficient Jacobian). At the
-        # midpoint and at λ·dt the same slip cones as for fixed wheels.
-        vx_s, vy_s, om_s, _, ay_s, _ = body["s"]
-        rows["lateral"].append(vy_s + kap_s * (ay_s - om_s * vx_s))
-        vx_e, vy_e, om_e, ax_e, ay_e, _ = body["e"]
-        stop = (vx_e - kap_e * (ax_e + om_e * vy_e), vy_e - kap_e * (ay_e - om_e * vx_e))
-        vx_l, vy_l = body["l"][0], body["l"][1]
-        for lon, lat in (
-            (body["m"][0], body["m"][1]),
-            (rho * stop[0] + (1.0 - rho) * vx_l, rho * stop[1] + (1.0 - rho) * vy_l),
-        ):
-            along = ca.sqrt(lon * lon + eps * eps)
-            rows["slip"] += [opts.slip * along - lat, opts.slip * along + lat]
-    if opts.obstacles:
-        verts = _footprint_vertices(vehicle)
-        for key in ("s", "m", "e"):
-            sv = samples[key]
-            c, sn = ca.cos(sv[2]), ca.sin(sv[2])
-            for vx_, vy_ in verts:
-                px = sv[0] + c * vx_ - sn * vy_
-                py = sv[1] + sn * vx_ + c * vy_
-                rows["corridor"] += [cphi * px + sphi * py, -sphi * px + cphi * py]
-
-    ref = ps[P_REF]
-    cost = (
-        (opts.w_acc * (acc[0] ** 2 + acc[1] ** 2) + opts.w_yaw_acc * acc[2] ** 2) * dt
-        + opts.w_time * dt
-        + opts.w_pos * ((s0[0] - ref[0]) ** 2 + (s0[1] - ref[1]) ** 2)
-        + opts.w_yaw * (s0[2] - ref[2]) ** 2
-    )
-    groups = [k for k in rows if rows[k]]
-    counts = {k: len(rows[k]) for k in groups}
-    g = ca.vertcat(*[ca.vertcat(*rows[k]) for k in groups])
-    fn = ca.Function("stage", [xs, us, ps, pg], [x_next, g, cost], ["x", "u", "p", "pg"], ["xn", "g", "f"])
-    return fn, counts
 
 
 # --------------------------------------------------------------------------- stage derivatives
@@ -492,7 +149,7 @@ class StageFunctions:
 
 
 def _stage_derivatives(vehicle: Vehicle, model: ModelOptions) -> tuple[list[ca.Function], dict[str, int]]:
-    stage, counts = _stage_function(vehicle, model)
+    stage, counts = stage_function(vehicle, model)
     x, u, p, pg = stage.sx_in()
     xn = ca.SX.sym("xn", NS)
     x_next, gpath, f = stage(x, u, p, pg)
@@ -537,7 +194,8 @@ def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> list[ca.Function
             gen.add(fn)
         gen.generate(tmp + os.sep)
         src = Path(tmp, "caws_stage.c").read_bytes()
-        digest = hashlib.sha256(src + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
+        salt = " ".join(flags) + str(getattr(ca, "__version__", ""))
+        digest = hashlib.sha256(src + salt.encode()).hexdigest()[:20]
         out = _cache_dir() / f"caws_stage_{digest}.so"
         if not out.exists():
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -617,8 +275,8 @@ def _nonzeros(m: ca.MX) -> ca.MX:
 
 def _blockdiag_sparsity(block: ca.Sparsity, n: int, tail: int) -> ca.Sparsity:
     """n copies of ``block`` on the diagonal, then an empty ``tail × tail`` block (x_H)."""
-    r, c = block.get_triplet()
-    r, c = np.asarray(r), np.asarray(c)
+    rl, cl = block.get_triplet()
+    r, c = np.asarray(rl), np.asarray(cl)
     b1, b2 = block.size1(), block.size2()
     rows = np.concatenate([r + k * b1 for k in range(n)]).tolist()
     cols = np.concatenate([c + k * b2 for k in range(n)]).tolist()
@@ -628,8 +286,8 @@ def _blockdiag_sparsity(block: ca.Sparsity, n: int, tail: int) -> ca.Sparsity:
 def _jac_triplets(jac: ca.Function, n: int, rs: int) -> tuple[np.ndarray, np.ndarray]:
     """Row/column of every Jacobian nonzero: the stage blocks' (in their nonzero order), then the
     +I entries of x_{k+1} in each stage's dynamics rows."""
-    r, c = jac.sparsity_out(0).get_triplet()
-    r, c = np.asarray(r), np.asarray(c)
+    rl, cl = jac.sparsity_out(0).get_triplet()
+    r, c = np.asarray(rl), np.asarray(cl)
     rows = [r + k * rs for k in range(n)] + [k * rs + np.arange(NS) for k in range(n)]
     cols = [c + k * NZ for k in range(n)] + [(k + 1) * NZ + np.arange(NS) for k in range(n)]
     return np.concatenate(rows), np.concatenate(cols)
@@ -738,14 +396,15 @@ def _layout(vehicle: Vehicle, H: int, counts: dict[str, int]) -> Layout:
 
 def _build_sx(vehicle: Vehicle, horizon: int, model: ModelOptions, options: SolverOptions, t0: float) -> Ocp:
     """The same NLP as one expanded SX graph; CasADi derives Jacobian and Hessian itself."""
-    stage, counts = _stage_function(vehicle, model)
+    stage, counts = stage_function(vehicle, model)
     H = int(horizon)
     lay = _layout(vehicle, H, counts)
     nps = n_stage_params(vehicle.n_wheels)
     w = ca.SX.sym("w", lay.nx)
     p = ca.SX.sym("p", lay.np_)
     pg = p[H * nps :]
-    g_parts, f = [], 0
+    g_parts: list[ca.SX] = []
+    f: ca.SX | int = 0
     for k in range(H):
         xk = w[lay.ix[k, 0] : lay.ix[k, -1] + 1]
         uk = w[lay.iu[k, 0] : lay.iu[k, -1] + 1]
@@ -765,7 +424,7 @@ def _make_solver(
     CasADi generate them, for the SX assembly)."""
     common: dict[str, Any] = {"print_time": False, "error_on_fail": False, "calc_lam_p": False}
     if options.solver == "ipopt":
-        ipopt = {
+        ipopt: dict[str, Any] = {
             "print_level": 0,
             "sb": "yes",
             "tol": options.tol,
@@ -790,7 +449,7 @@ def _make_solver(
     if options.solver == "fatrop":
         # Row types: per stage the NS dynamics rows are equalities, the path rows inequalities.
         equality = ([True] * NS + [False] * (row_stride - NS)) * horizon
-        fatrop = {
+        fatrop: dict[str, Any] = {
             "print_level": 0,
             "tol": options.tol,
             "max_iter": options.max_iter,
@@ -802,8 +461,8 @@ def _make_solver(
                 "nlp_grad": fns["grad"],
             }
         # The stage structure is known exactly, so declare it: casadi's automatic detection costs
-        # O(H²) at init (120 ms at H = 100, 250 ms at H = 150; manual: a few ms).
-        structure = {
+        # O(H²) at init, a manual declaration next to nothing.
+        structure: dict[str, Any] = {
             "structure_detection": "manual", "N": horizon,
             "nx": [NS] * (horizon + 1), "nu": [NU] * horizon + [0], "ng": [row_stride - NS] * horizon + [0],
         }
@@ -850,9 +509,14 @@ def nlp_bytes(horizon: int) -> int:
 NLP_CACHE_ENTRIES = 16
 NLP_CACHE_BYTES = 160 * MB
 
-_CACHE = BoundedLru(NLP_CACHE_ENTRIES, NLP_CACHE_BYTES, sizer=lambda key, ocp: nlp_bytes(key[1]),
+_CACHE = BoundedLru(NLP_CACHE_ENTRIES, NLP_CACHE_BYTES, sizer=lambda key, ocp: nlp_bytes(_horizon_of(key)),
                     name="NLP cache", on_evict=release_memory)
 _CACHE_LOCK = threading.RLock()
+
+
+def _horizon_of(key: object) -> int:
+    """The horizon of an NLP cache key ``(vehicle, horizon, model, options)``."""
+    return int(key[1]) if isinstance(key, tuple) else 0
 
 
 def configure_cache(max_entries: int | None = None, max_bytes: int | None = None) -> None:

@@ -8,8 +8,9 @@ body) and re-derives everything else with different means:
   and yaw acceleration over each interval, recovered from the knot velocities as
   ``(v_{k+1} − v_k)/dt`` — integrated in closed form (a quadratic in time), with the knot positions
   checked against it ("continuity");
-- steering angles come from ``atan2`` relative to the middle of the range, folded by the 180° flip
-  (not from the cross-product test), and are checked at dense samples inside every interval;
+- steering angles come from ``atan2`` relative to the middle of the range
+  (:func:`bridge.model.kinematics.angle_from_mid`), folded by the 180° flip (not from the
+  cross-product test), and are checked at dense samples inside every interval;
 - the steering *rate* is measured along a flip-aware heading chain: between consecutive samples at
   which the wheel rolls (faster than :attr:`VerifyParams.rate_speed`), the heading change must fit
   the rate limit times the elapsed time — also across a stop, so a wheel re-steering while at rest
@@ -28,17 +29,17 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol, cast
 
 import numpy as np
 
-from bridge.model.kinematics import wheel_velocity
+from bridge.model.kinematics import angle_from_mid, wheel_velocity
+from bridge.model.maps import ClearanceField
+from bridge.model.se2 import wrap_angle
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle
-
-DistanceField = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -195,7 +196,7 @@ def _footprint_points(vehicle: Vehicle, spacing: float) -> tuple[np.ndarray, np.
 
 @functools.lru_cache(maxsize=32)
 def _footprint_points_cached(footprint: tuple[tuple[float, ...], ...], spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    # cached: the shapely point-in-polygon loop took ~7 ms of every verification
+    # cached: the shapely point-in-polygon loop would otherwise run in every verification
     from shapely.geometry import Point, Polygon
 
     poly = Polygon(footprint)
@@ -219,10 +220,6 @@ def _transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.mod(a + math.pi, 2.0 * math.pi) - math.pi
-
-
 def _max_check(name: str, values: np.ndarray, limit: float, tol: float, smp: Samples, names: Sequence[str]) -> Check:
     """Worst of ``values`` (S,) or (S, N) against ``limit``."""
     vals = np.asarray(values, dtype=float)
@@ -231,56 +228,101 @@ def _max_check(name: str, values: np.ndarray, limit: float, tol: float, smp: Sam
     flat = np.nan_to_num(vals, nan=np.inf).reshape(vals.shape[0], -1)
     idx = np.unravel_index(int(np.argmax(flat)), flat.shape)
     worst = float(vals.reshape(flat.shape)[idx])
-    wheel = names[idx[1]] if vals.ndim == 2 and len(names) == flat.shape[1] else ""
+    wheel = names[int(idx[1])] if vals.ndim == 2 and len(names) == flat.shape[1] else ""
     return Check(name, worst, limit, worst - limit - tol, float(smp.t[idx[0]]), int(smp.interval[idx[0]]), wheel)
+
+
+class StartLike(Protocol):
+    """A required start as the optimizer states it (:class:`planner.problem.StartState`)."""
+
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def yaw(self) -> float: ...
+    def body_velocity(self) -> tuple[float, float, float]: ...
 
 
 def verify(
     traj: Trajectory,
     vehicle: Vehicle,
     *,
-    start: Any = None,
+    start: StartLike | Sequence[float] | np.ndarray | None = None,
     goal: Sequence[float] | None = None,
-    distance_field: DistanceField | None = None,
+    distance_field: ClearanceField | None = None,
     params: VerifyParams | None = None,
 ) -> VerifyReport:
     """Check ``traj`` against every limit of ``vehicle`` (and the map), densely between knots.
 
     :param start: the required start: an object with ``x, y, yaw`` and ``body_velocity()``
-        (:class:`planner.optimizer.StartState`) or ``(x, y, yaw[, vx, vy, wz])`` with a body twist.
+        (:class:`planner.problem.StartState`) or ``(x, y, yaw[, vx, vy, wz])`` with a body twist.
         None: not checked.
     :param goal: the required final pose ``(x, y, yaw)`` (at rest). None: only "at rest" is checked.
-    :param distance_field: (M, 2) world points → (M,) clearance in m; None: no collision check.
+    :param distance_field: a :class:`~bridge.model.maps.ClearanceField` ((M, 2) world points →
+        (M,) clearance in m); None: no collision check.
     """
     prm = params or VerifyParams()
-    names = vehicle.wheel_names
     checks: dict[str, Check] = {}
     smp = sample(traj, prm)
+    # 1. continuity: knot k+1 must be where the implied motion of interval k ends
+    checks["continuity"] = _continuity(traj, prm)
+    # 2. start, goal, keyframes at rest
+    checks.update(_endpoints(traj, start, goal, prm))
+    # 3. wheel speed and contact acceleration, yaw rate and acceleration at the dense samples
+    cwx, cwy = _contact_world(vehicle, smp.pose, smp.vel)
+    spd = np.hypot(cwx, cwy)
+    checks.update(_limits(traj, vehicle, smp, spd, prm))
+    # 4. steering angles and rate, from the body-frame contact velocity
+    yaw = smp.pose[:, 2:3]
+    c, s = np.cos(yaw), np.sin(yaw)
+    bx = c * cwx + s * cwy
+    by = -s * cwx + c * cwy
+    checks.update(_steering(vehicle, smp, bx, by, spd, prm))
+    # 5. S-AWS: no lateral velocity (slip cone between knots)
+    if vehicle.symmetric:
+        checks.update(_lateral(traj, smp, prm))
+    # 6. collision
+    if distance_field is not None:
+        checks["clearance"] = _clearance(traj, vehicle, smp, distance_field, prm)
+    return VerifyReport({k: c for k, c in checks.items() if k not in prm.skip})
+
+
+def _continuity(traj: Trajectory, prm: VerifyParams) -> Check:
     vel_k, acc_k = implied_accelerations(traj)
     dts = traj.dt
-    # ---- continuity: knot k+1 must be where the implied motion of interval k ends
     pred = traj.pose[:-1] + vel_k[:-1] * dts[:, None] + 0.5 * acc_k * dts[:, None] ** 2
     err = np.abs(traj.pose[1:] - pred)
     err_xy = np.hypot(err[:, 0], err[:, 1])
     k = int(np.argmax(np.maximum(err_xy, err[:, 2]))) if err.size else 0
     worst = float(max(err_xy[k], err[k, 2])) if err.size else 0.0
-    checks["continuity"] = Check("continuity", worst, 0.0, worst - prm.continuity_tol, float(traj.t[k + 1]), k)
-    # ---- start / goal / keyframes
+    return Check("continuity", worst, 0.0, worst - prm.continuity_tol, float(traj.t[k + 1]), k)
+
+
+def _endpoints(
+    traj: Trajectory,
+    start: StartLike | Sequence[float] | np.ndarray | None,
+    goal: Sequence[float] | None,
+    prm: VerifyParams,
+) -> dict[str, Check]:
+    """Start pose and twist, goal pose, rest at the goal and at every phase keyframe."""
+    checks: dict[str, Check] = {}
     if start is not None:
         if hasattr(start, "body_velocity"):
-            sp = np.array([start.x, start.y, start.yaw])
-            sv = np.array(start.body_velocity())
+            st = cast(StartLike, start)
+            sp = np.array([st.x, st.y, st.yaw])
+            sv = np.array(st.body_velocity())
         else:
             vals = np.asarray(start, dtype=float)
             sp = vals[:3]
             sv = vals[3:6] if vals.size >= 6 else np.zeros(3)
-        dp = max(float(np.hypot(*(traj.pose[0, :2] - sp[:2]))), abs(float(_wrap(traj.pose[0, 2] - sp[2]))))
+        dp = max(float(np.hypot(*(traj.pose[0, :2] - sp[:2]))), abs(float(wrap_angle(traj.pose[0, 2] - sp[2]))))
         dv = float(np.max(np.abs(traj.twist[0] - sv)))
         checks["start_pose"] = Check("start_pose", dp, 0.0, dp - prm.pose_tol, 0.0, 0)
         checks["start_twist"] = Check("start_twist", dv, 0.0, dv - prm.abs_speed_tol, 0.0, 0)
     if goal is not None:
         g = np.asarray(goal, dtype=float)
-        dg = max(float(np.hypot(*(traj.pose[-1, :2] - g[:2]))), abs(float(_wrap(traj.pose[-1, 2] - g[2]))))
+        dg = max(float(np.hypot(*(traj.pose[-1, :2] - g[:2]))), abs(float(wrap_angle(traj.pose[-1, 2] - g[2]))))
         checks["goal_pose"] = Check("goal_pose", dg, 0.0, dg - prm.pose_tol, float(traj.t[-1]), traj.n_knots - 1)
     rest_end = float(np.max(np.abs(traj.twist[-1])))
     checks["goal_rest"] = Check("goal_rest", rest_end, 0.0, rest_end - prm.abs_speed_tol, float(traj.t[-1]))
@@ -295,12 +337,18 @@ def verify(
         checks["keyframe_rest"] = Check(
             "keyframe_rest", float(kv[j]), 0.0, float(kv[j]) - prm.abs_speed_tol, float(traj.t[kidx]), kidx
         )
-    # ---- wheel kinematics at the dense samples
-    cwx, cwy = _contact_world(vehicle, smp.pose, smp.vel)
-    spd = np.hypot(cwx, cwy)
+    return checks
+
+
+def _limits(traj: Trajectory, vehicle: Vehicle, smp: Samples, spd: np.ndarray, prm: VerifyParams) -> dict[str, Check]:
+    """Wheel speed; contact acceleration by central differences inside each interval (controls
+    are constant there; not paper eq. 7); body yaw rate and acceleration."""
+    names = vehicle.wheel_names
+    checks: dict[str, Check] = {}
     vmax = vehicle.max_wheel_speed
     checks["wheel_speed"] = _max_check("wheel_speed", spd, vmax, vmax * prm.rel_tol + prm.abs_speed_tol, smp, names)
-    # contact acceleration by central differences inside each interval (controls are constant there)
+    vel_k, _ = implied_accelerations(traj)
+    dts = traj.dt
     h = np.minimum(1e-4, 0.25 * dts[smp.interval])
     tau_c = np.clip(smp.tau, h, dts[smp.interval] - h)
     pk = traj.pose[smp.interval]
@@ -316,23 +364,26 @@ def verify(
     acc_w = np.hypot(ax1 - ax0, ay1 - ay0) / (2.0 * h)[:, None]
     amax = vehicle.max_wheel_accel
     checks["wheel_accel"] = _max_check("wheel_accel", acc_w, amax, amax * prm.rel_tol + 1e-4, smp, names)
-    # body yaw rate and acceleration
     wmax, amax_y = vehicle.max_yaw_rate, vehicle.max_yaw_accel
     checks["yaw_rate"] = _max_check("yaw_rate", np.abs(smp.vel[:, 2]), wmax, wmax * prm.rel_tol + 1e-6, smp, names)
     checks["yaw_accel"] = _max_check(
         "yaw_accel", np.abs(smp.acc[:, 2]), amax_y, amax_y * prm.rel_tol + 1e-6, smp, names
     )
-    # body-frame contact velocity for angles
-    yaw = smp.pose[:, 2:3]
-    c, s = np.cos(yaw), np.sin(yaw)
-    bx = c * cwx + s * cwy
-    by = -s * cwx + c * cwy
+    return checks
+
+
+def _steering(
+    vehicle: Vehicle, smp: Samples, bx: np.ndarray, by: np.ndarray, spd: np.ndarray, prm: VerifyParams
+) -> dict[str, Check]:
+    """Steering angles (dense and at the knots) and the steering rate along a flip-aware heading
+    chain, from the body-frame contact velocities (bx, by) (S, N)."""
+    names = vehicle.wheel_names
+    checks: dict[str, Check] = {}
     lim = vehicle.steer_limits
     mid = 0.5 * (lim[:, 0] + lim[:, 1])
     half = 0.5 * (lim[:, 1] - lim[:, 0])
     limited = np.array([not w.unlimited for w in vehicle.wheels])
-    cm, sm = np.cos(mid)[None, :], np.sin(mid)[None, :]
-    rel = np.arctan2(cm * by - sm * bx, cm * bx + sm * by)  # direction relative to the range middle
+    rel = angle_from_mid(bx, by, mid[None, :])  # direction relative to the range middle
     folded = np.where(rel > 0.5 * math.pi, rel - math.pi, np.where(rel < -0.5 * math.pi, rel + math.pi, rel))
     moving = spd > prm.still_speed
     angle_err = np.where(moving & limited[None, :], np.maximum(np.abs(folded) - half[None, :], 0.0), 0.0)
@@ -349,7 +400,18 @@ def verify(
             name, float(angle_err[j]), 0.0, float(ratio[j]), float(smp.t[j[0]]), int(smp.interval[j[0]]),
             names[j[1]],
         )
-    # steering rate along a flip-aware heading chain
+    rate = _steer_rate(vehicle, smp, bx, by, spd, mid, folded, limited, prm)
+    if rate is not None:
+        checks["steer_rate"] = rate
+    return checks
+
+
+def _steer_rate(
+    vehicle: Vehicle, smp: Samples, bx: np.ndarray, by: np.ndarray, spd: np.ndarray, mid: np.ndarray,
+    folded: np.ndarray, limited: np.ndarray, prm: VerifyParams,
+) -> Check | None:
+    """The worst heading change between consecutive rolling samples against the rate limit times
+    the elapsed time (None: no wheel rolls at two samples)."""
     rate_worst = (-np.inf, 0.0, 0, 0)
     wmax_s = vehicle.max_steer_rate
     rolling = spd > prm.rate_speed
@@ -369,37 +431,45 @@ def verify(
         q = int(np.argmax(excess))
         if excess[q] > rate_worst[0]:
             rate_worst = (float(excess[q]), float(dphi[q] / max(dtt[q], 1e-12)), int(idx[q]), i)
-    if math.isfinite(rate_worst[0]):
-        ex, val, si, wi = rate_worst
-        checks["steer_rate"] = Check("steer_rate", val, wmax_s, ex, float(smp.t[si]), int(smp.interval[si]), names[wi])
-    if vehicle.symmetric:
-        lat = np.abs(-np.sin(smp.pose[:, 2]) * smp.vel[:, 0] + np.cos(smp.pose[:, 2]) * smp.vel[:, 1])
-        lon = np.abs(np.cos(smp.pose[:, 2]) * smp.vel[:, 0] + np.sin(smp.pose[:, 2]) * smp.vel[:, 1])
-        excess = lat - prm.slip_tol * lon - prm.lateral_tol - prm.abs_speed_tol
-        j = int(np.argmax(excess))
-        checks["lateral"] = Check(
-            "lateral", float(lat[j]), 0.0, float(excess[j]), float(smp.t[j]), int(smp.interval[j])
-        )
-        lat_k = np.abs(traj.twist[:, 1])
-        j = int(np.argmax(lat_k))
-        checks["lateral_knots"] = Check(
-            "lateral_knots", float(lat_k[j]), 0.0, float(lat_k[j]) - prm.lateral_tol, float(traj.t[j]), j
-        )
-    # ---- collision
-    if distance_field is not None:
-        boundary, grid = _footprint_points(vehicle, prm.footprint_spacing)
-        full = np.vstack([boundary, grid])
-        knots = _transform(full, traj.pose)
-        d_knots = np.asarray(distance_field(knots.reshape(-1, 2)), dtype=float).reshape(knots.shape[:2])
-        dense = _transform(boundary, smp.pose)
-        d_dense = np.asarray(distance_field(dense.reshape(-1, 2)), dtype=float).reshape(dense.shape[:2])
-        mk = d_knots.min(axis=1)
-        md = d_dense.min(axis=1)
-        if float(mk.min()) <= float(md.min()):
-            j = int(np.argmin(mk))
-            worst, tt, kk = float(mk[j]), float(traj.t[j]), j
-        else:
-            j = int(np.argmin(md))
-            worst, tt, kk = float(md[j]), float(smp.t[j]), int(smp.interval[j])
-        checks["clearance"] = Check("clearance", worst, prm.min_clearance, prm.min_clearance - worst, tt, kk)
-    return VerifyReport({k: c for k, c in checks.items() if k not in prm.skip})
+    if not math.isfinite(rate_worst[0]):
+        return None
+    ex, val, si, wi = rate_worst
+    return Check("steer_rate", val, wmax_s, ex, float(smp.t[si]), int(smp.interval[si]), vehicle.wheel_names[wi])
+
+
+def _lateral(traj: Trajectory, smp: Samples, prm: VerifyParams) -> dict[str, Check]:
+    """S-AWS: body lateral velocity within the slip cone between knots, zero at the knots."""
+    lat = np.abs(-np.sin(smp.pose[:, 2]) * smp.vel[:, 0] + np.cos(smp.pose[:, 2]) * smp.vel[:, 1])
+    lon = np.abs(np.cos(smp.pose[:, 2]) * smp.vel[:, 0] + np.sin(smp.pose[:, 2]) * smp.vel[:, 1])
+    excess = lat - prm.slip_tol * lon - prm.lateral_tol - prm.abs_speed_tol
+    j = int(np.argmax(excess))
+    lat_k = np.abs(traj.twist[:, 1])
+    q = int(np.argmax(lat_k))
+    return {
+        "lateral": Check("lateral", float(lat[j]), 0.0, float(excess[j]), float(smp.t[j]), int(smp.interval[j])),
+        "lateral_knots": Check(
+            "lateral_knots", float(lat_k[q]), 0.0, float(lat_k[q]) - prm.lateral_tol, float(traj.t[q]), q
+        ),
+    }
+
+
+def _clearance(
+    traj: Trajectory, vehicle: Vehicle, smp: Samples, distance_field: ClearanceField, prm: VerifyParams
+) -> Check:
+    """The whole footprint at every knot, its boundary at every dense sample (an obstacle can
+    only enter a moving footprint through its boundary)."""
+    boundary, grid = _footprint_points(vehicle, prm.footprint_spacing)
+    full = np.vstack([boundary, grid])
+    knots = _transform(full, traj.pose)
+    d_knots = np.asarray(distance_field(knots.reshape(-1, 2)), dtype=float).reshape(knots.shape[:2])
+    dense = _transform(boundary, smp.pose)
+    d_dense = np.asarray(distance_field(dense.reshape(-1, 2)), dtype=float).reshape(dense.shape[:2])
+    mk = d_knots.min(axis=1)
+    md = d_dense.min(axis=1)
+    if float(mk.min()) <= float(md.min()):
+        j = int(np.argmin(mk))
+        worst, tt, kk = float(mk[j]), float(traj.t[j]), j
+    else:
+        j = int(np.argmin(md))
+        worst, tt, kk = float(md[j]), float(smp.t[j]), int(smp.interval[j])
+    return Check("clearance", worst, prm.min_clearance, prm.min_clearance - worst, tt, kk)

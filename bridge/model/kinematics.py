@@ -1,7 +1,9 @@
 """Rigid-body kinematics of an all-wheel-steering vehicle (the paper's eqs. 1–7).
 
 Body frame: x forward, y left, yaw counter-clockwise. A wheel at body position (x_w, y_w) of a body
-moving with twist (vx, vy, wz) has the contact velocity ``v_w = (vx − wz·y_w, vy + wz·x_w)``.
+moving with twist (vx, vy, wz) has the contact velocity ``v_w = (vx − wz·y_w, vy + wz·x_w)``, and
+under the acceleration (ax, ay, α) the contact acceleration (eq. 7, with the centripetal term)
+``a_w = (ax − α·y_w − wz²·x_w, ay + α·x_w − wz²·y_w)``.
 Its steering angle δ (0 = rolling along +x, CCW +) and signed speed s satisfy
 ``v_w = s·(cos δ, sin δ)``: the pair (δ, s) and (δ ± π, −s) are the same motion (the 180° flip).
 
@@ -10,8 +12,11 @@ and ``v ⊗ u(δ) = |v|·sin(δ − φ)``, the product ``(v ⊗ u(δ_min))·(v �
 when the rolling *line* of v lies inside the limit sector (either direction, so the flip is built
 in). That polynomial is smooth at zero speed and has no angle wrapping near ±π.
 
-The two building blocks :func:`wheel_velocity` and :func:`limit_product` use only ``+ − ×`` on
-their array arguments, so the planner can evaluate the very same formulas on CasADi symbols.
+The building blocks :func:`wheel_velocity`, :func:`contact_acceleration` and :func:`limit_product`
+use only ``+ − ×`` on their array arguments, so the planner's optimizer and MPC evaluate the very
+same formulas on CasADi symbols. :func:`angle_from_mid` is the one place a contact velocity becomes
+a steering direction (relative to the middle of a wheel's range); :func:`wheel_states` and the
+verifier both use it.
 """
 
 from __future__ import annotations
@@ -41,7 +46,27 @@ def wheel_velocity(vx: T, vy: T, wz: T, x: Any, y: Any) -> tuple[T, T]:
 
     Works elementwise on floats, numpy arrays (broadcasting) and CasADi symbols.
     """
-    return vx - wz * y, vy + wz * x  # type: ignore[operator, return-value]
+    return vx - wz * y, vy + wz * x
+
+
+def contact_acceleration(ax: T, ay: T, alpha: T, wz: T, x: Any, y: Any) -> tuple[T, T]:
+    """Contact acceleration of a point at (x, y) of a rigid body (paper eq. 7 with ``−wz²·(x, y)``).
+
+    ``(ax, ay)`` is the body's linear acceleration, ``alpha`` its yaw acceleration and ``wz`` its
+    yaw rate, all in the frame (x, y) is given in: the body frame with body-frame components, or
+    the world frame with the wheel offset rotated into it. Floats, numpy arrays or CasADi symbols.
+    """
+    w: Any = wz  # floats, arrays or CasADi symbols: the arithmetic is the same
+    return ax - alpha * y - w * w * x, ay + alpha * x - w * w * y
+
+
+def angle_from_mid(vwx: Any, vwy: Any, mid: Any) -> np.ndarray:
+    """Direction (rad, in (−π, π]) of the contact velocity (vwx, vwy) relative to the angle ``mid``
+    (the middle of a wheel's steering range): measured from the range middle there is no wrap near
+    ±π, and folding by π (the 180° flip) gives the steering angle ``mid + folded``. numpy only."""
+    cm, sm = np.cos(mid), np.sin(mid)
+    out: np.ndarray = np.arctan2(cm * vwy - sm * vwx, cm * vwx + sm * vwy)
+    return out
 
 
 def limit_product(vwx: T, vwy: T, steer_min: Any, steer_max: Any) -> T:
@@ -58,9 +83,12 @@ def limit_product(vwx: T, vwy: T, steer_min: Any, steer_max: Any) -> T:
         )
     else:
         s_lo, c_lo_, s_hi, c_hi_ = np.sin(steer_min), np.cos(steer_min), np.sin(steer_max), np.cos(steer_max)
-    c_lo = vwx * s_lo - vwy * c_lo_  # type: ignore[operator]
-    c_hi = vwx * s_hi - vwy * c_hi_  # type: ignore[operator]
-    return c_lo * c_hi  # type: ignore[no-any-return]
+    vx: Any = vwx  # floats, arrays or CasADi symbols: the arithmetic is the same
+    vy: Any = vwy
+    c_lo = vx * s_lo - vy * c_lo_
+    c_hi = vx * s_hi - vy * c_hi_
+    out: T = c_lo * c_hi
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,7 +140,7 @@ def wheel_states(
     s = np.hypot(vwx, vwy)
     cm, sm = np.cos(mid), np.sin(mid)
     # Direction of v relative to the middle of the range, in (−π, π]: robust, no wrap near ±π.
-    rel_a = np.arctan2(cm * vwy - sm * vwx, cm * vwx + sm * vwy)
+    rel_a = angle_from_mid(vwx, vwy, mid)
     rel_b = np.where(rel_a > 0.0, rel_a - math.pi, rel_a + math.pi)  # the flipped candidate
     # Limited wheels (range < π): the candidate pointing into the half plane of `mid` is the only
     # one that can be inside; whether it is, is decided by the cross-product test (G_δlim).

@@ -26,6 +26,10 @@ an aligned square to a lattice point is one of its corners). A query then loses 
 to the nearest lattice point, i.e. ``spacing/√2``, and it loses it explicitly: the bound stays
 rigorous, so a footprint test built on it never misses an obstacle.
 
+:class:`ClearanceField` is the contract the optimizer, its corridor and the verifier ask of any
+such field (a callable on (M, 2) world points); :class:`DistanceField` satisfies it, and so does
+any function with that signature (a test's synthetic field).
+
 The paper's car park (80 m × 50 m at 1 m/cell, 10 start and 10 end poses) ships as package data:
 :func:`load_parking_lot`, :func:`parking_lot_pairs`.
 """
@@ -39,7 +43,7 @@ from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -185,7 +189,8 @@ class OccupancyMap:
         key = ("field", k)
         if key not in self._cache:
             self._cache[key] = DistanceField.build(self, k)
-        return self._cache[key]  # type: ignore[no-any-return]
+        field_: DistanceField = self._cache[key]
+        return field_
 
     def cache(self) -> MutableMapping[Any, Any]:
         """Per-map memo for derived data (distance fields, heuristic graphs). Not part of equality."""
@@ -201,6 +206,14 @@ class OccupancyMap:
             memo[k] = v
         object.__setattr__(self, "_cache", memo)  # frozen dataclass; the memo is not map data
         return memo
+
+
+class ClearanceField(Protocol):
+    """Clearance of world points: ``(M, 2)`` metres → ``(M,)`` metres, a *lower bound* of the
+    distance to the nearest obstacle (≤ 0 inside one). That lower bound is all the optimizer's
+    corridor certification and the verifier rely on."""
+
+    def __call__(self, xy: np.ndarray, /) -> np.ndarray: ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,17 +268,22 @@ class DistanceField:
         a = np.rint(v)
         du = u - b
         dv = v - a
-        n_a, n_b = self._pshape
+        n_a, n_b = self._pshape  # type: ignore[attr-defined]  # set in __post_init__
         # (ufunc min/max: np.clip's Python wrapper costs more than the work on small arrays)
         ai = np.minimum(np.maximum(a, -1.0), n_a - 2.0).astype(np.int64)
         bi = np.minimum(np.maximum(b, -1.0), n_b - 2.0).astype(np.int64)
-        val = self._flat[(ai + 1) * n_b + bi + 1]
+        val = self._flat[(ai + 1) * n_b + bi + 1]  # type: ignore[attr-defined]
         return val, np.sqrt(du * du + dv * dv) * self.spacing
 
     def clearance(self, x: Any, y: Any) -> np.ndarray:
         """A guaranteed lower bound (m) of the distance to the nearest obstacle; ≤ 0 when blocked."""
         val, off = self.lookup(x, y)
         return val - off
+
+    def __call__(self, xy: np.ndarray, /) -> np.ndarray:
+        """:meth:`clearance` of ``(M, 2)`` world points: the :class:`ClearanceField` contract."""
+        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+        return self.clearance(pts[:, 0], pts[:, 1])
 
     def clearance_upper(self, x: Any, y: Any) -> np.ndarray:
         """A guaranteed upper bound (m) of the distance to the nearest obstacle."""
@@ -374,8 +392,9 @@ def _pixels(path: Path, yaml_path: Path) -> tuple[np.ndarray, float]:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as img:
-            img.load()
+        with Image.open(path) as opened:
+            opened.load()
+            img: Image.Image = opened
             mode = img.mode
             if mode == "P":
                 img = img.convert("RGBA")
