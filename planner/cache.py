@@ -1,9 +1,9 @@
 """Bounded LRU caches for the planner's memoised data (NLPs, stage functions, per-map and per-goal data).
 
 Why: a long-running planner service meets a new NLP horizon, a new goal cell and a new goal pose with
-almost every request. Unbounded, those memos grew the process by about 24 MB per new NLP horizon
-(measured: 86 MB → 3.6 GB RSS over 150 varied requests). Every cache here has two bounds, a count
-and a byte budget, and evicts the least recently used entries first.
+almost every request. Unbounded, those memos grow the process with every new NLP horizon and goal,
+without limit. Every cache here has two bounds, a count and a byte budget, and evicts the least
+recently used entries first.
 
 Bytes are *estimates* given by the cache's sizer: numpy arrays count their buffers exactly; opaque
 objects (CasADi solvers) are sized by a measured model supplied by their owner (see

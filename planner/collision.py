@@ -23,8 +23,8 @@ bound over points on the footprint's *outline* (vertices and every ``edge_spacin
 for a free footprint that is its distance to the obstacles, under-estimated by at most
 ``field_spacing·√2`` (the field's lower bound) and over-estimated by at most
 ``√(d² + edge_spacing²/4) − d`` between two outline points (2 cm at d = 0.5 m with the 0.3 m
-default; 0.2 m spacing was 4 ms slower per car-park search for the same paths). :meth:`FootprintChecker.sweep_clearance`
-combines it with the rigorous swept test: one pass over the sweep samples decides both.
+default). :meth:`FootprintChecker.sweep_clearance` combines it with the rigorous swept test: one
+pass over the sweep samples decides both.
 """
 
 from __future__ import annotations

@@ -11,8 +11,8 @@
   diagonal so the discretisation cannot cut a real passage). The grid graph depends only on
   (map, resolution, radius) and is cached on the map; the distances are cached per goal cell, so
   replanning to the same goal costs nothing (Nav2 Smac's ``cache_obstacle_heuristic``). Both live in
-  the map's bounded LRU memo (:func:`planner.cache.map_memo`: per goal cell 3 tables of 0.13 MB on the
-  car park, evicted least recently used first), so a service meeting ever new goals stays bounded. A start
+  the map's bounded LRU memo (:func:`planner.cache.map_memo`: a few grid-sized tables per goal cell,
+  evicted least recently used first), so a service meeting ever new goals stays bounded. A start
   the goal's Dijkstra never reaches is proof that no path exists, which turns dead ends into an
   immediate :class:`~planner.errors.NoPathFound`.
 
@@ -22,8 +22,8 @@
   clearance estimated at its two cell centres as (centre clearance − inscribed radius): the
   footprint contains that disc, so its clearance is never larger and the per-metre penalty never
   smaller than the search's own ``w·φ`` at full speed. (A passage the footprint fits only
-  broadside is under-priced: the search then expands much more there. Footprint clearances at
-  the best of 16 headings per cell were tried: no faster on the car park, less clearance.)
+  broadside is under-priced: the search then expands much more there; per-heading footprint
+  clearances per cell would fix that at a cost the car park does not repay.)
   The penalty part (weighted length minus the plain one) is added to the plain distance *after*
   its octile scaling, which would otherwise absorb it in straight lanes. The plain distance stays
   available (:meth:`ObstacleHeuristic.distance`: the search's line-of-sight test and
