@@ -1,7 +1,10 @@
 """Typed planner errors: each carries the offending pose, and a stable ``code`` for error documents.
 
 ``bad_input`` tells shells how to react: True for problems of the request (exit code 2 in
-``caws plan``, an error reply in the service), False for "no trajectory within the budget" (exit 3).
+``caws plan``, an argument error in ``caws demo``), False for "no trajectory within the budget"
+(exit 3). Shells read it through :func:`is_bad_input`, the one place that also counts map and
+configuration errors as the request's (sim reaches it through the ``planner`` core, which
+re-exports it).
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def parse_pose(text: str, role: str = "pose") -> tuple[float, float, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from planner.methods import DEFAULT_METHOD, METHODS
+    from bridge.model.methods import DEFAULT_METHOD, NAMES
 
     parser.add_argument("--map", metavar="MAP.yaml", default=None,
                         help="ROS map_server YAML (default: the shipped car park of the paper)")
@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal", metavar="X,Y,YAW", required=True, help="goal pose (m, m, rad)")
     parser.add_argument("--vehicle", metavar="NAME|FILE", default="baggage_carrier",
                         help="vehicle preset or .toml file (default: baggage_carrier)")
-    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+    parser.add_argument("--method", choices=NAMES, default=DEFAULT_METHOD,
                         help=f"planning method (default: {DEFAULT_METHOD})")
     parser.add_argument("--heuristic", choices=("obstacle", "paper"), default=None,
                         help="search heuristic (default: obstacle-aware)")
@@ -110,10 +110,10 @@ def _fail(args: argparse.Namespace, code: str, message: str, exit_code: int) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.errors import ConfigError, MapError, SolverError
+    from bridge.errors import ConfigError, MapError, SolverError, StackError
     from bridge.model.maps import load_map, parking_lot_map_path
     from bridge.model.vehicle import load_vehicle
-    from planner.errors import PoseError, SearchFailed, error_code
+    from planner.errors import PoseError, SearchFailed, error_code, is_bad_input
     from planner.methods import plan_detailed
     from planner.search import SearchParams
 
@@ -136,14 +136,16 @@ def run(args: argparse.Namespace) -> int:
     except (PoseError, MapError, ConfigError) as exc:
         return _fail(args, error_code(exc) if not isinstance(exc, ConfigError) else "bad_request", str(exc),
                      EXIT_BAD_INPUT)
-    # 2. Plan.
+    # 2. Plan: a problem of the request is exit 2, no trajectory within the budget exit 3.
     try:
         result = plan_detailed(grid, start, goal, vehicle, args.method, params)
-    except (PoseError, MapError, ConfigError) as exc:
-        code = "bad_request" if isinstance(exc, ConfigError) else error_code(exc)
-        return _fail(args, code, str(exc), EXIT_BAD_INPUT)
-    except (SearchFailed, SolverError) as exc:
-        return _fail(args, error_code(exc), str(exc), EXIT_NOT_FOUND)
+    except StackError as exc:
+        if is_bad_input(exc):
+            code = "bad_request" if isinstance(exc, ConfigError) else error_code(exc)
+            return _fail(args, code, str(exc), EXIT_BAD_INPUT)
+        if isinstance(exc, (SearchFailed, SolverError)):
+            return _fail(args, error_code(exc), str(exc), EXIT_NOT_FOUND)
+        raise  # anything else is a runtime failure: one line and exit 1 (bridge.cli)
     traj = result.trajectory
     # 3. The summary first: an output that still fails to write (disk full) must not hide it.
     s = result.search

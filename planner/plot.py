@@ -40,6 +40,26 @@ def _spherical(traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return psi, eps, moving
 
 
+Limits = tuple[float, float]
+
+
+def _view(grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle,
+          initial: Trajectory | None) -> tuple[tuple[float, float, float, float], Limits, Limits]:
+    """(the map's extent, x limits, y limits): the path (and the search path) plus the footprint's
+    reach, clipped to the map."""
+    corners = grid.world_corners()
+    extent = (corners[:, 0].min(), corners[:, 0].max(), corners[:, 1].min(), corners[:, 1].max())
+    pose = traj.pose
+    pts = pose[:, :2] if initial is None else np.vstack([pose[:, :2], initial.pose[:, :2]])
+    reach = float(np.max(np.hypot(*np.asarray(vehicle.footprint).T))) + 1.0
+    xlim = (max(extent[0], pts[:, 0].min() - reach), min(extent[1], pts[:, 0].max() + reach))
+    ylim = (max(extent[2], pts[:, 1].min() - reach), min(extent[3], pts[:, 1].max() + reach))
+    if xlim[1] <= xlim[0] or ylim[1] <= ylim[0]:  # the path lies off the map: show it anyway
+        xlim = (pts[:, 0].min() - reach, pts[:, 0].max() + reach)
+        ylim = (pts[:, 1].min() - reach, pts[:, 1].max() + reach)
+    return extent, xlim, ylim
+
+
 def trajectory_figure(grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *, title: str = "",
                       every: int | None = None, initial: Trajectory | None = None) -> Any:
     """The figure :func:`plot_trajectory` writes (tests inspect its layout).
@@ -52,26 +72,32 @@ def trajectory_figure(grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *,
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    # 1. The view.
+    extent, xlim, ylim = _view(grid, traj, vehicle, initial)
+    width = 11.0
+    map_h = max(2.0, (width - 1.0) * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 1.6)
+    icm_h = 4.6
+    fig = plt.figure(figsize=(width, map_h + icm_h), dpi=110, layout="constrained")
+    # an array of two here; matplotlib's stub types the result as one subfigure or an array
+    panels: Any = fig.subfigures(2, 1, height_ratios=[map_h, icm_h])
+    top, bottom = panels
+    # 2.–3. The map panel; 4. the ICM panel.
+    _map_panel(top, grid, traj, vehicle, extent, xlim, ylim, title=title, every=every, initial=initial)
+    _icm_panel(bottom, traj, vehicle, initial)
+    return fig
+
+
+def _map_panel(top: Any, grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle,
+               extent: tuple[float, float, float, float], xlim: Limits, ylim: Limits, *, title: str,
+               every: int | None, initial: Trajectory | None) -> None:
+    """The map, the path and footprints coloured by manoeuvre phase, wheel arrows and the ICMs in view."""
+    import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     from matplotlib.patches import Polygon as MplPolygon
 
     pose = traj.pose
-    # 1. The view: the path (and the search path) plus the footprint's reach, clipped to the map.
-    corners = grid.world_corners()
-    extent = (corners[:, 0].min(), corners[:, 0].max(), corners[:, 1].min(), corners[:, 1].max())
-    pts = pose[:, :2] if initial is None else np.vstack([pose[:, :2], initial.pose[:, :2]])
-    reach = float(np.max(np.hypot(*np.asarray(vehicle.footprint).T))) + 1.0
-    xlim = (max(extent[0], pts[:, 0].min() - reach), min(extent[1], pts[:, 0].max() + reach))
-    ylim = (max(extent[2], pts[:, 1].min() - reach), min(extent[3], pts[:, 1].max() + reach))
-    if xlim[1] <= xlim[0] or ylim[1] <= ylim[0]:  # the path lies off the map: show it anyway
-        xlim = (pts[:, 0].min() - reach, pts[:, 0].max() + reach)
-        ylim = (pts[:, 1].min() - reach, pts[:, 1].max() + reach)
-    width = 11.0
-    map_h = max(2.0, (width - 1.0) * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 1.6)
-    icm_h = 4.6
-    fig = plt.figure(figsize=(width, map_h + icm_h), dpi=110, layout="constrained")
-    top, bottom = fig.subfigures(2, 1, height_ratios=[map_h, icm_h])
     ax = top.subplots()
     ax.imshow(grid.occupied, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.4,
               interpolation="nearest")
@@ -130,7 +156,13 @@ def trajectory_figure(grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *,
     ]
     top.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 5), fontsize=8, frameon=False)
 
-    # 4. ICMs in spherical coordinates over the feasible region.
+
+def _icm_panel(bottom: Any, traj: Trajectory, vehicle: Vehicle, initial: Trajectory | None) -> None:
+    """4. ICMs in spherical coordinates over the feasible region."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     ax_icm = bottom.add_subplot(1, 1, 1, projection="polar")
     eps = np.linspace(1e-3, math.pi / 2 - 1e-3, 60)
     psi = np.linspace(-math.pi, math.pi, 121)
@@ -163,7 +195,6 @@ def trajectory_figure(grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *,
     ax_icm.set_title("ICMs in spherical coordinates", fontsize=9)
     bottom.colorbar(sc, ax=ax_icm, label="t (s)", shrink=0.8, location="left", pad=0.12)
     ax_icm.legend(handles=icm_handles, loc="center left", bbox_to_anchor=(1.08, 0.5), fontsize=8, frameon=False)
-    return fig
 
 
 def plot_trajectory(path: str | Path, grid: OccupancyMap, traj: Trajectory, vehicle: Vehicle, *,

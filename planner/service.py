@@ -24,296 +24,61 @@ Memory: every cache is a bounded LRU (:mod:`planner.cache`); a worker whose RSS 
 ``worker_rss_mb`` anyway is replaced once idle.
 
 Functional core / thin shell: :func:`parse_plan_request` and :class:`Scheduler` are pure (time is
-passed in); :class:`PlannerCore` (used inside the workers) turns requests into documents and never
-raises; :func:`serve` owns the session, the declarations, the worker pool and one dispatcher thread
-(zenoh's callback threads only decode, enqueue or answer at once). SIGINT/SIGTERM answer whatever is
+passed in); :class:`planner.core.PlannerCore` (inside the workers, :mod:`planner.workers`) turns
+requests into documents and never raises; :func:`serve` owns the session, the declarations, the
+worker pool and one dispatcher thread (zenoh's callback threads only decode, enqueue or answer at
+once). SIGINT/SIGTERM answer whatever is
 pending (``unavailable``), stop the workers and exit 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import heapq
 import itertools
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
-from bridge.errors import ConfigError, MessageError, StackError
-from bridge.model.maps import OccupancyMap
-from bridge.model.vehicle import Vehicle
+from bridge.errors import ConfigError, StackError
+from planner.scheduler import (
+    DEADLINE_SLACK_S,
+    DEFAULT_DEADLINE_S,
+    MAX_DEADLINE_S,
+    Job,
+    PlanRequest,
+    RequestRejected,
+    Scheduler,
+    ServiceLimits,
+    parse_plan_request,
+)
+from planner.workers import Worker, WorkerConfig, rss_bytes, spawn_worker
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from bridge.net.topics import Keys
 
 log = logging.getLogger(__name__)
 
 HELP = "planner service: answers plan requests and goals over zenoh"
 NODE = "planner"
-
-#: s, a request's default deadline: inside zenoh's default query timeout (10 s) with room for the
-#: reply's way back on a loaded machine.
-DEFAULT_DEADLINE_S = 8.0
-#: s: a worker's "cancelled" / search "timeout" this close to a job's deadline is that deadline
-#: (the worker's budget is computed when the job is sent, a little before the service's timer)
-DEADLINE_SLACK_S = 0.25
-#: s, the longest deadline a request may ask for (it must also raise its own query timeout).
-MAX_DEADLINE_S = 120.0
-#: bytes, the largest plan request accepted (a request is a few hundred bytes).
-MAX_REQUEST_BYTES = 64 * 1024
-
-
-@dataclass(frozen=True)
-class ServiceLimits:
-    """The service's load bounds (flags of ``caws planner``)."""
-
-    workers: int = 2  #: planning processes (the machine's cores)
-    queue: int = 16  #: requests that may wait for a worker; one more is answered ``busy``
-    deadline_s: float = DEFAULT_DEADLINE_S  #: default deadline of a request or goal
-    max_deadline_s: float = MAX_DEADLINE_S
-    #: s after a deadline: a worker still planning the expired job is killed and replaced
-    cancel_grace_s: float = 1.0
-    #: s, a queued request with less time left than this is answered ``deadline`` instead of started
-    min_start_s: float = 0.05
-    #: s a goal received before any pose waits for the first one before it is answered ``no_pose``
-    pose_wait_s: float = 5.0
-    worker_rss_mb: float = 450.0  #: an idle worker above this RSS is replaced (a backstop for the caches)
-    max_request_bytes: int = MAX_REQUEST_BYTES
-
-    def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ConfigError(f"--workers must be at least 1, got {self.workers}")
-        if self.queue < 0:
-            raise ConfigError(f"--queue must be 0 or more, got {self.queue}")
-        if not (math.isfinite(self.deadline_s) and 0.0 < self.deadline_s <= self.max_deadline_s):
-            raise ConfigError(f"--deadline must be in (0, {self.max_deadline_s:g}] s, got {self.deadline_s!r}")
-        if not (math.isfinite(self.pose_wait_s) and self.pose_wait_s >= 0.0):
-            raise ConfigError(f"--pose-wait must be 0 or more seconds, got {self.pose_wait_s!r}")
-        if not (math.isfinite(self.worker_rss_mb) and self.worker_rss_mb > 0.0):
-            raise ConfigError(f"--worker-rss-mb must be a positive number, got {self.worker_rss_mb!r}")
-
-
-class RequestRejected(Exception):
-    """A request answered without planning: ``code`` and a message for the error document."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-@dataclass(frozen=True)
-class PlanRequest:
-    """A decoded, validated plan request."""
-
-    start: tuple[float, float, float]
-    goal: tuple[float, float, float]
-    method: str | None
-    vehicle: str | None
-    deadline_s: float
-
-
-def parse_plan_request(payload: bytes | None, limits: ServiceLimits | None = None) -> PlanRequest:
-    """A ``caws.plan_request/1`` payload → :class:`PlanRequest`.
-
-    :raises RequestRejected: ``bad_request`` for anything that is not a valid request (empty, too
-        large, not JSON, nested too deeply for the decoder, invalid fields, unknown vehicle preset,
-        a ``deadline_s`` that is not a number in (0, max]).
-    """
-    from bridge.model.messages import decode
-    from bridge.model.vehicle import preset_names
-
-    lim = limits or ServiceLimits()
-    if payload is None or len(payload) == 0:
-        raise RequestRejected("bad_request", "empty query: send a caws.plan_request/1 document as the payload")
-    if len(payload) > lim.max_request_bytes:
-        raise RequestRejected("bad_request", f"plan request of {len(payload)} bytes exceeds {lim.max_request_bytes}")
-    try:
-        req = decode("caws.plan_request/1", payload)
-    except MessageError as exc:
-        raise RequestRejected("bad_request", f"bad plan request: {exc}") from None
-    except RecursionError:
-        raise RequestRejected("bad_request", "bad plan request: JSON nested too deeply") from None
-    except Exception as exc:  # whatever the decoder trips over, the query gets an answer
-        raise RequestRejected("bad_request", f"bad plan request: {type(exc).__name__}: {exc}") from None
-    deadline = req.get("deadline_s", lim.deadline_s)
-    if (isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not math.isfinite(deadline)
-            or not 0.0 < deadline <= lim.max_deadline_s):
-        raise RequestRejected("bad_request", f"bad plan request: deadline_s must be a number of seconds in "
-                                             f"(0, {lim.max_deadline_s:g}], got {deadline!r}")
-    vehicle = req.get("vehicle")
-    if vehicle is not None and vehicle not in preset_names():  # presets only: a request must not name files
-        raise RequestRejected("bad_request",
-                              f"unknown vehicle preset {vehicle!r}; presets: {', '.join(preset_names())}")
-    s, g = req["start"], req["goal"]
-    return PlanRequest((float(s["x"]), float(s["y"]), float(s["yaw"])), (float(g["x"]), float(g["y"]), float(g["yaw"])),
-                       req.get("method"), vehicle, float(deadline))
-
-
-# --------------------------------------------------------------------------- the pure scheduler
-
-
-@dataclass
-class Job:
-    """One request or goal on its way through the service."""
-
-    id: int
-    kind: str  #: "query" or "goal"
-    deadline: float  #: monotonic s
-    received: float  #: monotonic s
-    request: PlanRequest | None = None  #: queries
-    goal: dict[str, Any] | None = None  #: goals (the validated caws.goal/1 message)
-    answer: Callable[[dict[str, Any]], None] | None = field(default=None, repr=False)
-    answered: bool = False
-    superseded: bool = False
-    waits_for_pose: bool = False  #: a goal received before any pose (its deadline starts with the pose)
-
-
-class Scheduler:
-    """Bounded earliest-deadline-first queue of queries plus a one-slot goal (a newer goal replaces
-    the waiting one). Pure: every method takes the time; not thread-safe (the service locks)."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = int(capacity)
-        self._heap: list[tuple[float, int, Job]] = []
-        self.goal: Job | None = None
-
-    def __len__(self) -> int:
-        return len(self._heap)
-
-    def submit(self, job: Job) -> bool:
-        """Queue a query; False (nothing queued) when ``capacity`` are already waiting."""
-        if len(self._heap) >= self.capacity:
-            return False
-        heapq.heappush(self._heap, (job.deadline, job.id, job))
-        return True
-
-    def submit_goal(self, job: Job) -> Job | None:
-        """Hold the newest goal; returns the goal it superseded, if one was waiting."""
-        old, self.goal = self.goal, job
-        return old
-
-    def expired(self, now: float, min_start_s: float = 0.0) -> list[Job]:
-        """Remove and return the waiting jobs with less than ``min_start_s`` left before their deadline."""
-        out = []
-        while self._heap and self._heap[0][0] - now < min_start_s:
-            out.append(heapq.heappop(self._heap)[2])
-        if self.goal is not None and self.goal.deadline - now < min_start_s:
-            out.append(self.goal)
-            self.goal = None
-        return out
-
-    def next(self, goals: bool = True) -> Job | None:
-        """The job to start now: the waiting goal first (it drives the robot), else the query with
-        the earliest deadline. ``goals=False``: queries only (the goal cannot start yet: no pose)."""
-        if goals and self.goal is not None:
-            job, self.goal = self.goal, None
-            return job
-        if self._heap:
-            return heapq.heappop(self._heap)[2]
-        return None
-
-    def drain(self) -> list[Job]:
-        """Remove and return everything waiting (shutdown)."""
-        out = [j for _, _, j in self._heap]
-        self._heap.clear()
-        if self.goal is not None:
-            out.append(self.goal)
-            self.goal = None
-        return out
-
-
-# --------------------------------------------------------------------------- the planning core
-
-
-@dataclass
-class PlannerCore:
-    """Request in, ``caws.trajectory/1`` document out; pure apart from the latest-pose memory."""
-
-    grid: OccupancyMap
-    vehicle: Vehicle
-    method: str = "c-aws"
-    params: Any = None  #: planner.search.SearchParams
-    vehicles: dict[str, Vehicle] = field(default_factory=dict)  #: presets loaded on request (bounded by the presets)
-    latest_pose: tuple[float, float, float] | None = None
-    counters: dict[str, int] = field(default_factory=lambda: {"requests": 0, "errors": 0, "goals": 0})
-
-    def __post_init__(self) -> None:
-        from bridge.model.messages import Inbox
-        from planner.search import SearchParams, prepare
-
-        self.params = self.params or SearchParams()
-        self.vehicles.setdefault(self.vehicle.name, self.vehicle)
-        self._pose_inbox = Inbox("caws.pose/1", "state/pose")
-        self._goal_inbox = Inbox("caws.goal/1", "goal")
-        prepare(self.grid, self.vehicle, self.params)  # tables and distance field before "ready"
-
-    def plan_document(self, start: Any, goal: Any, method: str | None = None, vehicle: str | None = None,
-                      should_cancel: Callable[[], bool] | None = None, params: Any = None) -> dict[str, Any]:
-        """Plan and return the trajectory document, or the error document (never raises).
-
-        :param params: search parameters for this plan (e.g. a time budget cut to the deadline);
-            None: the core's.
-        """
-        from bridge.model.trajectory import error_document
-        from bridge.model.vehicle import load_vehicle, preset_names
-        from planner.errors import error_code
-        from planner.methods import plan
-
-        try:
-            veh = self.vehicle
-            if vehicle is not None and vehicle != self.vehicle.name:
-                if vehicle not in preset_names():  # presets only: a request must not name files
-                    raise ConfigError(f"unknown vehicle preset {vehicle!r}; presets: {', '.join(preset_names())}")
-                veh = self.vehicles.setdefault(vehicle, load_vehicle(vehicle))
-            traj = plan(self.grid, start, goal, veh, method or self.method, params or self.params,
-                        should_cancel=should_cancel)
-            return traj.to_json()
-        except StackError as exc:
-            self.counters["errors"] += 1
-            code = "bad_request" if isinstance(exc, ConfigError) else error_code(exc)
-            log.info("plan failed (%s): %s", code, exc)
-            return error_document(code, str(exc))
-        except Exception as exc:  # a bug must not take the service down
-            self.counters["errors"] += 1
-            log.exception("internal error while planning")
-            return error_document("internal_error", f"{type(exc).__name__}: {exc}")
-
-    def handle_request(self, payload: bytes | None,
-                       should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """A ``caws.plan_request/1`` payload → a trajectory or error document (in-process, no deadline)."""
-        from bridge.model.trajectory import error_document
-
-        self.counters["requests"] += 1
-        try:
-            req = parse_plan_request(payload)
-        except RequestRejected as exc:
-            self.counters["errors"] += 1
-            log.info("bad plan request: %s", exc)
-            return error_document(exc.code, str(exc))
-        return self.plan_document(req.start, req.goal, req.method, req.vehicle, should_cancel)
-
-    def handle_pose(self, payload: bytes) -> None:
-        msg = self._pose_inbox.decode(payload)
-        if msg is not None:
-            self.latest_pose = (msg["x"], msg["y"], msg["yaw"])
-
-    def decode_goal(self, payload: bytes) -> dict[str, Any] | None:
-        """The validated goal message, or None (counted, logged once per burst)."""
-        return self._goal_inbox.decode(payload)
-
-    def handle_goal(self, goal: dict[str, Any], should_cancel: Callable[[], bool] | None = None) -> dict[str, Any]:
-        """Plan from the latest pose to a validated goal message."""
-        from bridge.model.trajectory import error_document
-
-        self.counters["goals"] += 1
-        if self.latest_pose is None:
-            return error_document("no_pose", "no pose received on state/pose yet: cannot plan to the goal")
-        return self.plan_document(self.latest_pose, (goal["x"], goal["y"], goal["yaw"]), goal.get("method"),
-                                  None, should_cancel)
-
+#: Re-exported: the pure side (:mod:`planner.scheduler`) under the names the service has always had.
+__all__ = [
+    "DEADLINE_SLACK_S", "DEFAULT_DEADLINE_S", "HELP", "MAX_DEADLINE_S", "NODE", "Job", "PlanRequest",
+    "RequestRejected", "Scheduler", "Service", "ServiceLimits", "add_arguments", "main", "parse_plan_request",
+    "run", "serve",
+]
 
 # --------------------------------------------------------------------------- the shell
+
+
+class _Declared(Protocol):
+    """A zenoh declaration (publisher, queryable, subscriber): undeclared at shutdown."""
+
+    def undeclare(self) -> object: ...
 
 
 def _encode(doc: dict[str, Any], seq: int) -> bytes:
@@ -341,10 +106,8 @@ class _Inputs:
 class Service:
     """The running service: scheduler, worker pool and answers (the dispatcher runs :meth:`run`)."""
 
-    def __init__(self, config: Any, limits: ServiceLimits, publish: Callable[[bytes], None]) -> None:
-        from planner.workers import spawn_worker
-
-        self.config = config  #: planner.workers.WorkerConfig
+    def __init__(self, config: WorkerConfig, limits: ServiceLimits, publish: Callable[[bytes], None]) -> None:
+        self.config = config
         self.limits = limits
         self._publish = publish
         self._lock = threading.Lock()
@@ -477,8 +240,8 @@ class Service:
         with self._lock:
             expired = self.scheduler.expired(now, self.limits.min_start_s)
             goal_ready, no_pose = self._goal_pose_wait(now)
-        for job in expired:
-            self._reply_doc(job, self._deadline_doc(job, now, started=False))
+        for old in expired:
+            self._reply_doc(old, self._deadline_doc(old, now, started=False))
         if no_pose is not None:
             self._reply_doc(no_pose, error_document(
                 "no_pose", f"no pose received on state/pose within {self.limits.pose_wait_s:.3g} s of the goal: "
@@ -512,7 +275,7 @@ class Service:
                             w.index, w.pid, job.kind, job.id, now - job.deadline)
                 self._restart(w)
 
-    def _start(self, w: Any, job: Job, now: float) -> None:
+    def _start(self, w: Worker, job: Job, now: float) -> None:
         budget = max(job.deadline - now, 1e-3)
         if job.kind == "query":
             req = job.request
@@ -537,17 +300,16 @@ class Service:
         from multiprocessing.connection import wait
 
         from bridge.model.trajectory import error_document
-        from planner.workers import rss_bytes
 
         conns = {w.conn: w for w in self.workers}
         try:
-            ready = wait(list(conns), timeout=timeout)
+            ready: list[object] = list(wait(list(conns), timeout=timeout))
         except OSError:
             ready = list(conns)
         for conn in ready:
-            w = conns[conn]
+            w = next(w for c, w in conns.items() if c is conn)
             try:
-                msg = conn.recv()
+                msg = w.conn.recv()
             except (EOFError, OSError):
                 job = w.job
                 log.warning("planner worker %d (pid %s) died (exit code %s)", w.index, w.pid, w.process.exitcode)
@@ -584,7 +346,7 @@ class Service:
                                 rss / 2**20, self.limits.worker_rss_mb)
                     self._restart(w)
 
-    def _restart(self, w: Any) -> None:
+    def _restart(self, w: Worker) -> None:
         """Kill a worker (our child, by PID) and start its replacement in the same slot."""
         w.kill()
         with self._lock:
@@ -605,7 +367,7 @@ class Service:
         log.info("stopped after %s", self.counters)
 
 
-def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) -> None:
+def serve(config: WorkerConfig, limits: ServiceLimits, keys: Keys, stop: threading.Event) -> None:
     """Start the workers, declare the interface on a session and work until ``stop`` is set."""
     from bridge.net.session import open_session
     from bridge.shell.node import declare_alive
@@ -619,10 +381,10 @@ def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) 
             service.shutdown()
             raise
 
-        def on_query(query: Any) -> None:
+        def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else None
 
-            def answer(doc: dict[str, Any], query: Any = query) -> None:
+            def answer(doc: dict[str, Any], query: zenoh.Query = query) -> None:
                 try:
                     query.reply(keys.plan, _encode(doc, next(service._seq)))
                 finally:
@@ -636,16 +398,16 @@ def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) 
 
                 answer(error_document("internal_error", "the planner could not take this query"))
 
-        def on_goal(sample: Any) -> None:
+        def on_goal(sample: zenoh.Sample) -> None:
             try:
                 service.submit_goal(sample.payload.to_bytes())
             except Exception:
                 log.exception("failed to take a goal")
 
-        def on_pose(sample: Any) -> None:
+        def on_pose(sample: zenoh.Sample) -> None:
             service.inputs.on_pose(sample.payload.to_bytes())
 
-        declared = [
+        declared: list[_Declared] = [
             publisher,
             session.declare_queryable(keys.plan, on_query),
             session.declare_subscriber(keys.goal, on_goal),
@@ -666,13 +428,13 @@ def serve(config: Any, limits: ServiceLimits, keys: Any, stop: threading.Event) 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from bridge.model.methods import DEFAULT_METHOD, NAMES
     from bridge.shell.node import add_common_arguments
-    from planner.methods import DEFAULT_METHOD, METHODS
 
     d = ServiceLimits()
     add_common_arguments(parser, can=False)
     parser.add_argument("--map", metavar="MAP.yaml", default=None, help="map (default: the shipped car park)")
-    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+    parser.add_argument("--method", choices=NAMES, default=DEFAULT_METHOD,
                         help=f"method when a request names none (default: {DEFAULT_METHOD})")
     parser.add_argument("--max-time", type=float, default=None, metavar="S", help="search time budget per plan")
     parser.add_argument("--workers", type=int, default=d.workers, help=f"planning processes (default {d.workers})")
@@ -707,7 +469,6 @@ def run(args: argparse.Namespace) -> int:
     from bridge.model.maps import load_map, parking_lot_map_path
     from bridge.model.vehicle import load_vehicle
     from bridge.shell.node import apply_common, stop_event
-    from planner.workers import WorkerConfig
 
     keys = apply_common(args)
     stop = stop_event()

@@ -23,11 +23,26 @@ import logging
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
-from typing import Any
+from multiprocessing.process import BaseProcess
+from typing import TYPE_CHECKING, Protocol
+
+from planner.scheduler import Job
+
+if TYPE_CHECKING:
+    from bridge.model.vehicle import Vehicle
+    from planner.core import PlannerCore
+    from planner.search import SearchParams
 
 log = logging.getLogger(__name__)
+
+
+class CancelFlag(Protocol):
+    """The shared integer (``multiprocessing`` ``RawValue("q")``) naming the job to give up."""
+
+    value: int
 
 
 @dataclass(frozen=True)
@@ -46,7 +61,7 @@ class WorkerConfig:
     warm_stages: bool = True  #: load/compile the NLP stage functions before "ready"
 
 
-def worker_main(conn: Connection, cancel: Any, config: WorkerConfig) -> None:
+def worker_main(conn: Connection, cancel: CancelFlag, config: WorkerConfig) -> None:
     """Entry point of a worker process (``multiprocessing`` spawn target)."""
     import signal
 
@@ -95,12 +110,12 @@ def worker_main(conn: Connection, cancel: Any, config: WorkerConfig) -> None:
 _T0 = time.monotonic()
 
 
-def _setup(config: WorkerConfig) -> tuple[Any, Any]:
+def _setup(config: WorkerConfig) -> tuple[PlannerCore, SearchParams]:
     from bridge.model.maps import load_map
     from bridge.model.vehicle import load_vehicle
     from planner import cache, ocp
+    from planner.core import PlannerCore
     from planner.search import SearchParams
-    from planner.service import PlannerCore
 
     ocp.configure_cache(config.nlp_cache_entries, config.nlp_cache_bytes)
     grid = load_map(config.map_path)
@@ -113,20 +128,21 @@ def _setup(config: WorkerConfig) -> tuple[Any, Any]:
     return core, params
 
 
-def _warm(vehicle: Any) -> None:
+def _warm(vehicle: Vehicle) -> None:
     """Stage functions of the variants every plan with obstacles uses (from the disk cache after
     the first process; compiled otherwise), so no request pays for them."""
-    from planner.methods import METHODS, optimizer_params, vehicle_for_method
+    from bridge.model.methods import REGISTRY
+    from planner.methods import optimizer_params
     from planner.optimizer import warmup
 
-    for method in METHODS:
-        if method == "search":
+    for record in REGISTRY:
+        if record.optimizer is None:  # the raw search path: nothing to compile
             continue
         try:
-            variant = vehicle_for_method(vehicle, method)
+            variant = record.variant(vehicle)
         except Exception:  # e.g. S-AWS for a vehicle that cannot steer symmetrically
             continue
-        warmup(variant, optimizer_params(method), obstacles=(True,))
+        warmup(variant, optimizer_params(record.name), obstacles=(True,))
 
 
 # --------------------------------------------------------------------------- the service's side
@@ -137,25 +153,25 @@ class Worker:
     """The service's handle of one worker process."""
 
     index: int
-    process: Any
+    process: BaseProcess
     conn: Connection
-    cancel: Any
+    cancel: CancelFlag
     started: float  #: monotonic time of the spawn
     ready: bool = False
-    job: Any = None  #: the job being planned (None: idle)
+    job: Job | None = None  #: the job being planned (None: idle)
     job_started: float = 0.0
     jobs_done: int = 0
 
     @property
     def pid(self) -> int | None:
-        return self.process.pid  # type: ignore[no-any-return]
+        return self.process.pid
 
     @property
     def idle(self) -> bool:
         return self.ready and self.job is None
 
-    def send_job(self, job_id: int, start: Any, goal: Any, method: str | None, vehicle: str | None,
-                 budget_s: float) -> None:
+    def send_job(self, job_id: int, start: Sequence[float], goal: Sequence[float], method: str | None,
+                 vehicle: str | None, budget_s: float) -> None:
         self.cancel.value = 0
         self.conn.send(("plan", job_id, tuple(start), tuple(goal), method, vehicle, float(budget_s)))
 

@@ -35,25 +35,19 @@ from typing import Any
 import numpy as np
 
 from bridge.errors import ConfigError
+from bridge.model.methods import DEFAULT_METHOD, NAMES, REGISTRY
 
 HELP = "the paper's benchmark in lockstep (Tables I and II): 100 car-park pairs x 4 methods"
 log = logging.getLogger("sim.bench")
 
-METHODS = ("omni", "s-aws", "search", "c-aws")
-LABELS = {"omni": "OMNI", "s-aws": "S-AWS", "search": "W/O Smooth", "c-aws": "C-AWS"}
+#: The methods, labels and the paper's rows come from the method registry (bridge.model.methods),
+#: in its order (the paper's tables').
+METHODS = NAMES
+LABELS = {m.name: m.label for m in REGISTRY}
 #: The paper's Table I: Δ|d|, Δθ, λ mean, λ std, v (x, y, yaw), a (x, y, yaw), jerk (x, y, yaw).
-PAPER_TABLE_I = {
-    "omni": (0.236, 0.167, 0.069, 0.24, (1.161, 0.838, 0.186), (0.398, 0.352, 0.156), (29.77, 26.14, 11.96)),
-    "s-aws": (0.214, 0.140, 0.015, 0.08, (1.463, 0.068, 0.187), (0.305, 0.157, 0.145), (1.261, 1.200, 0.640)),
-    "search": (0.650, 0.224, 0.056, 0.18, (1.770, 0.620, 0.180), (0.423, 0.338, 0.186), (2.481, 2.315, 1.045)),
-    "c-aws": (0.154, 0.108, 0.008, 0.04, (1.336, 0.561, 0.125), (0.294, 0.214, 0.076), (1.732, 1.298, 0.801)),
-}
+PAPER_TABLE_I = {m.name: m.paper_table_i for m in REGISTRY if m.paper_table_i is not None}
 #: The paper's Table II: success, search, optimize, headless (s per 20 steps, mean ± std).
-PAPER_TABLE_II = {
-    "omni": (0.99, (2.9537, 9.7958), (0.2467, 0.2083), (0.1137, 0.0571)),
-    "s-aws": (1.00, (0.8038, 0.7884), (2.1572, 0.4868), (1.3876, 0.3268)),
-    "c-aws": (0.98, (0.5994, 1.4477), (1.5680, 1.2595), (0.9678, 1.0592)),
-}
+PAPER_TABLE_II = {m.name: m.paper_table_ii for m in REGISTRY if m.paper_table_ii is not None}
 
 
 @dataclass(frozen=True)
@@ -304,10 +298,12 @@ def report_markdown(table: dict[str, Any], meta: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-#: One colour per method in every bench figure.
-COLOURS = {"omni": "tab:purple", "s-aws": "tab:orange", "search": "tab:brown", "c-aws": "tab:blue"}
+#: One colour per method in every bench figure (the registry's).
+COLOURS = {m.name: m.colour for m in REGISTRY}
 #: Line widths, widest first: paths that coincide (often, on easy pairs) stay visible as nested lines.
-WIDTHS = {"omni": 3.2, "s-aws": 2.4, "search": 1.7, "c-aws": 1.0}
+WIDTHS = {m.name: m.width for m in REGISTRY}
+#: The order methods are drawn in: widest line first.
+DRAW_ORDER = tuple(sorted(METHODS, key=lambda m: -WIDTHS[m]))
 #: Pairs drawn in paths.png unless --plot-pairs says otherwise (a panel each: 12 stay readable).
 PLOT_PAIRS = 12
 
@@ -344,7 +340,7 @@ def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[
     for ax, t, (xl, yl) in zip(axes.flat, drawn, views, strict=False):
         draw_map(ax, grid)
         per = series[t.name]
-        for m in METHODS:
+        for m in DRAW_ORDER:
             if m not in per:
                 continue
             s = per[m]
@@ -353,7 +349,7 @@ def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[
             ax.plot(pose[:, 0], pose[:, 1], "-", color=COLOURS[m], lw=WIDTHS[m], alpha=0.8)
             if m not in methods_seen:
                 methods_seen.append(m)
-        fm = "c-aws" if "c-aws" in per else next(iter(per))
+        fm = DEFAULT_METHOD if DEFAULT_METHOD in per else next(iter(per))
         s = per[fm]
         tt, pose, steer = np.array(s["t"]), np.array(s["pose"]), np.array(s["steer"])
         for i in np.unique(np.clip(np.searchsorted(tt, np.arange(0.0, tt[-1], 2.0)), 0, len(tt) - 1)):
@@ -368,7 +364,7 @@ def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[
         ax.set_title(f"pair {t.name}: {_pose_text(t.start)} → {_pose_text(t.goal)}", fontsize=8)
     for ax in list(axes.flat)[len(drawn):]:
         ax.set_visible(False)
-    fm_label = LABELS["c-aws"] if "c-aws" in methods_seen else "first method"
+    fm_label = LABELS[DEFAULT_METHOD] if DEFAULT_METHOD in methods_seen else "first method"
     handles = [Line2D([], [], color=COLOURS[m], lw=WIDTHS[m], alpha=0.8, label=f"{LABELS[m]} driven")
                for m in methods_seen]
     handles += [Line2D([], [], color="0.3", ls=":", lw=0.9, label="planned (dotted, method's colour)"),

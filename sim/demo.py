@@ -17,9 +17,13 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridge.errors import ConfigError
+from bridge.model.methods import DEFAULT_METHOD, NAMES
+
+if TYPE_CHECKING:
+    from bridge.model.vehicle import Vehicle
 
 HELP = "run the whole stack: plan in the car park and follow it in real time over CAN (the main demo)"
 
@@ -27,7 +31,10 @@ HELP = "run the whole stack: plan in the car park and follow it in real time ove
 SCENARIOS = {"default": (1, 1), "short": (0, 6)}
 
 
-def _pose(text: str) -> tuple[float, float, float]:
+Pose = tuple[float, float, float]
+
+
+def _pose(text: str) -> Pose:
     parts = text.split(",")
     try:
         vals = tuple(float(p) for p in parts)
@@ -35,7 +42,7 @@ def _pose(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected X,Y,YAW (metres, radians)") from None
     if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
         raise argparse.ArgumentTypeError(f"{text!r}: expected three finite numbers X,Y,YAW")
-    return vals  # type: ignore[return-value]
+    return vals[0], vals[1], vals[2]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which car-park manoeuvre (default: default; short: for CI)")
     parser.add_argument("--start", type=_pose, default=None, help="start pose X,Y,YAW (overrides --scenario)")
     parser.add_argument("--goal", type=_pose, default=None, help="goal pose X,Y,YAW (overrides --scenario)")
-    parser.add_argument("--method", choices=("c-aws", "omni", "s-aws", "search"), default="c-aws")
+    parser.add_argument("--method", choices=NAMES, default=DEFAULT_METHOD,
+                        help=f"planning method (default: {DEFAULT_METHOD})")
     parser.add_argument("--vehicle", default=None, help="vehicle preset or .toml (default baggage_carrier)")
     parser.add_argument("--out", default="caws-demo", help="output directory (default ./caws-demo)")
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port on 127.0.0.1 (default 7447)")
@@ -91,7 +99,7 @@ def _check_out_dir(out: Path) -> None:
                           "give a directory you can write to") from None
 
 
-def validate(args: argparse.Namespace) -> tuple[Any, tuple[str, str], tuple[float, ...], tuple[float, ...]]:
+def validate(args: argparse.Namespace) -> tuple[Vehicle, tuple[str, str], Pose, Pose]:
     """Every argument, before anything starts: (vehicle, (bus spec, why), start, goal).
 
     Poses get the planner's own checks — inside the map, footprint collision-free — through the
@@ -114,20 +122,25 @@ def validate(args: argparse.Namespace) -> tuple[Any, tuple[str, str], tuple[floa
     _check_out_dir(Path(args.out))
     lot = load_parking_lot()
     i, j = SCENARIOS[args.scenario]
-    start = args.start or tuple(float(v) for v in lot.starts[i])
-    goal = args.goal or tuple(float(v) for v in lot.ends[j])
+    start: Pose = args.start or _as_pose(lot.starts[i])
+    goal: Pose = args.goal or _as_pose(lot.ends[j])
     planner = core_module("planner")
     try:
         # validates method, vehicle variant and both poses, then stops before the first expansion
         planner.plan_detailed(load_map(parking_lot_map_path()), start, goal, vehicle, args.method,
                               should_cancel=lambda: True, optimize=False)
     except StackError as exc:
-        if getattr(exc, "bad_input", False) or isinstance(exc, ConfigError):
+        if planner.is_bad_input(exc):
             option = {"start": "--start", "goal": "--goal"}.get(getattr(exc, "role", ""), "--start/--goal")
             raise ConfigError(f"{option}: {exc}") from None
         if getattr(exc, "code", "") != "cancelled":
             raise
     return vehicle, bus, start, goal
+
+
+def _as_pose(values: Any) -> Pose:
+    x, y, yaw = (float(v) for v in values)
+    return x, y, yaw
 
 
 class _Progress:

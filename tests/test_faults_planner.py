@@ -27,7 +27,7 @@ from bridge.model.maps import parking_lot_pairs
 from bridge.model.messages import Outbox, validate
 from bridge.net.topics import Keys
 from planner.cache import BoundedLru, map_memo
-from planner.service import Job, PlanRequest, RequestRejected, Scheduler, ServiceLimits, parse_plan_request
+from planner.scheduler import Job, PlanRequest, RequestRejected, Scheduler, ServiceLimits, parse_plan_request
 from sim.stack_probe import descendants as _children
 from sim.stack_probe import rss_bytes as _rss
 from sim.stack_probe import stop_process
@@ -159,7 +159,7 @@ class Planner:
 def planner(request: pytest.FixtureRequest) -> Iterator[Any]:
     """Factory: ``planner(*flags)`` starts ``python -m planner`` with flags on a fresh router."""
     from bridge.net.session import host_router, open_session
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     started: list[tuple[subprocess.Popen[str], list[int]]] = []
     contexts: list[Any] = []
