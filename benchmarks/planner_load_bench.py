@@ -37,10 +37,14 @@ sys.path.insert(0, ROOT)
 
 from bridge.model.maps import parking_lot_pairs  # noqa: E402
 from bridge.model.messages import Outbox  # noqa: E402
+from bridge.model.methods import REGISTRY  # noqa: E402
 from bridge.net.topics import Keys  # noqa: E402
 
 KEYS = Keys("robot0")
 QUERY_TIMEOUT_S = 10.0  #: zenoh's default query timeout
+#: The methods the requests cycle through: every one with an optimizer stage, in name order (the
+#: mix the README's figures were measured with).
+OPTIMIZED_METHODS = sorted(m.name for m in REGISTRY if m.optimizer is not None)
 
 
 def calibrate() -> str:
@@ -88,7 +92,7 @@ def mixed_requests(n: int) -> list[tuple[str, bytes]]:
     starts, ends = car_park_poses()
     box = Outbox("caws.plan_request/1")
     pairs = [(s, e) for s in starts for e in ends]
-    methods = ["c-aws", "omni", "s-aws"]
+    methods = OPTIMIZED_METHODS
     valid = [("valid", box.make(start=s, goal=e, method=methods[i % 3])) for i, (s, e) in enumerate(pairs)]
     bad: list[tuple[str, bytes]] = [
         ("bad", b"not json"), ("bad", b"{}"), ("bad", json.dumps({"schema": "caws.plan_request/1"}).encode()),
@@ -115,7 +119,7 @@ def varied_requests(n: int) -> list[bytes]:
     starts, ends = car_park_poses()
     box = Outbox("caws.plan_request/1")
     pairs = [(s, e) for s in starts for e in ends] + [(e, s) for s in starts for e in ends]
-    methods = ["c-aws", "omni", "s-aws"]
+    methods = OPTIMIZED_METHODS
     return [box.make(start=s, goal=e, method=methods[i % 3]) for i, (s, e) in enumerate(pairs[:n])]
 
 
