@@ -30,14 +30,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # runnable from a checkout without installing
-    sys.path.insert(0, str(ROOT))
+import can
 
-import can  # noqa: E402
-
-from bridge.can.zenoh_bus import ZenohCanBus, decode_frame  # noqa: E402
-from bridge.net.session import PORT_ENV, host_router, open_session  # noqa: E402
+from bridge.can.zenoh_bus import ZenohCanBus, decode_frame
+from bridge.net.session import PORT_ENV, host_router, open_session
 
 CHANNEL = "bench0"
 FRAME_ID = 0x123

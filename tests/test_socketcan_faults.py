@@ -18,8 +18,8 @@ import errno
 
 import pytest
 
-from tests import test_socketcan as _sc
-from tests.test_socketcan import (
+from tests.helpers import socketcan as _sc
+from tests.helpers.socketcan import (
     SLOW,
     WHEEL_CMD_IDS,
     Rig,

@@ -36,11 +36,10 @@ from bridge.can.zenoh_bus import (
     encode_frame,
 )
 from bridge.net.session import open_session
-from tests.conftest import free_port
+from tests.helpers.net import free_port
+from tests.helpers.zenoh_can_peer import PAYLOAD, check_word
 
 PEER = Path(__file__).parent / "helpers" / "zenoh_can_peer.py"
-sys.path.insert(0, str(PEER.parent))
-from zenoh_can_peer import PAYLOAD, check_word  # noqa: E402
 
 _HDR = struct.Struct("<BBBxIQId")
 
@@ -492,7 +491,7 @@ def test_10k_frames_to_a_child_process(buses: Callable[..., ZenohCanBus], channe
     peers.wait_ready(child)
     tx = buses()
     assert tx.wait_for_peers(30)
-    from zenoh_can_peer import frame
+    from tests.helpers.zenoh_can_peer import frame
 
     for i in range(10_000):
         tx.send(frame(3, i, 0x2AA))
