@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from bridge.model.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
+from bridge.model.se2 import compose, se2_exp
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.errors import SearchFailed
@@ -94,15 +95,7 @@ class ClearanceMeter:
             travel = abs(wz) * self.far + math.hypot(vx, vy)
             n = max(1, math.ceil(travel / step))
             s = np.linspace(0.0, 1.0, n, endpoint=False)
-            x, y, th = traj.pose[k]
-            a, b, w = vx * s, vy * s, wz * s
-            small = np.abs(w) < 1e-9
-            ws = np.where(small, 1.0, w)
-            sw, cw = np.sin(w), np.cos(w)
-            dx = np.where(small, a, (sw * a - (1 - cw) * b) / ws)
-            dy = np.where(small, b, ((1 - cw) * a + sw * b) / ws)
-            c, sn = math.cos(th), math.sin(th)
-            out.append(np.column_stack([x + c * dx - sn * dy, y + sn * dx + c * dy, th + w]))
+            out.append(compose(traj.pose[k], se2_exp(np.outer(s, (vx, vy, wz)))))
         return np.concatenate(out[1:] + out[:1])
 
     def clearance(self, poses: np.ndarray) -> np.ndarray:
