@@ -179,7 +179,10 @@ class LimitChecker:
         integrity: bool = True,
     ) -> None:
         self.vehicle = VehicleLimits.load(vehicle)
-        self.db = cantools.database.load_file(str(dbc or _default_dbc()), strict=True)
+        db = cantools.database.load_file(str(dbc or _default_dbc()), strict=True)
+        if not isinstance(db, cantools.database.can.Database):
+            raise ValueError(f"{dbc or _default_dbc()}: not a CAN database (DBC)")
+        self.db = db
         self._wheel_of_id: dict[int, str] = {}
         for w in self.vehicle.steer_min_deg:
             m = self.db.get_message_by_name(f"WHEEL_CMD_{w}")
@@ -196,6 +199,13 @@ class LimitChecker:
         self._counters: dict[int, int] = {}
         self._index = 0
         self._report = Report()
+
+    def _decode(self, msg: can.Message, *, choices: bool) -> dict[str, Any]:
+        """The frame's signals (plain numbers; choice names for ``choices``); every DBC message is flat."""
+        sig = self.db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=choices)
+        if not isinstance(sig, dict):
+            raise TypeError(f"frame 0x{msg.arbitration_id:X}: not a flat message")
+        return sig
 
     def _fail(self, kind: str, wheel: str, t: float, value: float, limit: float) -> None:
         self._report.violations.append(Violation(kind, wheel, self._index, t, value, limit))
@@ -233,7 +243,7 @@ class LimitChecker:
             if self.integrity and not self._check_integrity(msg, t, wheel):
                 return
             try:
-                sig = self.db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=False)
+                sig = self._decode(msg, choices=False)
             except Exception:  # a frame that does not decode is a violation too
                 self._fail("decode", wheel, t, float("nan"), float("nan"))
                 return
@@ -270,7 +280,7 @@ class LimitChecker:
     def _add_status(self, msg: can.Message, t: float) -> None:
         if self.integrity and not self._check_integrity(msg, t, "VCU_STATUS"):
             return
-        sig = self.db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=True)
+        sig = self._decode(msg, choices=True)
         rep = self._report
         rep.status_frames += 1
         rep.modes[str(sig["MODE"])] += 1

@@ -16,7 +16,7 @@ HELP = "run the simulated wheel modules and rigid body on a CAN bus (WHEEL_CMD i
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``caws sim`` and ``python -m sim``: the common node flags plus the sim's own.
 
-    The tuning flags default to ``None`` = the :class:`sim.plant.SimParams` default (quoted in the
+    The tuning flags default to ``None`` = the :class:`sim.params.SimParams` default (quoted in the
     help; ``tests/test_sim_core.py`` checks that the quotes stay true).
     """
     add_common_arguments(parser)

@@ -1,4 +1,4 @@
-"""The sim process: :class:`sim.plant.SimCore` on a real CAN bus and zenoh, in real time.
+"""The sim process: :class:`sim.core.SimCore` on a real CAN bus and zenoh, in real time.
 
 Why a separate shell: the core is what the lockstep benchmark runs; this module only does the I/O
 around it (DESIGN §2), so the process and the benchmark cannot drift apart. It
@@ -30,7 +30,9 @@ from bridge.errors import ConfigError
 from bridge.model.messages import Inbox, Outbox
 from bridge.net.topics import Keys
 from bridge.shell.node import apply_common, declare_alive, run_periodic, stop_event
-from sim.plant import PlantState, SimCore, SimParams
+from sim.core import SimCore
+from sim.params import SimParams
+from sim.plant import PlantState
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,6 +30,13 @@ from bridge.shell.launch import NODES, LaunchConfig, Launcher
 from sim.bus_check import LimitChecker
 from sim.closed_loop import violation_counts
 from sim.metrics import RunRecord
+
+if TYPE_CHECKING:
+    import can as pycan  # ``can`` is run_realtime's bus-spec argument
+    import zenoh
+
+    from bridge.net.topics import Keys
+    from bridge.tools.record import McapRecorder
 
 log = logging.getLogger(__name__)
 
@@ -80,9 +87,9 @@ class _Recorder:
         self.pose_in = Inbox("caws.pose/1", "pose")
         self.status_in = Inbox("caws.follower_status/1", "follower/status")
         self.traj_in = Inbox("caws.trajectory/1", "planner/trajectory")
-        self.mcap: Any = None  #: a bridge.tools.record.McapRecorder, when the run records MCAP
+        self.mcap: McapRecorder | None = None  #: when the run records MCAP
 
-    def on_frame(self, msg: Any) -> None:
+    def on_frame(self, msg: pycan.Message) -> None:
         with self.lock:
             self.frames += 1
             self.checker.add(msg, msg.timestamp)
@@ -99,7 +106,7 @@ class _Recorder:
             if self.mcap is not None:
                 self.mcap.write_frame(msg)
 
-    def on_pose(self, sample: Any) -> None:
+    def on_pose(self, sample: zenoh.Sample) -> None:
         msg = self.pose_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
@@ -107,20 +114,20 @@ class _Recorder:
                 msg["_speed"] = list(self.wheel_speed)
                 self.poses.append(msg)
 
-    def on_status(self, sample: Any) -> None:
+    def on_status(self, sample: zenoh.Sample) -> None:
         msg = self.status_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
                 self.statuses.append(msg)
 
-    def on_trajectory(self, sample: Any) -> None:
+    def on_trajectory(self, sample: zenoh.Sample) -> None:
         msg = self.traj_in.decode_sample(sample)
         if msg is not None:
             with self.lock:
                 self.trajectories.append(msg)
 
 
-def _bus_pump(bus: Any, rec: _Recorder, stop: threading.Event) -> None:
+def _bus_pump(bus: pycan.BusABC, rec: _Recorder, stop: threading.Event) -> None:
     while not stop.is_set():
         try:
             msg = bus.recv(timeout=0.2)
@@ -171,16 +178,9 @@ def run_realtime(
     port = resolve_port(zenoh_port)
     state_dir = tempfile.TemporaryDirectory(prefix="caws-run-state-")
     names = ["sim", "vcu", "follower"] + (["planner"] if goal is not None else [])
-    x0, y0, th0 = start_pose
     cfg = LaunchConfig(
         nodes=[NODES[n] for n in names], can=can, vehicle=vehicle_arg or vehicle.source, map=map_path,
-        robot=robot, zenoh_port=port, output=output,
-        node_args={
-            "sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))],
-            # an emulated run of its own: an E-stop latched earlier on this robot name (in the
-            # user's state dir) must not hold it, and its own latch must not outlive it
-            "vcu": ["--state-dir", state_dir.name],
-        },
+        robot=robot, zenoh_port=port, output=output, node_args=_node_args(start_pose, state_dir.name),
     )
     checker = LimitChecker(vehicle.source or vehicle.name, time_tolerance_s=bus_time_tolerance_s)
     log_file = open(candump_path, "w", encoding="utf-8") if candump_path else None  # noqa: SIM115
@@ -192,7 +192,7 @@ def run_realtime(
         with Launcher(cfg) as launcher:
             keys = launcher.keys
             session = launcher.session
-            bus_kwargs = {"zenoh_port": port, "robot": robot} if can.startswith("zenoh:") else {}
+            bus_kwargs: dict[str, Any] = {"zenoh_port": port, "robot": robot} if can.startswith("zenoh:") else {}
             bus = open_bus(can, **bus_kwargs)
             if mcap_path is not None:  # the MCAP recorder hook: every key plus the frames
                 from bridge.tools.record import McapRecorder, subscribe_all
@@ -211,25 +211,9 @@ def run_realtime(
                 _wait(lambda: bool(rec.poses), 30.0, "no pose from the sim")
                 if trajectory is not None:
                     session.put(keys.trajectory, _encode_trajectory(trajectory))
-                else:
-                    trajectory = _request_plan(session, keys, rec, goal, method)  # type: ignore[arg-type]
-                deadline = time.monotonic() + timeout_s
-                state = "tracking"
-                while time.monotonic() < deadline:
-                    launcher.check()
-                    with rec.lock:
-                        status = rec.statuses[-1] if rec.statuses else None
-                        pose = rec.poses[-1] if rec.poses else None
-                    if on_progress is not None and status is not None:
-                        on_progress(status, pose)
-                    if status is not None and status["state"] in ("arrived", "failed", "stopped"):
-                        state = status["state"]
-                        break
-                    if launcher.failures:
-                        raise StackError("; ".join(launcher.failures))
-                    time.sleep(0.2)
-                else:
-                    raise StackError(f"the run did not finish within {timeout_s:.0f} s")
+                elif goal is not None:
+                    trajectory = _request_plan(session, keys, rec, goal, method)
+                state = _follow_until_done(launcher, rec, timeout_s, on_progress)
                 time.sleep(0.6)  # record the stop
             finally:
                 stop.set()
@@ -258,7 +242,38 @@ def run_realtime(
     )
 
 
-def _request_plan(session: Any, keys: Any, rec: _Recorder, goal: tuple[float, float, float],
+def _node_args(start_pose: tuple[float, float, float], state_dir: str) -> dict[str, list[str]]:
+    """The sim starts at ``start_pose``; the VCU keeps its E-stop latch in a state dir of its own: an
+    E-stop latched earlier on this robot name (in the user's state dir) must not hold an emulated
+    run, and the run's own latch must not outlive it."""
+    x0, y0, th0 = start_pose
+    return {
+        "sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))],
+        "vcu": ["--state-dir", state_dir],
+    }
+
+
+def _follow_until_done(launcher: Launcher, rec: _Recorder, timeout_s: float,
+                       on_progress: Callable[[dict[str, Any], dict[str, Any] | None], None] | None) -> str:
+    """Poll the follower's status until it arrived, failed or stopped (that state), a node failed or
+    ``timeout_s`` passed (:class:`StackError`)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        launcher.check()
+        with rec.lock:
+            status = rec.statuses[-1] if rec.statuses else None
+            pose = rec.poses[-1] if rec.poses else None
+        if on_progress is not None and status is not None:
+            on_progress(status, pose)
+        if status is not None and status["state"] in ("arrived", "failed", "stopped"):
+            return str(status["state"])
+        if launcher.failures:
+            raise StackError("; ".join(launcher.failures))
+        time.sleep(0.2)
+    raise StackError(f"the run did not finish within {timeout_s:.0f} s")
+
+
+def _request_plan(session: zenoh.Session, keys: Keys, rec: _Recorder, goal: tuple[float, float, float],
                   method: str) -> dict[str, Any]:
     """Publish the goal until the planner answers with a trajectory (it may not have a pose yet)."""
     gx, gy, gyaw = goal
@@ -267,7 +282,11 @@ def _request_plan(session: Any, keys: Any, rec: _Recorder, goal: tuple[float, fl
     while True:
         seen = len(rec.trajectories)
         session.put(keys.goal, out.make(x=gx, y=gy, yaw=gyaw, method=method))
-        _wait(lambda n=seen: len(rec.trajectories) > n, max(1.0, deadline - time.monotonic()),
+
+        def answered(n: int = seen) -> bool:
+            return len(rec.trajectories) > n
+
+        _wait(answered, max(1.0, deadline - time.monotonic()),
               "the planner published no trajectory")
         doc = rec.trajectories[-1]
         if doc["ok"]:

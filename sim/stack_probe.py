@@ -42,7 +42,7 @@ def alive(pid: int) -> bool:
 
 def children(pid: int) -> list[int]:
     """Direct children of ``pid`` (Linux /proc)."""
-    out = []
+    out: list[int] = []
     try:
         tasks = os.listdir(f"/proc/{pid}/task")
     except OSError:

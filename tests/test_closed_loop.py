@@ -10,7 +10,7 @@ import pytest
 from bridge.model.vehicle import load_vehicle
 from sim.closed_loop import run_lockstep
 from sim.metrics import evaluate
-from tests.test_follower import crab_arc_trajectory
+from tests.helpers.trajectories import crab_arc_trajectory
 
 V = load_vehicle("baggage_carrier")
 

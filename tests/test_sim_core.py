@@ -16,16 +16,12 @@ from bridge.model.kinematics import wheel_states
 from bridge.model.maps import OccupancyMap
 from bridge.model.se2 import wrap_angle
 from bridge.model.vehicle import load_vehicle
-from sim.plant import (
-    Plant,
-    SimCore,
-    SimParams,
-    WheelCommand,
-    WheelFault,
-    footprint_collision,
-    integrate_se2,
-    rate_limited_lag,
-)
+from sim.actuators import WheelCommand, rate_limited_lag
+from sim.collision import footprint_collision
+from sim.core import SimCore
+from sim.params import SimParams
+from sim.plant import Plant, advance_pose
+from sim.wheel_can import WheelFault
 
 CARRIER = load_vehicle("baggage_carrier")
 RATE = CARRIER.max_steer_rate  # π/3 rad/s
@@ -177,19 +173,19 @@ def test_non_finite_commands_are_not_obeyed() -> None:
 def test_se2_step_of_a_constant_twist_is_the_closed_form_arc() -> None:
     vx, wz, T = 1.2, 0.4, 3.0
     r = vx / wz
-    x, y, yaw = integrate_se2(0.0, 0.0, 0.0, vx, 0.0, wz, T)  # one single step: no Euler chord
+    x, y, yaw = advance_pose(0.0, 0.0, 0.0, vx, 0.0, wz, T)  # one single step: no Euler chord
     assert (x, y) == pytest.approx((r * math.sin(wz * T), r * (1 - math.cos(wz * T))), abs=1e-12)
     assert yaw == pytest.approx(wz * T)
     # the same arc from a rotated, translated start
     x0, y0, th0 = 3.0, -2.0, 2.5
-    x, y, yaw = integrate_se2(x0, y0, th0, vx, 0.0, wz, T)
+    x, y, yaw = advance_pose(x0, y0, th0, vx, 0.0, wz, T)
     cx, cy = x0 - r * math.sin(th0), y0 + r * math.cos(th0)  # centre of the circle
     assert math.hypot(x - cx, y - cy) == pytest.approx(r, abs=1e-12)
     assert float(wrap_angle(yaw - th0 - wz * T)) == pytest.approx(0.0, abs=1e-12)
     # straight line, and continuity at wz → 0
-    assert integrate_se2(1.0, 1.0, math.pi / 2, 2.0, 0.5, 0.0, 2.0) == pytest.approx((0.0, 5.0, math.pi / 2))
-    near = integrate_se2(0.0, 0.0, 0.3, 1.0, 0.2, 1e-9, 2.0)
-    assert near == pytest.approx(integrate_se2(0.0, 0.0, 0.3, 1.0, 0.2, 0.0, 2.0), abs=1e-8)
+    assert advance_pose(1.0, 1.0, math.pi / 2, 2.0, 0.5, 0.0, 2.0) == pytest.approx((0.0, 5.0, math.pi / 2))
+    near = advance_pose(0.0, 0.0, 0.3, 1.0, 0.2, 1e-9, 2.0)
+    assert near == pytest.approx(advance_pose(0.0, 0.0, 0.3, 1.0, 0.2, 0.0, 2.0), abs=1e-8)
 
 
 def test_se2_step_with_lateral_velocity_matches_an_ode_solver_and_composes() -> None:
@@ -200,12 +196,12 @@ def test_se2_step_with_lateral_velocity_matches_an_ode_solver_and_composes() -> 
         return [c * vx - s * vy, s * vx + c * vy, wz]
 
     ref = solve_ivp(rhs, (0.0, T), [1.0, 2.0, 0.1], rtol=1e-12, atol=1e-12).y[:, -1]
-    x, y, yaw = integrate_se2(1.0, 2.0, 0.1, vx, vy, wz, T)
+    x, y, yaw = advance_pose(1.0, 2.0, 0.1, vx, vy, wz, T)
     assert (x, y) == pytest.approx((ref[0], ref[1]), abs=1e-9)
     assert float(wrap_angle(yaw - ref[2])) == pytest.approx(0.0, abs=1e-9)
     q = (1.0, 2.0, 0.1)
     for _ in range(400):
-        q = integrate_se2(*q, vx, vy, wz, T / 400)
+        q = advance_pose(*q, vx, vy, wz, T / 400)
     assert q == pytest.approx((x, y, yaw), abs=1e-9)
 
 

@@ -454,7 +454,7 @@ def test_angle_and_speed_reach_the_simulated_wheel_together() -> None:
     """The physical invariant behind the match: through the VCU and the sim's wheel modules, the
     fraction of a twist change the steering angle has reached equals the fraction the wheel speed
     has reached (within quantisation), where without the match the angle runs ahead."""
-    from sim.plant import SimCore
+    from sim.core import SimCore
 
     def fractions(match: bool) -> float:
         vcu = VcuCore(CARRIER, VcuConfig(match_drive_lag=match))
