@@ -47,17 +47,18 @@ class Lattice:
         """Keys (position cells × heading bins): the length of the closed set."""
         return self.nx * self.ny * self.n_headings
 
-    def cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(position cell ``iy·nx + ix``, inside the lattice) of world positions; the cell is 0 outside."""
+    def _fractional(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The one position formula: world (x, y) → fractional cell coordinates in the map frame."""
         ox, oy, oyaw = self.origin
         inv = 1.0 / self.resolution
         if oyaw == 0.0:
-            fx = (x - ox) * inv
-            fy = (y - oy) * inv
-        else:
-            co, so = math.cos(oyaw), math.sin(oyaw)
-            fx = (co * (x - ox) + so * (y - oy)) * inv
-            fy = (-so * (x - ox) + co * (y - oy)) * inv
+            return (x - ox) * inv, (y - oy) * inv
+        co, so = math.cos(oyaw), math.sin(oyaw)
+        return (co * (x - ox) + so * (y - oy)) * inv, (-so * (x - ox) + co * (y - oy)) * inv
+
+    def cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position cell ``iy·nx + ix``, inside the lattice) of world positions; the cell is 0 outside."""
+        fx, fy = self._fractional(x, y)
         inside = (fx >= 0.0) & (fx < self.nx) & (fy >= 0.0) & (fy < self.ny)
         cell = np.where(inside, fy.astype(np.int64) * self.nx + fx.astype(np.int64), 0)
         return cell, inside
@@ -72,21 +73,14 @@ class Lattice:
         return cell * self.n_headings + self.heading_bins(theta), cell, inside
 
     def key_of(self, pose: np.ndarray) -> int:
-        """Closed-set key of one pose, by the same arithmetic as :meth:`keys`.
+        """Closed-set key of one pose, by the same formulas as :meth:`keys`.
 
         A pose a rounding error outside (the search's endpoints are validated against the map, whose
         edge the last cell may miss by 1e-9 of a cell) takes the nearest border cell.
         """
-        ox, oy, oyaw = self.origin
-        inv = 1.0 / self.resolution
-        x, y = float(pose[0]) - ox, float(pose[1]) - oy
-        if oyaw == 0.0:
-            fx, fy = x * inv, y * inv
-        else:
-            co, so = math.cos(oyaw), math.sin(oyaw)
-            fx, fy = (co * x + so * y) * inv, (-so * x + co * y) * inv
-        ix = min(max(math.floor(fx), 0), self.nx - 1)
-        iy = min(max(math.floor(fy), 0), self.ny - 1)
+        fx, fy = self._fractional(np.array([float(pose[0])]), np.array([float(pose[1])]))
+        ix = min(max(math.floor(float(fx[0])), 0), self.nx - 1)
+        iy = min(max(math.floor(float(fy[0])), 0), self.ny - 1)
         return (iy * self.nx + ix) * self.n_headings + int(self.heading_bins(np.array([float(pose[2])]))[0])
 
     def centres(self, grid: OccupancyMap) -> tuple[np.ndarray, np.ndarray]:
