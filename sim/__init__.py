@@ -1,8 +1,10 @@
 """Plant simulator of the C-AWS stack.
 
-* :mod:`sim.plant` — the pure core: wheel modules (steering servo, drive, watchdog) on a rigid
-  body, the CAN adapter of the wheel modules, and :class:`~sim.plant.SimCore` that the lockstep
-  benchmark steps with a simulated clock.
+* the pure core: :mod:`sim.plant` (wheel modules' physics on a rigid body), :mod:`sim.actuators`
+  (set-points and the closed-form servo/drive response), :mod:`sim.collision` (footprint against
+  the map), :mod:`sim.wheel_can` (the wheel modules' CAN side), :mod:`sim.core`
+  (:class:`~sim.core.SimCore`: both on a fixed clock, what the lockstep runner steps with a
+  simulated clock) and :mod:`sim.params` (the tunables);
 * :mod:`sim.node` — the real-time shell (``python -m sim``, ``caws sim``): CAN bus, zenoh pose and
   reset, liveliness.
 * :mod:`sim.metrics` — closed-loop metrics of a recorded run.

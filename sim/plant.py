@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bridge.model.kinematics import BodyEstimate, body_twist
-from bridge.model.se2 import compose, se2_exp, wrap_angle
+from bridge.model.se2 import arc_coefficients, compose_terms, exp_terms, wrap_angle
 from bridge.model.vehicle import Vehicle
 from sim.actuators import WheelCommand, rate_limited_lag
 from sim.collision import CollisionResult, footprint_collision
@@ -68,8 +68,13 @@ def advance_pose(
     :param vx: m/s, body frame, forward +. :param vy: m/s, body frame, left +.
     :param wz: rad/s, CCW +. :param dt: s.
     """
-    rel = se2_exp(np.array([vx * dt, vy * dt, wz * dt]))
-    nx, ny, nyaw = (float(v) for v in compose(np.array([x, y, yaw]), rel))
+    # se2_exp then compose, in the module's scalar form (its shared formulas: the same arithmetic
+    # and small-angle threshold, without three numpy array calls per physics tick)
+    th = wz * dt
+    s, c = arc_coefficients(np.float64(th))
+    dx, dy = exp_terms(vx * dt, vy * dt, float(s), float(c))
+    nx, ny = compose_terms(x, y, math.cos(yaw), math.sin(yaw), dx, dy)
+    nyaw = yaw + th
     if not -math.pi <= nyaw < math.pi:
         nyaw = float(wrap_angle(nyaw))
     return nx, ny, nyaw
