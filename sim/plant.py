@@ -71,7 +71,7 @@ def advance_pose(
     # se2_exp then compose, in the module's scalar form (its shared formulas: the same arithmetic
     # and small-angle threshold, without three numpy array calls per physics tick)
     th = wz * dt
-    s, c = arc_coefficients(np.float64(th))
+    s, c = arc_coefficients(np.asarray(th))
     dx, dy = exp_terms(vx * dt, vy * dt, float(s), float(c))
     nx, ny = compose_terms(x, y, math.cos(yaw), math.sin(yaw), dx, dy)
     nyaw = yaw + th
