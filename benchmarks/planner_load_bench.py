@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+from bridge.model.maps import parking_lot_pairs
+from bridge.model.messages import Outbox
+from bridge.model.methods import REGISTRY
+from bridge.net.topics import Keys
 
-from bridge.model.maps import parking_lot_pairs  # noqa: E402
-from bridge.model.messages import Outbox  # noqa: E402
-from bridge.model.methods import REGISTRY  # noqa: E402
-from bridge.net.topics import Keys  # noqa: E402
+#: The checkout (the planner service runs from here); the package itself is imported as installed.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 KEYS = Keys("robot0")
 QUERY_TIMEOUT_S = 10.0  #: zenoh's default query timeout
