@@ -210,7 +210,9 @@ class _Stage:
     samples: dict[str, Any]  #: "s" start, "m" middle, "e" end, "l" late (λ·dt) states
     body: dict[str, tuple[Any, Any, Any, Any, Any, Any]]  #: per sample: vx, vy, ω, ax, ay, α (body frame)
     x_next: Any
-    rho: Any  #: 1 where the interval ends at rest (the stop heading), else 0 (the late sample)
+    #: 1 where the interval ends at rest (the stop heading), else 0 (the late sample); set by
+    #: :func:`_heading_vectors`
+    rho: Any
     c_rate: Any  #: cos(ω·dt/2)
 
     @property
@@ -236,14 +238,15 @@ def _stage_symbols(n: int, opts: ModelOptions) -> _Stage:
     x_next = ca.vertcat(s_end, z * mem[:3] + (1.0 - z) * acc, z * (mem[3] + dt))
     samples = {"s": s0, "m": s_mid, "e": s_end, "l": s_lam}
     body = {k: _body(v, acc) for k, v in samples.items()}
-    rho = ps[P_KE] / opts.keyframe_kappa
-    return _Stage(xs, us, ps, pg, samples, body, x_next, rho, ca.cos(pg[n] * 0.5 * dt))
+    return _Stage(xs, us, ps, pg, samples, body, x_next, None, ca.cos(pg[n] * 0.5 * dt))
 
 
 _Headings = dict[str, tuple[Any, Any]]  #: per sample: (heading vector h, its rate ḣ)
 
 
-def _heading_vectors(st: _Stage, wx: float, wy: float) -> tuple[_Headings, dict[str, Any], dict[str, Any]]:
+def _heading_vectors(
+    st: _Stage, wx: float, wy: float, opts: ModelOptions
+) -> tuple[_Headings, dict[str, Any], dict[str, Any]]:
     """Per sample the wheel's heading vector and its rate ``(h, ḣ)``, its contact velocity and its
     inertial contact acceleration (eq. 7), all body frame. Where the body is at rest the velocity
     is shifted by κ·v̇ (κ = 0 elsewhere), so the heading is the one the wheel leaves or stops with."""
@@ -257,7 +260,9 @@ def _heading_vectors(st: _Stage, wx: float, wy: float) -> tuple[_Headings, dict[
             *wheel_velocity(2 * om * ay + al * vy - om * om * vx, -2 * om * ax - al * vx - om * om * vy, 0, wx, wy)
         )
         acw[key] = ca.vertcat(*contact_acceleration(ax, ay, al, om, wx, wy))
-    kap_s, kap_e, rho = st.ps[P_KS], st.ps[P_KE], st.rho
+    kap_s, kap_e = st.ps[P_KS], st.ps[P_KE]
+    rho = st.ps[P_KE] / opts.keyframe_kappa
+    st.rho = rho  # (built per wheel; the S-AWS rows use the last one)
     h = {
         "s": (vel["s"] + kap_s * vd1["s"], vd1["s"] + kap_s * vd2["s"]),
         "m": (vel["m"], vd1["m"]),
@@ -270,10 +275,13 @@ def _heading_vectors(st: _Stage, wx: float, wy: float) -> tuple[_Headings, dict[
     return h, vel, acw
 
 
-def _rate_rows(st: _Stage, h: _Headings, kind: str, dd: Any, eps: float) -> tuple[list[Any], list[Any]]:
-    """(vector-angle rows between consecutive samples, instantaneous-rate rows at every sample)."""
+def _rate_rows(
+    st: _Stage, h: _Headings, a2: tuple[Any, Any, Any], kind: str, dd: Any, eps: float
+) -> tuple[list[Any], list[Any]]:
+    """(vector-angle rows between consecutive samples, instantaneous-rate rows at every sample);
+    ``a2`` holds |h|² at the start, middle and end."""
     hs, hm, he = h["s"][0], h["m"][0], h["e"][0]
-    a2s, a2m, a2e = ca.sumsqr(hs), ca.sumsqr(hm), ca.sumsqr(he)
+    a2s, a2m, a2e = a2
     c_rate = st.c_rate
     # Paper G_δ̇lim between consecutive samples. The flag is constant from the start to the
     # middle; the second half may contain a reversal through zero speed (D_k·D_{k+1} = −1:
@@ -340,7 +348,9 @@ def _fixed_rows(h: _Headings, um: Any, opts: ModelOptions) -> tuple[list[Any], l
     return fixed, slip
 
 
-def _dwell_row(st: _Stage, hs: Any, kind: str, d_k: Any, d_in: Any, wx: float, wy: float, opts: ModelOptions) -> Any:
+def _dwell_row(
+    st: _Stage, hs: Any, a2s: Any, kind: str, d_k: Any, d_in: Any, wx: float, wy: float, opts: ModelOptions
+) -> Any:
     """The dwell coupling: the heading the wheel had when it stopped (−v̇ of the remembered
     control, body at rest) against the heading it starts with now, budget ω·τ (τ = dwell time so
     far). Where no dwell ends (resume = 0) the row is the constant 1 ≥ 0."""
@@ -353,7 +363,6 @@ def _dwell_row(st: _Stage, hs: Any, kind: str, d_k: Any, d_in: Any, wx: float, w
     aym = -sn * mem[0] + c * mem[1]
     h_stop = -opts.keyframe_kappa * ca.vertcat(*wheel_velocity(axm, aym, mem[2], wx, wy))
     c_dw = ca.cos(omega * ca.fmax(mem[3] - opts.dwell_settle_s, 0.0))
-    a2s = ca.sumsqr(hs)
     if kind == "unlimited":  # lines: a quarter turn at most; fmax keeps it C¹
         c_dw = ca.fmax(c_dw, 0.0)
         coupling = ca.dot(h_stop, hs) ** 2 - c_dw**2 * ca.sumsqr(h_stop) * a2s
@@ -374,10 +383,12 @@ def _wheel_rows(
     d_k = st.ps[P_FIXED + i]
     d_in = st.ps[P_FIXED + n + i]
     dd = st.ps[P_FIXED + 2 * n + i]  # D_k·D_{k+1}: −1 where the wheel reverses at knot k+1
-    h, vel, acw = _heading_vectors(st, wx, wy)
+    h, vel, acw = _heading_vectors(st, wx, wy, opts)
     rows["speed"] += [ca.sumsqr(vel["s"]), ca.sumsqr(vel["m"])]
     rows["accel"] += [ca.sumsqr(acw["s"]), ca.sumsqr(acw["m"]), ca.sumsqr(acw["e"])]
-    rate, rate_i = _rate_rows(st, h, kind, dd, opts.rate_smoothing)
+    # |h|² at the start, middle and end: one expression each, shared by the rows below
+    a2 = (ca.sumsqr(h["s"][0]), ca.sumsqr(h["m"][0]), ca.sumsqr(h["e"][0]))
+    rate, rate_i = _rate_rows(st, h, a2, kind, dd, opts.rate_smoothing)
     rows["rate"] += rate
     rows["rate_i"] += rate_i
     mid = 0.5 * float(vehicle.steer_limits[i, 0] + vehicle.steer_limits[i, 1])
@@ -399,7 +410,7 @@ def _wheel_rows(
         # strictly satisfied, since |heading − middle| ≤ half range < 90°).
         rows["half"] += [d_k * ca.dot(h["s"][0], um), d_k * ca.dot(h["x"][0], um)]
     if opts.dwell:
-        rows["dwell"].append(_dwell_row(st, h["s"][0], kind, d_k, d_in, wx, wy, opts))
+        rows["dwell"].append(_dwell_row(st, h["s"][0], a2[0], kind, d_k, d_in, wx, wy, opts))
 
 
 def _symmetric_rows(st: _Stage, opts: ModelOptions) -> tuple[list[Any], list[Any]]:

@@ -57,7 +57,8 @@ def contact_acceleration(ax: T, ay: T, alpha: T, wz: T, x: Any, y: Any) -> tuple
     the world frame with the wheel offset rotated into it. Floats, numpy arrays or CasADi symbols.
     """
     w: Any = wz  # floats, arrays or CasADi symbols: the arithmetic is the same
-    return ax - alpha * y - w * w * x, ay + alpha * x - w * w * y
+    w2 = w * w
+    return ax - alpha * y - w2 * x, ay + alpha * x - w2 * y
 
 
 def angle_from_mid(vwx: Any, vwy: Any, mid: Any) -> np.ndarray:
