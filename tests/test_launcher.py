@@ -95,7 +95,7 @@ def test_stop_leaves_no_process_behind(caws_router: int) -> None:
 
 @pytest.mark.integration
 def test_caws_launch_sigint_stops_everything(tmp_path: Path) -> None:
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     env = dict(os.environ, CAWS_ZENOH_PORT=str(port))
@@ -172,7 +172,7 @@ def test_a_node_whose_launcher_is_gone_does_not_start() -> None:
 
 def test_find_launched_nodes_sees_a_process_with_the_launchers_environment() -> None:
     from bridge.shell.launch import _refusal, find_launched_nodes
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     env = dict(os.environ, CAWS_LAUNCHER_PID="1", CAWS_ROBOT="scan-test", CAWS_ZENOH_PORT=str(port))
@@ -251,7 +251,7 @@ def test_launch_refuses_a_bad_start_pose_before_starting_anything() -> None:
     """Outside the map, on an obstacle, malformed, a negative x: one line, exit 2, and no router
     (the "router on" line comes first when anything starts)."""
     from bridge.shell.launch import find_launched_nodes
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     cases = (
@@ -290,7 +290,7 @@ def test_launch_start_puts_the_simulated_robot_there(tmp_path: Path) -> None:
 
     from bridge.net.session import open_session
     from bridge.net.topics import Keys
-    from tests.conftest import free_port
+    from tests.helpers.net import free_port
 
     port = free_port()
     env = {**os.environ, "CAWS_ZENOH_PORT": str(port), "CAWS_STATE_DIR": str(tmp_path)}
