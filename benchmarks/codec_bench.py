@@ -8,11 +8,13 @@ from __future__ import annotations
 import time
 
 from bridge.can.codec import WHEEL_FB, WHEELS, CanCodec, FrameReceiver
+from sim.calibration import calibrate
 
 FB = {"STEER_ANGLE": 12.34, "WHEEL_SPEED": -1.234, "FAULT": 0}
 
 
 def main(n: int = 20_000) -> None:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     codec = CanCodec()
     t0 = time.perf_counter()
     msgs = [codec.encode(WHEEL_FB[WHEELS[i % 4]], FB) for i in range(n)]

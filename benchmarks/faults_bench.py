@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.calibration import calibrate
+
 ROOT = Path(__file__).resolve().parents[1]
 FLOOD_SRC = r"""
 import sys, time, can
@@ -65,24 +67,6 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
 
-def calibrate() -> str:
-    """A fixed pure-Python and a fixed NumPy workload (best of 3)."""
-
-    def py() -> float:
-        t = time.perf_counter()
-        sum(i * i for i in range(2_000_000))
-        return time.perf_counter() - t
-
-    def nps() -> float:
-        a = np.random.default_rng(0).random((400, 400))
-        t = time.perf_counter()
-        for _ in range(20):
-            a = a @ a
-            a /= a.max()
-        return time.perf_counter() - t
-
-    best_py, best_np = min(py() for _ in range(3)), min(nps() for _ in range(3))
-    return f"calibration: python loop {best_py:.3f} s, numpy loop {best_np:.3f} s"
 
 
 # ---- fuzz (lockstep) -----------------------------------------------------------------------------

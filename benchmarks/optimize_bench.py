@@ -29,7 +29,6 @@ import argparse
 import json
 import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -37,19 +36,19 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bridge.errors import PlannerError, StackError
+from bridge.model.kinematics import twist_feasible, wheel_velocity
+from bridge.model.methods import REGISTRY
+from bridge.model.trajectory import Trajectory
+from bridge.model.vehicle import Vehicle, load_vehicle
+from planner import ocp
+from planner.methods import vehicle_for_method
+from planner.optimizer import OptimizerParams, optimize_detailed
+from sim.calibration import calibrate
+from sim.synthetic_paths import edt_field, search_like
 
-from bridge.errors import PlannerError, StackError  # noqa: E402
-from bridge.model.kinematics import twist_feasible, wheel_velocity  # noqa: E402
-from bridge.model.trajectory import Trajectory  # noqa: E402
-from bridge.model.vehicle import Vehicle, load_vehicle  # noqa: E402
-from planner import ocp  # noqa: E402
-from planner.optimizer import OptimizerParams, optimize_detailed  # noqa: E402
-from tests.helpers.paths import edt_field, search_like  # noqa: E402
-
-METHODS = {"c-aws": "baggage_carrier", "omni": "omni", "s-aws": "s_aws"}
+#: The methods with an optimizer stage, from the registry (their vehicles derive from the carrier).
+METHODS = [m.name for m in REGISTRY if m.optimizer is not None]
 log = logging.getLogger("optimize_bench")
 
 
@@ -222,7 +221,7 @@ def carpark_cases(method: str) -> list[Case]:
 def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
     st = Stats(method)
     for case in cases:
-        vehicle = case.vehicle or load_vehicle(METHODS[method])
+        vehicle = case.vehicle or vehicle_for_method(load_vehicle("baggage_carrier"), method)
         st.n += 1
         prm = params
         if case.vehicle is not None:  # car park: the method's own settings, as planner.methods.plan uses
@@ -252,6 +251,7 @@ def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
 
 
 def main(argv: list[str] | None = None) -> int:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=30, help="synthetic paths per method (default 30)")
     ap.add_argument("--seed", type=int, default=7)
@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         params = replace(params, buckets=ocp.DEFAULT_BUCKETS)
     out = []
     for method in args.methods.split(","):
-        vehicle = load_vehicle(METHODS[method])
+        vehicle = vehicle_for_method(load_vehicle("baggage_carrier"), method)
         if args.cold:
             ocp.clear_cache(stages=True)
         t0 = time.perf_counter()

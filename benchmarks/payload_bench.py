@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from sim.calibration import calibrate
+
 
 def _free_port() -> int:
     import socket
@@ -101,6 +103,7 @@ def run(seconds: float) -> dict[str, list[float]]:
 
 
 def main() -> None:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each phase")
     args = parser.parse_args()

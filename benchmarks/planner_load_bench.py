@@ -36,6 +36,7 @@ from bridge.model.maps import parking_lot_pairs
 from bridge.model.messages import Outbox
 from bridge.model.methods import REGISTRY
 from bridge.net.topics import Keys
+from sim.calibration import calibrate
 
 #: The checkout (the planner service runs from here); the package itself is imported as installed.
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -47,24 +48,6 @@ QUERY_TIMEOUT_S = 10.0  #: zenoh's default query timeout
 OPTIMIZED_METHODS = sorted(m.name for m in REGISTRY if m.optimizer is not None)
 
 
-def calibrate() -> str:
-    """Seconds of a fixed pure-Python loop and a fixed NumPy loop (best of 3)."""
-    def py() -> float:
-        t0 = time.perf_counter()
-        acc = 0
-        for i in range(3_000_000):
-            acc += i * i % 7
-        return time.perf_counter() - t0
-
-    def nps() -> float:
-        a = np.random.default_rng(0).standard_normal((300, 300))
-        t0 = time.perf_counter()
-        for _ in range(40):
-            a = np.tanh(a @ a / 300.0)
-        return time.perf_counter() - t0
-
-    t_py, t_np = min(py() for _ in range(3)), min(nps() for _ in range(3))
-    return f"calibration: python loop {t_py:.3f} s, numpy loop {t_np:.3f} s"
 
 
 def free_port() -> int:

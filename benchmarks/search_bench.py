@@ -44,6 +44,7 @@ from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.errors import SearchFailed
 from planner.methods import METHODS, vehicle_for_method
 from planner.search import SearchParams, search
+from sim.calibration import calibrate
 
 log = logging.getLogger("search_bench")
 
@@ -183,6 +184,7 @@ def run(method: str, heuristic: str, vehicle_name: str, params: SearchParams, *,
 
 
 def main(argv: list[str] | None = None) -> int:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", default="c-aws,omni,s-aws", help=f"comma list of {', '.join(METHODS)}")
     parser.add_argument("--heuristics", default="obstacle,paper", help="comma list of obstacle, paper")

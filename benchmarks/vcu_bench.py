@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from bridge.can.codec import VCU_STATUS, cycle_time_s
+from sim.calibration import calibrate
 
 ROBOT = "bench"
 VCU_PERIOD_S = cycle_time_s(VCU_STATUS)  #: the DBC's cycle of the VCU's frames (20 ms)
@@ -239,6 +240,7 @@ def core_step_times() -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     import logging
 
     logging.basicConfig(level=logging.WARNING)

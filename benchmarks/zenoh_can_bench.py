@@ -34,6 +34,7 @@ import can
 
 from bridge.can.zenoh_bus import ZenohCanBus, decode_frame
 from bridge.net.session import PORT_ENV, host_router, open_session
+from sim.calibration import calibrate
 
 CHANNEL = "bench0"
 FRAME_ID = 0x123
@@ -218,6 +219,7 @@ def run_latency(args: argparse.Namespace, port: int) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    print(calibrate(), flush=True)  # one line: how fast this machine is (sim.calibration)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--role", choices=["bench", "receiver"], default="bench", help=argparse.SUPPRESS)
     p.add_argument("--warmup", type=int, default=0, help=argparse.SUPPRESS)

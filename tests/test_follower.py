@@ -14,7 +14,7 @@ from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import load_vehicle
 from planner.follower import FollowerCore, FollowerParams, PoseSample
 from planner.mpc import MpcParams, MpcSolution
-from tests.helpers.paths import search_like
+from sim.synthetic_paths import search_like
 
 V = load_vehicle("baggage_carrier")
 #: The follower's parameters in these tests: IPOPT's wall-time limit far beyond any solve, so a real

@@ -5,7 +5,7 @@ knots) and by :func:`recheck`, an independent recomputation from the knots writt
 (wheel angles from atan2 with the flip, knot-to-knot steering rate from the commanded angles,
 wheel speed, mean contact acceleration per interval).
 
-The synthetic paths and obstacle fields come from :mod:`tests.helpers.paths`.
+The synthetic paths and obstacle fields come from :mod:`sim.synthetic_paths`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from bridge.model.kinematics import wheel_states
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.optimizer import OptimizerParams
-from tests.helpers.paths import edt_field, search_like
+from sim.synthetic_paths import edt_field, search_like
 
 
 def recheck(traj: Trajectory, vehicle: Vehicle, tol: float = 2e-3) -> dict[str, float]:

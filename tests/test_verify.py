@@ -15,7 +15,7 @@ from bridge.model.kinematics import wheel_states
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.verify import VerifyParams, sample, verify
-from tests.helpers.paths import edt_field
+from sim.synthetic_paths import edt_field
 
 
 def from_accels(
