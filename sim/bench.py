@@ -70,7 +70,7 @@ def carpark_trials() -> list[Trial]:
 
 def random_trials(grid: Any, vehicle: Any, n: int, seed: int, min_dist: float = 8.0) -> list[Trial]:
     """``n`` seeded random pairs whose footprints are collision-free, at least ``min_dist`` apart."""
-    from sim.plant import footprint_collision
+    from sim.collision import footprint_collision
 
     rng = np.random.default_rng(seed)
     ox, oy, _ = grid.origin

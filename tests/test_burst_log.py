@@ -1,4 +1,4 @@
-"""The one burst-limited logger (bridge.shell.burst_log): first record at once, then at most one per
+"""The one burst-limited logger (bridge.burst_log): first record at once, then at most one per
 interval per key, with the suppressed count on the next record."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from bridge.shell.burst_log import BurstLog
+from bridge.burst_log import BurstLog
 
 LOGGER = "test.burst_log"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from typing import Any
@@ -380,3 +381,18 @@ def test_method_fields_take_the_registry_names() -> None:
     doc = {"schema": "caws.goal/1", "seq": 0, "stamp": 1.0, "x": 0.0, "y": 0.0, "yaw": 0.0, "method": "fast"}
     with pytest.raises(MessageError, match="method: must be one of"):
         decode("caws.goal/1", json.dumps(doc).encode())
+
+
+def test_an_inbox_flood_of_bad_payloads_is_counted_in_full_and_logged_once_per_burst(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from bridge.model.messages import Inbox
+
+    inbox = Inbox("caws.body_twist/1", name="cmd/body_twist", burst_s=3600.0)
+    with caplog.at_level(logging.WARNING, logger="bridge.model.messages"):
+        for i in range(100):
+            assert inbox.decode(b"{not json" + str(i).encode()) is None
+    assert inbox.rejected == 100
+    assert sum(inbox.reasons.values()) == 100
+    lines = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
+    assert len(lines) == 1 and "cmd/body_twist" in lines[0]

@@ -63,7 +63,7 @@ from can.typechecking import AutoDetectedConfig, CanFilters
 from bridge.errors import StackError
 from bridge.net.session import LOOPBACK, flush_to_router, open_session, resolve_port
 from bridge.net.topics import Keys, resolve_robot
-from bridge.shell.burst_log import BurstLog
+from bridge.burst_log import BurstLog
 
 log = logging.getLogger(__name__)
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
 
+from bridge.burst_log import BurstLog
 from bridge.errors import MessageError
 from bridge.model.methods import NAMES as METHODS
 
@@ -457,8 +458,7 @@ class Inbox:
     rejected: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
     last_reason: str = ""
-    _last_log: float = field(default=-math.inf, repr=False)
-    _suppressed: int = field(default=0, repr=False)
+    _burst: BurstLog | None = field(default=None, repr=False)
     _seen: OrderedDict[str, tuple[int, float]] = field(default_factory=OrderedDict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -544,14 +544,12 @@ class Inbox:
                 self._seen.popitem(last=False)
 
     def _reject(self, code: str, reason: str) -> None:
-        now = time.monotonic()
         with self._lock:
             self.rejected += 1
             self.reasons[code] += 1
             self.last_reason = reason
-            if now - self._last_log < self.burst_s:
-                self._suppressed += 1
-                return
-            suppressed, self._suppressed, self._last_log = self._suppressed, 0, now
-        more = f" ({suppressed} more suppressed)" if suppressed else ""
-        log.warning("rejected %s message on %s [%s]: %s%s", self.schema, self.name or "?", code, reason, more)
+            if self._burst is None:
+                self._burst = BurstLog(log, self.burst_s)
+        # one key per inbox: a flood of any rejection on this key expression logs once per burst
+        self._burst.warning("rejected", "rejected %s message on %s [%s]: %s", self.schema, self.name or "?", code,
+                            reason)
