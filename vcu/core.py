@@ -63,10 +63,10 @@ from typing import TYPE_CHECKING
 
 import can
 
+from bridge.burst_log import BurstLog
 from bridge.can.codec import ESTOP, VCU_STATUS, WHEEL_CMD, WHEEL_FB, CanCodec
 from bridge.model.kinematics import direction_twist
 from bridge.model.vehicle import Vehicle
-from bridge.burst_log import BurstLog
 from vcu import stages
 from vcu.config import DEFAULT_CMD_TIMEOUT_S, DEFAULT_PERIOD_S, VcuConfig
 from vcu.interface import (

@@ -32,10 +32,10 @@ from typing import Any
 
 import can
 
+from bridge.burst_log import BurstLog
 from bridge.errors import ConfigError
 from bridge.model.messages import Inbox, Outbox
 from bridge.net.topics import Keys
-from bridge.burst_log import BurstLog
 from bridge.shell.estop_latch import STATE_DIR_ENV, LatchStore, latch_path
 from vcu.core import (
     DEFAULT_CMD_TIMEOUT_S,

@@ -60,10 +60,10 @@ import zenoh
 from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
+from bridge.burst_log import BurstLog
 from bridge.errors import StackError
 from bridge.net.session import LOOPBACK, flush_to_router, open_session, resolve_port
 from bridge.net.topics import Keys, resolve_robot
-from bridge.burst_log import BurstLog
 
 log = logging.getLogger(__name__)
 
