@@ -4,7 +4,8 @@ These are the house rules a reviewer would otherwise check by eye, and they drif
 dependencies point one way (vcu/planner/sim → bridge → dbc), no import cycles between modules,
 no function longer than ~120 lines without a stated reason, tests and benchmarks import only the
 packages and ``tests.helpers`` (never another test module, never by editing ``sys.path``).
-The checks read the source with :mod:`ast`, so they see every import, also those inside functions.
+The checks read the source with :mod:`ast`, so they see every import, also those inside functions
+and under ``TYPE_CHECKING``.
 """
 
 from __future__ import annotations
@@ -43,24 +44,17 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def _in_type_checking(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
-    while node in parents:
-        node = parents[node]
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            return True
-    return False
-
-
 def _imports(path: Path) -> set[str]:
-    """Absolute names of the modules ``path`` imports (relative imports resolved), TYPE_CHECKING excluded."""
+    """Absolute names of the modules ``path`` imports (relative imports resolved).
+
+    Imports under ``if TYPE_CHECKING:`` count too: a cycle of type references is still two modules
+    that cannot be understood (or moved) one without the other.
+    """
     tree = ast.parse(path.read_text(), filename=str(path))
-    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
     here = _module_name(path).split(".")
     package = here if path.name == "__init__.py" else here[:-1]
     found: set[str] = set()
     for node in ast.walk(tree):
-        if _in_type_checking(node, parents):
-            continue
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):

@@ -31,6 +31,7 @@ from cantools.database.can import Database, Message, Signal
 
 from bridge.can.crc import CRC8_J1850_INIT, CRC8_J1850_TABLE, CRC8_J1850_XOROUT, crc8_j1850_update, id_bytes
 from bridge.can.errors import DbcContractError, UnknownFrameError, UnknownMessageError, UnknownSignalError
+from bridge.can.frame import DecodedFrame, SignalValue
 
 __all__ = [
     "CHECKSUM",
@@ -94,8 +95,6 @@ EXPECTED_SIGNALS: Mapping[str, frozenset[str]] = MappingProxyType(
     }
 )
 
-#: What an application signal value may be on encode, and is on decode.
-SignalValue = float | int | str
 
 
 def _decimals(x: float) -> int:
@@ -182,30 +181,6 @@ class SignalSpec:
             is_int=scale == 1.0 and offset == 0.0,
             choice_names=MappingProxyType(choice_names),
         )
-
-
-@dataclass(frozen=True, slots=True)
-class DecodedFrame:
-    """A frame that passed the codec's checks, with plain Python values.
-
-    :ivar name: message name.
-    :ivar arbitration_id: frame ID.
-    :ivar signals: application signals (COUNTER and CHECKSUM excluded): ``float`` for scaled
-        signals, ``int`` for unscaled ones, ``str`` for values named in a ``VAL_`` table.
-        Read-only.
-    :ivar counter: the frame's COUNTER.
-    :ivar timestamp: the frame's own timestamp (``can.Message.timestamp``, the bus clock).
-    """
-
-    name: str
-    arbitration_id: int
-    signals: Mapping[str, SignalValue]
-    counter: int
-    timestamp: float
-
-    def __getitem__(self, signal: str) -> SignalValue:
-        """Shorthand for ``frame.signals[signal]``."""
-        return self.signals[signal]
 
 
 class MessageSpec:

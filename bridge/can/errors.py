@@ -10,12 +10,9 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 from enum import Enum
-from typing import TYPE_CHECKING
 
+from bridge.can.frame import DecodedFrame
 from bridge.errors import CodecError
-
-if TYPE_CHECKING:
-    from bridge.can.dbc_model import DecodedFrame
 
 __all__ = [
     "ChecksumError",

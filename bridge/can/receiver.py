@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import can
 
@@ -27,8 +27,19 @@ from bridge.can.errors import (
 )
 from bridge.errors import CodecError
 
-if TYPE_CHECKING:
-    from bridge.can.codec import CanCodec
+
+class FrameDecoder(Protocol):
+    """What the receiver needs of a codec (:class:`bridge.can.codec.CanCodec` is one): the stateless
+    checks and the message specs. A Protocol, so the codec can build receivers without a cycle."""
+
+    @property
+    def message_names(self) -> tuple[str, ...]: ...
+
+    def spec(self, name: str) -> MessageSpec: ...
+
+    def is_known(self, msg: can.Message) -> bool: ...
+
+    def decode(self, msg: can.Message, *, check_range: bool = True, decode_choices: bool = True) -> DecodedFrame: ...
 
 __all__ = ["MAX_COUNTER_FAULTS", "STALE_CYCLES", "FrameReceiver", "RxStats"]
 
@@ -118,14 +129,14 @@ class FrameReceiver:
     :param names: messages to track (default: all of the DBC). Frames of other DBC messages are
         counted as ``ignored`` and :meth:`receive` returns ``None`` for them.
     :param stale_cycles: a message is stale after this many of its cycle times without a valid frame.
-    :param check_range: passed to :meth:`CanCodec.decode`.
-    :param decode_choices: passed to :meth:`CanCodec.decode`.
+    :param check_range: passed to :meth:`bridge.can.codec.CanCodec.decode`.
+    :param decode_choices: passed to :meth:`bridge.can.codec.CanCodec.decode`.
     :raises UnknownMessageError: if a name is not in the DBC.
     """
 
     def __init__(
         self,
-        codec: CanCodec,
+        codec: FrameDecoder,
         names: Iterable[str] | None = None,
         *,
         stale_cycles: float = STALE_CYCLES,
