@@ -122,16 +122,25 @@ class Service:
 
     # ------------------------------------------------------------------ start-up
 
-    def wait_ready(self, timeout: float = 300.0) -> None:
-        """Block until every worker reported ready.
+    def wait_ready(self, timeout: float = 300.0, stop: threading.Event | None = None) -> bool:
+        """Block until every worker reported ready, or ``stop`` is set.
+
+        Start-up (compiling stage functions, building tables) takes seconds to minutes: a SIGTERM in
+        that time must end the service and its workers, not wait for them to become ready first.
+        Returns False when ``stop`` ended the wait (the caller then shuts down), True when ready.
 
         :raises StackError: a worker failed to start (its reason), or none within ``timeout``.
         """
         end = time.monotonic() + timeout
         while not all(w.ready for w in self.workers):
+            if stop is not None and stop.is_set():
+                log.info("stop requested while %d of %d workers were still starting",
+                         sum(not w.ready for w in self.workers), len(self.workers))
+                return False
             if time.monotonic() > end:
                 raise StackError(f"planner workers not ready within {timeout:g} s")
             self._poll(0.2, starting=True)
+        return True
 
     # ------------------------------------------------------------------ inputs (zenoh threads)
 
@@ -376,10 +385,13 @@ def serve(config: WorkerConfig, limits: ServiceLimits, keys: Keys, stop: threadi
         publisher = session.declare_publisher(keys.trajectory)
         service = Service(config, limits, publisher.put)
         try:
-            service.wait_ready()
+            ready = service.wait_ready(stop=stop)
         except BaseException:
             service.shutdown()
             raise
+        if not ready:
+            service.shutdown()
+            return
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else None

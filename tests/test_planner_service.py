@@ -82,3 +82,67 @@ def test_service_answers_queries_and_goals(router_port: int) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def _children(pid: int) -> set[int]:
+    """PIDs of the ``multiprocessing`` spawn children of ``pid`` (from /proc: the service's worker
+    processes, not its resource tracker)."""
+    out: set[int] = set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii") as fh:
+                stat = fh.read()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[-1].split()
+        if len(fields) > 1 and int(fields[1]) == pid and fields[0] != "Z":
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                    if b"spawn_main" in fh.read():
+                        out.add(int(entry))
+            except OSError:
+                continue
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_sigterm_during_startup_ends_service_and_workers(router_port: int, tmp_path) -> None:
+    """A stop while the workers are still starting (compiling stage functions into an empty cache)
+    ends the service and every worker, instead of waiting for them to become ready."""
+    env = {**os.environ, "CAWS_ROBOT": "robot0", "CAWS_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.Popen([sys.executable, "-m", "planner", "--workers", "2"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(workers) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            workers |= _children(proc.pid)
+            time.sleep(0.05)
+        assert len(workers) >= 2, f"the service started {sorted(workers)} workers, expected 2"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+        stderr = proc.stderr.read() if proc.stderr else ""
+        # It really was start-up: the service says so, and no worker had reported ready.
+        assert "stop requested while" in stderr, stderr
+        assert "ready (pid" not in stderr, stderr
+        end = time.monotonic() + 30.0
+        while any(_alive(p) for p in workers) and time.monotonic() < end:
+            time.sleep(0.1)
+        assert not [p for p in workers if _alive(p)], "planner workers outlived the service"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        for p in workers:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
