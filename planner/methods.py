@@ -29,13 +29,14 @@ from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
 from planner.errors import is_bad_input
 from planner.search import SearchParams, SearchResult, search
+from planner.search import prepare as prepare_search
 
 if TYPE_CHECKING:
     from planner.optimizer import OptimizerParams
 
 __all__ = [
     "DEFAULT_METHOD", "METHODS", "PlanResult", "is_bad_input", "optimizer_params", "plan", "plan_detailed",
-    "search_params", "vehicle_for_method",
+    "prepare", "search_params", "vehicle_for_method",
 ]
 
 #: Method names, in registry order (:data:`bridge.model.methods.NAMES`).
@@ -87,6 +88,20 @@ def optimizer_params(method: str) -> OptimizerParams:
                                verify=dataclasses.replace(VerifyParams(), skip=options.verify_skip))
 
 
+def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = None) -> None:
+    """Everything a search needs before its clock starts: the modules it imports on first use and
+    the per-map data memoised on ``grid`` (distance field, primitive tables, footprint samples).
+
+    A cold process otherwise charged ~0.3 s of ``import scipy.sparse.csgraph`` (the obstacle
+    heuristic's Dijkstra) and the distance field to ``timing.search_s``; this is ``timing.setup_s``.
+    Idempotent and cheap once done.
+    """
+    settings = params or SearchParams()
+    if settings.heuristic == "obstacle":
+        import scipy.sparse.csgraph  # noqa: F401  # imported here, outside the search's timed region
+    prepare_search(grid, vehicle, settings)
+
+
 def _optimize(record: Method, grid: OccupancyMap, path: Trajectory, variant: Vehicle,
               start_state: PoseLike | None, should_cancel: Callable[[], bool] | None) -> Trajectory:
     """The paper's second stage: smooth the search path into a time-optimal trajectory that keeps
@@ -128,16 +143,18 @@ def plan_detailed(
     """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
     record = get_method(method)
     variant = record.variant(vehicle)
+    settings = search_params(method, params)
+    t_setup = time.perf_counter()
+    prepare(grid, variant, settings)
     t0 = time.perf_counter()
-    found = search(grid, variant, start, goal, search_params(method, params), should_cancel=should_cancel,
-                   method=method)
+    found = search(grid, variant, start, goal, settings, should_cancel=should_cancel, method=method)
     search_s = time.perf_counter() - t0
     trajectory = found.trajectory
     optimize_s = headless_s = 0.0
     if record.optimizer is not None and optimize:
         trajectory = _optimize(record, grid, trajectory, variant, start_state, should_cancel)
         optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
-    timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s)
+    timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s, setup_s=t0 - t_setup)
     trajectory = dataclasses.replace(trajectory, method=method, vehicle=vehicle.name, timing=timing)
     return PlanResult(trajectory, found, method, variant)
 

@@ -151,3 +151,105 @@ def test_bad_map_files_name_the_file_and_the_problem(tmp_path: Path, yaml: str |
 def test_yaml_subset_parser() -> None:
     data = parse_map_yaml("---\nimage: 'a b.png'  # comment\norigin:\n  - -1.5\n  - 2\n  - 0.0\nnegate: 1\n")
     assert data == {"image": "a b.png", "origin": [-1.5, 2, 0.0], "negate": 1}
+
+
+# --------------------------------------------------------------------------- the on-disk cache
+
+
+def _small_map(hole: int = 0) -> OccupancyMap:
+    occ = np.zeros((12, 20), dtype=bool)
+    occ[4:8, 6:9] = True
+    occ[0, hole] = True
+    return OccupancyMap.from_array(occ, 0.5)
+
+
+def _no_compute(*_args: object) -> np.ndarray:
+    raise AssertionError("the distance field was computed although the disk cache holds it")
+
+
+def test_distance_field_disk_cache_hit_and_miss(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from bridge.model.maps import DistanceField
+
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("CAWS_DISK_CACHE", raising=False)
+    first = _small_map().distance_field(0.1)  # miss: computed and stored
+    files = sorted((tmp_path / "maps").glob("field-*.npz"))
+    assert len(files) == 1
+    expected = DistanceField.compute(_small_map(), 5)
+    np.testing.assert_array_equal(first.values, expected)
+    # A new map object with the same occupancy (a second process) reads it and computes nothing.
+    with monkeypatch.context() as m:
+        m.setattr(DistanceField, "compute", staticmethod(_no_compute))
+        again = _small_map().distance_field(0.1)
+    np.testing.assert_array_equal(again.values, expected)
+    assert again.spacing == first.spacing == 0.1
+    assert not again.values.flags.writeable
+    # One cell more, or another lattice spacing: other keys, computed and stored beside it.
+    other = _small_map(hole=3).distance_field(0.1)
+    assert not np.array_equal(other.values, expected)
+    _small_map().distance_field(0.25)
+    assert len(list((tmp_path / "maps").glob("field-*.npz"))) == 3
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "wrong_shape", "negative"])
+def test_distance_field_disk_cache_ignores_a_corrupt_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         caplog: pytest.LogCaptureFixture, damage: str) -> None:
+    from bridge.model.maps import DistanceField
+
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    expected = _small_map().distance_field(0.1).values.copy()
+    (path,) = (tmp_path / "maps").glob("field-*.npz")
+    if damage == "garbage":
+        path.write_bytes(b"not an npz file at all")
+    elif damage == "truncated":
+        path.write_bytes(path.read_bytes()[:200])
+    elif damage == "wrong_shape":
+        with path.open("wb") as fh:
+            np.savez(fh, values=np.zeros((3, 3)))
+    else:
+        with path.open("wb") as fh:
+            np.savez(fh, values=-np.ones_like(expected))
+    with caplog.at_level("WARNING", logger="bridge.shell.disk_cache"):
+        field = _small_map().distance_field(0.1)  # recomputed, never a crash
+    np.testing.assert_array_equal(field.values, expected)
+    assert any(str(path) in r.getMessage() and "recomputing" in r.getMessage() for r in caplog.records)
+    # ... and a good copy stored again: the next process hits it.
+    with monkeypatch.context() as m:
+        m.setattr(DistanceField, "compute", staticmethod(_no_compute))
+        np.testing.assert_array_equal(_small_map().distance_field(0.1).values, expected)
+
+
+def test_disk_cache_is_bounded_and_survives_an_unwritable_dir(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from bridge.shell import disk_cache
+
+    root = tmp_path / "c"
+    keys = [disk_cache.content_key("t", i) for i in range(10)]
+
+    def name(i: int) -> str:
+        return f"t-{keys[i][:32]}.npz"
+
+    for i in range(5):
+        assert disk_cache.store("t", keys[i], {"a": np.full(1000, i)}, root=root, max_entries=3)
+        os.utime(root / name(i), (1000.0 + i, 1000.0 + i))  # strictly increasing use times
+    assert sorted(p.name for p in root.glob("*.npz")) == sorted(name(i) for i in (2, 3, 4))  # LRU went first
+    # A hit refreshes an entry: it outlives newer but unused ones.
+    hit = disk_cache.load("t", keys[2], root=root)
+    assert hit is not None and (hit["a"] == 2).all()
+    disk_cache.store("t", keys[9], {"a": np.zeros(1)}, root=root, max_entries=3)
+    assert sorted(p.name for p in root.glob("*.npz")) == sorted(name(i) for i in (2, 4, 9))
+    # Byte bound: entries of ~8 kB under a 20 kB budget.
+    disk_cache.prune(root, max_entries=100, max_bytes=20_000)
+    assert sum(p.stat().st_size for p in root.glob("*.npz")) <= 20_000
+    # A cache "directory" that is a file: nothing stored, nothing crashes, the field is computed.
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(blocker))
+    assert _small_map().distance_field(0.1).values.shape == (61, 101)
+    # Turned off: nothing written.
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path / "off"))
+    monkeypatch.setenv("CAWS_DISK_CACHE", "0")
+    _small_map().distance_field(0.1)
+    assert not (tmp_path / "off").exists()

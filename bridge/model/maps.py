@@ -208,6 +208,18 @@ class OccupancyMap:
         return memo
 
 
+_CODE_DIGEST: list[str] = []
+
+
+def _code_digest() -> str:
+    """This module's source digest: the code-version part of the distance field's cache key."""
+    if not _CODE_DIGEST:
+        from bridge.shell.disk_cache import source_digest
+
+        _CODE_DIGEST.append(source_digest(__file__))
+    return _CODE_DIGEST[0]
+
+
 class ClearanceField(Protocol):
     """Clearance of world points: ``(M, 2)`` metres → ``(M,)`` metres, a *lower bound* of the
     distance to the nearest obstacle (≤ 0 inside one). That lower bound is all the optimizer's
@@ -230,7 +242,29 @@ class DistanceField:
 
     @classmethod
     def build(cls, grid: OccupancyMap, oversample: int) -> DistanceField:
-        """Compute the field on a lattice ``oversample`` times finer than the map."""
+        """The field on a lattice ``oversample`` times finer than the map: from the on-disk cache
+        (:mod:`bridge.shell.disk_cache`, keyed by the occupancy bits, resolution, oversampling and
+        this module's source) when a process computed it before, else computed and stored.
+
+        A hit skips both the EDT and the import of ``scipy.ndimage`` (~0.3 s of a cold process)."""
+        from bridge.shell import disk_cache
+
+        k = int(oversample)
+        shape = (grid.rows * k + 1, grid.cols * k + 1)
+
+        def check(arrays: dict[str, np.ndarray]) -> bool:
+            v = arrays["values"]
+            return bool(v.shape == shape and v.dtype == np.float64 and np.isfinite(v).all() and v.min() >= 0.0)
+
+        parts = (grid.occupied, grid.resolution, k, _code_digest())
+        arrays, _hit = disk_cache.cached("field", parts, lambda: {"values": cls.compute(grid, k)}, check)
+        values = arrays["values"]
+        values.setflags(write=False)
+        return cls(values, grid.resolution / k, grid)
+
+    @staticmethod
+    def compute(grid: OccupancyMap, oversample: int) -> np.ndarray:
+        """The field's values (no cache): exact distances (m) at the lattice points."""
         from scipy.ndimage import distance_transform_edt
 
         k = int(oversample)
@@ -241,9 +275,8 @@ class DistanceField:
         # (a .. a+1, b .. b+1), i.e. the map's fine cells (a-1 .. a, b-1 .. b).
         q = np.pad(fine, 1, constant_values=True)
         corner_occ = q[:-1, :-1] | q[:-1, 1:] | q[1:, :-1] | q[1:, 1:]
-        values = distance_transform_edt(~corner_occ, sampling=h).astype(float)
-        values.setflags(write=False)
-        return cls(values, h, grid)
+        values: np.ndarray = distance_transform_edt(~corner_occ, sampling=h).astype(float)
+        return values
 
     def __post_init__(self) -> None:
         # A copy with a ring of zeros (occupied) around it, flattened: any look-up index can be

@@ -6,7 +6,7 @@ twist of the manoeuvre driven from knot k to knot k+1 (right-continuous), and th
 goal at rest. For an optimized trajectory the twist is the continuous state velocity.
 
 Its JSON form ``caws.trajectory/1`` is a contract (README "Trajectory JSON"):
-``{"schema", "ok": true, "method", "vehicle", "timing": {"search_s", "optimize_s", "headless_s"},
+``{"schema", "ok": true, "method", "vehicle", "timing": {"search_s", "optimize_s", "headless_s", "setup_s"},
 "knots": [{"t", "x", "y", "yaw", "vx", "vy", "wz", "phase", "wheels": [{"name", "steer", "speed"}]}]}``
 with vx, vy, wz in the body frame, steer in the body frame (rad), speed signed (m/s).
 """
@@ -26,12 +26,16 @@ SCHEMA = "caws.trajectory/1"
 class Timing:
     """Wall-clock seconds spent producing a trajectory."""
 
-    search_s: float = 0.0  #: Hybrid-A* search
+    search_s: float = 0.0  #: Hybrid-A* search (on prepared per-map data: no imports, no map set-up)
     optimize_s: float = 0.0  #: whole optimizer call (build + solve + verify)
     headless_s: float = 0.0  #: the numerical solve alone (the paper's "headless" time)
+    #: before the search: module imports and per-map set-up (distance field, primitive tables), ~0
+    #: when memoised (a warm process) — kept apart so the fields above measure the work
+    setup_s: float = 0.0
 
     def to_json(self) -> dict[str, float]:
-        return {"search_s": self.search_s, "optimize_s": self.optimize_s, "headless_s": self.headless_s}
+        return {"search_s": self.search_s, "optimize_s": self.optimize_s, "headless_s": self.headless_s,
+                "setup_s": self.setup_s}
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,7 @@ class Trajectory:
                 float(timing.get("search_s", 0.0)),
                 float(timing.get("optimize_s", 0.0)),
                 float(timing.get("headless_s", 0.0)),
+                float(timing.get("setup_s", 0.0)),
             ),
         )
 
