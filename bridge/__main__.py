@@ -2,6 +2,9 @@
 
 import sys
 
-from bridge.net.mirror import main
+from bridge.errors import start_up
+
+with start_up("bridge"):
+    from bridge.net.mirror import main
 
 sys.exit(main())

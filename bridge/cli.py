@@ -64,8 +64,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             continue
         try:
             module = _load(module_name)
-        except ImportError as exc:
-            # A broken or partial install must not take the whole CLI down with a traceback.
+        except (ImportError, StackError) as exc:
+            # A broken or partial install, or a bad set-up found at import (e.g. $CAWS_DBC), must not
+            # take the whole CLI down with a traceback.
             sub.add_parser(name, help=f"(unavailable: {exc})")
             if only is not None:
                 parser.error(f"command {name!r} is unavailable ({exc}); reinstall the package")
@@ -100,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = join_negative_values(list(sys.argv[1:] if argv is None else argv))
     commands = _commands()
     first = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(first if first in commands else None)
+    try:
+        parser = build_parser(first if first in commands else None)
+    except StackError as exc:  # a command's set-up failed while loading (e.g. a bad $CAWS_DBC)
+        print(f"caws: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     args = parser.parse_args(argv)
     # `caws -v vcu` and `caws vcu -v` mean the same
     args.verbose = getattr(args, "verbose", 0) + args.top_verbose

@@ -7,6 +7,10 @@ instead of a traceback. Errors carry the offending item as attributes so callers
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 
 class StackError(Exception):
     """Base of every error the C-AWS stack raises on purpose."""
@@ -54,3 +58,18 @@ class PlannerError(StackError):
 
 class SolverError(PlannerError):
     """A numerical solver failed (did not converge, or its result failed verification)."""
+
+
+@contextmanager
+def start_up(prog: str) -> Iterator[None]:
+    """Turn a :class:`StackError` raised while a process starts (imports included) into one line.
+
+    Module-level set-up (the DBC named by ``$CAWS_DBC``, say) runs at import, before any shell can
+    catch it; ``python -m <node>`` entry points import their node inside this, so a bad set-up ends
+    the process with ``<prog>: error: <what is wrong and how to fix it>`` and exit 2, not a traceback.
+    """
+    try:
+        yield
+    except StackError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None

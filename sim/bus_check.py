@@ -57,7 +57,10 @@ SPEED_TOL = 1e-7
 
 
 def _default_dbc() -> Path:
-    return Path(str(files("dbc").joinpath("caws.dbc")))
+    """The bus's DBC: ``$CAWS_DBC`` or the shipped one (the path only; the checker parses it itself)."""
+    from dbc import active_path
+
+    return active_path()
 
 
 def _preset(name: str) -> Path:

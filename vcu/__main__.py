@@ -2,9 +2,11 @@
 
 import sys
 
-from bridge.shell.node import node_main
-from vcu.command import HELP
-from vcu.node import add_arguments, run
+from bridge.errors import start_up
 
 if __name__ == "__main__":
+    with start_up("vcu"):
+        from bridge.shell.node import node_main
+        from vcu.command import HELP
+        from vcu.node import add_arguments, run
     sys.exit(node_main("vcu", HELP, add_arguments, run))

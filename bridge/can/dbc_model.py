@@ -50,14 +50,48 @@ __all__ = [
     "cycle_time_s",
     "shipped_model",
     "value_table",
+    "wheel_modules",
 ]
 
 #: Signal names the codec owns (opendbc convention: recognised by name).
 COUNTER = "COUNTER"
 CHECKSUM = "CHECKSUM"
 
-#: Wheel order of the whole stack (DESIGN §3): front left, front right, rear left, rear right.
-WHEELS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
+
+
+def wheel_modules(db: Database) -> tuple[str, ...]:
+    """The wheel modules on the bus, in DBC order: every ``WHEEL_CMD_<name>`` with its ``WHEEL_FB_<name>``.
+
+    The DBC, not the code, says how many wheels the bus carries (a 6-wheel robot's DBC adds
+    ``WHEEL_CMD_ML``/``WHEEL_FB_ML``...); the vehicle file must name the same wheels.
+
+    :raises DbcContractError: no wheel module, or a command without its feedback (or the reverse).
+    """
+    names = [m.name for m in db.messages]
+    cmd = [n.removeprefix("WHEEL_CMD_") for n in names if n.startswith("WHEEL_CMD_")]
+    fb = [n.removeprefix("WHEEL_FB_") for n in names if n.startswith("WHEEL_FB_")]
+    if not cmd:
+        raise DbcContractError("the DBC has no WHEEL_CMD_<wheel> message: it must describe the wheel modules")
+    unpaired = sorted(set(cmd) ^ set(fb))
+    if unpaired:
+        raise DbcContractError(
+            "every wheel module needs both WHEEL_CMD_<wheel> and WHEEL_FB_<wheel>; unpaired: " + ", ".join(unpaired)
+        )
+    return tuple(cmd)
+
+
+def _active_wheels() -> tuple[str, ...]:
+    from dbc import load_database
+
+    try:
+        return wheel_modules(load_database())
+    except FileNotFoundError as exc:
+        raise DbcContractError(str(exc)) from None
+
+
+#: The wheel modules of the bus (the active DBC's, :func:`wheel_modules`); the shipped DBC's are
+#: FL, FR, RL, RR. Commands and feedback go by these names, whatever the order in the vehicle file.
+WHEELS: tuple[str, ...] = _active_wheels()
 #: Wheel name → name of its command message (VCU → wheel module).
 WHEEL_CMD: Mapping[str, str] = MappingProxyType({w: f"WHEEL_CMD_{w}" for w in WHEELS})
 #: Wheel name → name of its feedback message (wheel module → VCU).
