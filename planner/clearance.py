@@ -80,16 +80,20 @@ class ClearancePolicy:
 
     def successors(self, checker: FootprintChecker, x: np.ndarray, y: np.ndarray, th: np.ndarray,
                    g: np.ndarray, travel: np.ndarray, parent_clear: float, best_g: np.ndarray,
-                   keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                   keys: np.ndarray, clr: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Clearance terms of a successor batch: (g with the penalty, clearance estimates, keep mask
         or None for all).
 
         The floor drops successors at once (it holds at the sweep samples, the end included); the
         penalty is the trapezoid rule over the edge between the parent's and the successor's
         clearance, and a successor it makes no cheaper than its cell's ``best_g[keys]`` is dropped.
-        Only called with ``cap > 0``.
+        Only called with ``cap > 0``. ``clr``: the successors' capped clearance estimates when the
+        caller has them already (the search computes them from per-primitive offsets,
+        :meth:`planner.collision.FootprintChecker.clearance_offsets`).
         """
-        clr = checker.clearance(np.column_stack([x, y, th]), self.cap)
+        if clr is None:
+            clr = checker.clearance(np.column_stack([x, y, th]), self.cap)
         keep = None
         if self.minimum > 0.0:
             keep = clr >= self.minimum

@@ -40,6 +40,18 @@ from bridge.model.se2 import compose, se2_exp
 
 
 @dataclass(frozen=True, eq=False)
+class BodyOffsets:
+    """The checker's points in the frames of P relative poses (:meth:`FootprintChecker.body_offsets`)."""
+
+    centre_x: np.ndarray  #: (P,) m
+    centre_y: np.ndarray  #: (P,)
+    coarse_x: np.ndarray  #: (P, C)
+    coarse_y: np.ndarray  #: (P, C)
+    outline_x: np.ndarray  #: (P, B)
+    outline_y: np.ndarray  #: (P, B)
+
+
+@dataclass(frozen=True, eq=False)
 class FootprintChecker:
     """Collision checks of one footprint polygon against one distance field."""
 
@@ -282,6 +294,50 @@ class FootprintChecker:
         est = self.field.clearance(wx, wy).min(axis=1)
         out[todo] = np.minimum(np.maximum(out[todo], est), cap)
         return out, todo
+
+    def body_offsets(self, rel: np.ndarray) -> BodyOffsets:
+        """The footprint's check points (centre, coarse tiles, outline) expressed in the frame of a
+        pose from which the relative poses ``rel`` (P, 3) are reached: a search expansion then places
+        every successor's points with one scalar rotation of its parent (:meth:`clearance_offsets`)."""
+        r = np.atleast_2d(np.asarray(rel, dtype=float))
+        c, s = np.cos(r[:, 2])[:, None], np.sin(r[:, 2])[:, None]
+
+        def place(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            px, py = pts[None, :, 0], pts[None, :, 1]
+            return (np.ascontiguousarray(r[:, 0, None] + c * px - s * py),
+                    np.ascontiguousarray(r[:, 1, None] + s * px + c * py))
+
+        cx, cy = place(self.centre[None, :])
+        kx, ky = place(self.coarse_points)
+        ox, oy = place(self.outline)
+        return BodyOffsets(cx[:, 0].copy(), cy[:, 0].copy(), kx, ky, ox, oy)
+
+    def clearance_offsets(self, pose: np.ndarray, offsets: BodyOffsets, rows: np.ndarray,
+                          cap: float = math.inf) -> np.ndarray:
+        """:meth:`clearance` of the poses ``pose ∘ rel[rows]`` (``offsets = body_offsets(rel)``): the
+        same three tiers, with the check points placed by one scalar rotation of ``pose``."""
+        px, py, th = float(pose[0]), float(pose[1]), float(pose[2])
+        c, s = math.cos(th), math.sin(th)
+        bx, by = offsets.centre_x[rows], offsets.centre_y[rows]
+        val, off = self.field.lookup(px + c * bx - s * by, py + s * bx + c * by)
+        lb = val - off - self.r_circ
+        out = np.minimum(lb, cap)
+        todo = np.flatnonzero(lb < cap)
+        if todo.size == 0:
+            return out
+        sub = rows[todo]
+        qx, qy = offsets.coarse_x[sub], offsets.coarse_y[sub]
+        lb2 = (self.field.clearance(px + c * qx - s * qy, py + s * qx + c * qy) - self.coarse_radii).min(axis=1)
+        lb = np.maximum(out[todo], lb2)
+        out[todo] = np.minimum(lb, cap)
+        keep = lb < cap
+        todo, sub = todo[keep], sub[keep]
+        if todo.size == 0:
+            return out
+        qx, qy = offsets.outline_x[sub], offsets.outline_y[sub]
+        est = self.field.clearance(px + c * qx - s * qy, py + s * qx + c * qy).min(axis=1)
+        out[todo] = np.minimum(np.maximum(out[todo], est), cap)
+        return out
 
     def clearance(self, poses: np.ndarray, cap: float = math.inf) -> np.ndarray:
         """(M,) m, estimated distance from the footprint at each world pose (M, 3) to the nearest

@@ -159,6 +159,42 @@ class EdgeModel:
         )
 
 
+class MemoStepper:
+    """:meth:`EdgeModel.step` of one fixed manoeuvre set (the search's primitive table), memoised by
+    the wheel state it starts from.
+
+    Why: a node's wheel state is what the manoeuvre into it left behind, and most manoeuvres run at
+    their speed limits, so the same few hundred states (steering angles, D_w flags, rates) recur
+    across thousands of expansions (about 80 % of the steps on the car-park benchmark). The step is
+    a pure function of the state, so a hit returns exactly the batch a fresh step would compute.
+    The memo is bounded (oldest entries evicted first); the returned batches are shared, read-only.
+    """
+
+    def __init__(self, model: EdgeModel, moves: ManoeuvreSet, capacity: int = 2048) -> None:
+        self.model = model
+        self.moves = moves
+        self.capacity = int(capacity)
+        self._memo: dict[tuple[bytes, bytes, bytes, bool], EdgeBatch] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def step(self, state: WheelState) -> EdgeBatch:
+        """``model.step(state, moves)``, from the memo when this state was seen before."""
+        key = (state.steer.tobytes(), state.dflag.tobytes(), state.rate.tobytes(), state.moving)
+        eb = self._memo.get(key)
+        if eb is not None:
+            self.hits += 1
+            return eb
+        self.misses += 1
+        eb = self.model.step(state, self.moves)
+        for arr in (eb.feasible, eb.cost, eb.dt, eb.wait, eb.stop, eb.steer, eb.dflag, eb.rate):
+            arr.setflags(write=False)
+        if len(self._memo) >= self.capacity:
+            del self._memo[next(iter(self._memo))]
+        self._memo[key] = eb
+        return eb
+
+
 @dataclass(frozen=True)
 class Edge:
     """One timed edge of a path (what :func:`planner.assembly.assemble` turns into knots)."""

@@ -97,7 +97,7 @@ from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
 from planner.assembly import assemble, at_rest
 from planner.clearance import ClearancePolicy
-from planner.collision import FootprintChecker
+from planner.collision import BodyOffsets, FootprintChecker
 from planner.errors import (
     GoalOccupied,
     InvalidPose,
@@ -109,7 +109,7 @@ from planner.errors import (
     StartOccupied,
     format_pose,
 )
-from planner.expansion import Edge, EdgeBatch, EdgeModel, WheelState, successor_poses
+from planner.expansion import Edge, EdgeBatch, EdgeModel, MemoStepper, WheelState, successor_poses
 from planner.goal_connect import GoalConnector, Heuristic, ShotRules
 from planner.heuristics import ObstacleHeuristic, PaperHeuristic, make_heuristic
 from planner.lattice import Lattice
@@ -247,10 +247,12 @@ class _Context:
     table: PrimitiveTable
     checker: FootprintChecker
     model: EdgeModel
+    stepper: MemoStepper  #: the model's steps of the whole table, memoised by wheel state
     sweep_radius: np.ndarray  #: (P,) m
     sweep_rel: np.ndarray  #: (P, S, 3) relative sample poses (padded by repeating the end)
     sweep_count: np.ndarray  #: (P,)
     sweep_margin: np.ndarray  #: (P,) m
+    offsets: BodyOffsets  #: the checker's points in the frame of each primitive's start
     travel: np.ndarray  #: (P,) m, the longest path of any footprint point (the clearance penalty's length)
     rho: float  #: m, Dubins radius
 
@@ -273,14 +275,17 @@ def _context(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams) -> _Con
     for i, (r, _) in enumerate(samples):
         rel[i, : len(r)] = r
         rel[i, len(r):] = r[-1]
+    model = EdgeModel(vehicle)
     ctx = _Context(
         table=table,
         checker=checker,
-        model=EdgeModel(vehicle),
+        model=model,
+        stepper=MemoStepper(model, table.moves),
         sweep_radius=checker.sweep_radius(table.zeta),
         sweep_rel=rel,
         sweep_count=np.array([len(s[0]) for s in samples]),
         sweep_margin=np.array([s[1] for s in samples]),
+        offsets=checker.body_offsets(table.end),
         travel=checker.travel(table.zeta),
         rho=min_turn_radius(vehicle) * params.dubins_radius_factor,
     )
@@ -396,7 +401,7 @@ class _Run:
         sx, sy, sth = successor_poses(n.pose[i], self.ends)
         keys, cell, inside = self.lattice.keys(sx, sy, sth)
         # 2. What it costs from this node's wheel state; keep those that improve an open cell.
-        eb = self.model.step(self.state_of(i), self.table.moves)
+        eb = self.ctx.stepper.step(self.state_of(i))
         g_new = n.g[i] + eb.cost
         sel = np.flatnonzero(inside & (g_new < best_g[keys]) & ~self.closed[keys])
         if sel.size == 0:
@@ -405,8 +410,10 @@ class _Run:
         # 3. Clearance: the floor and the penalty (module docstring, "Clearance").
         clearance_aware = policy.cap > 0.0
         if clearance_aware:
+            clr = self.checker.clearance_offsets(n.pose[i], self.ctx.offsets, sel, policy.cap)
             g_sel, c_sel, keep = policy.successors(self.checker, sx[sel], sy[sel], sth[sel], g_sel,
-                                                   self.ctx.travel[sel], float(n.clear[i]), best_g, keys[sel])
+                                                   self.ctx.travel[sel], float(n.clear[i]), best_g, keys[sel],
+                                                   clr)
             if keep is not None and not keep.all():
                 sel, g_sel, c_sel = sel[keep], g_sel[keep], c_sel[keep]
                 if sel.size == 0:
