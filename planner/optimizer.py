@@ -36,6 +36,7 @@ import numpy as np
 from bridge.errors import PlannerError, SolverError
 from bridge.model.kinematics import wheel_states, wheel_velocity
 from bridge.model.maps import ClearanceField
+from bridge.model.methods import DEFAULT_METHOD
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
 from planner import ocp as _ocp
@@ -46,7 +47,7 @@ from planner.problem import OptimizerParams, Problem, StartState
 from planner.verify import VerifyReport, verify
 
 __all__ = [
-    "OptimizeResult", "OptimizerParams", "StartState", "method_of", "optimize", "optimize_detailed", "warmup",
+    "OptimizeResult", "OptimizerParams", "StartState", "optimize", "optimize_detailed", "warmup",
 ]
 
 log = logging.getLogger(__name__)
@@ -67,15 +68,6 @@ class OptimizeResult:
     horizon: int  #: intervals of the reference path
     built_horizon: int  #: intervals of the NLP (the bucket)
     grid_horizon: int  #: intervals of the knot grid (long steps split; the output has this + 1 knots)
-
-
-def method_of(vehicle: Vehicle) -> str:
-    """The paper's method label for a vehicle: "s-aws", "omni" (no limits) or "c-aws"."""
-    if vehicle.symmetric:
-        return "s-aws"
-    if all(w.unlimited for w in vehicle.wheels):
-        return "omni"
-    return "c-aws"
 
 
 def warmup(
@@ -108,10 +100,12 @@ def optimize(
     goal: Sequence[float] | None = None,
     distance_field: ClearanceField | None = None,
     params: OptimizerParams | None = None,
-    method: str | None = None,
+    method: str = DEFAULT_METHOD,
     should_cancel: Callable[[], bool] | None = None,
 ) -> Trajectory:
-    """Optimize a search path into a verified trajectory. See :func:`optimize_detailed`."""
+    """Optimize a search path into a verified trajectory. See :func:`optimize_detailed` (whose
+    ``method`` is required; here it defaults to the registry's default method for callers that
+    plan with it)."""
     return optimize_detailed(
         reference, vehicle, start_state=start_state, goal=goal, distance_field=distance_field,
         params=params, method=method, should_cancel=should_cancel,
@@ -126,7 +120,7 @@ def optimize_detailed(
     goal: Sequence[float] | None = None,
     distance_field: ClearanceField | None = None,
     params: OptimizerParams | None = None,
-    method: str | None = None,
+    method: str,
     should_cancel: Callable[[], bool] | None = None,
 ) -> OptimizeResult:
     """Optimize ``reference`` for ``vehicle`` and verify the result.
@@ -141,7 +135,8 @@ def optimize_detailed(
     :param distance_field: a :class:`~bridge.model.maps.ClearanceField` ((M, 2) world points to
         (M,) metres of clearance, a lower bound, ≤ 0 inside obstacles). None: no obstacle constraints.
     :param params: tunables.
-    :param method: label written to the trajectory; None derives it from the vehicle.
+    :param method: the method label written to the trajectory (:mod:`bridge.model.methods`); the
+        caller knows it (a vehicle alone does not say which method planned for it).
     :param should_cancel: polled before every solver attempt (a solver call itself runs to its
         own limits): True raises :class:`~planner.errors.PlannerCancelled`, so a service whose
         deadline passed gets its worker back after at most one more solve.
@@ -173,7 +168,7 @@ def optimize_detailed(
                 goal=goal_pose, expansions=0, elapsed_s=time.perf_counter() - t_call,
             )
         status, ok_solver, sol_x = _solve_once(run, attempt, (sopts, scale, pb, bx), model, vehicle, prm)
-        traj = extract(pb, sol_x, run.ocp, vehicle, method or method_of(vehicle))
+        traj = extract(pb, sol_x, run.ocp, vehicle, method)
         report = verify(
             traj, vehicle, start=start, goal=tuple(goal_pose), distance_field=distance_field, params=prm.verify
         )

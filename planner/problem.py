@@ -379,6 +379,27 @@ def _body_twist(x: np.ndarray) -> tuple[float, float, float]:
     return c * x[3] + s * x[4], -s * x[3] + c * x[4], float(x[5])
 
 
+def _turn_from_start(tw: np.ndarray, start: tuple[float, float, float], dt: np.ndarray, rate: float) -> np.ndarray:
+    """Knot twists whose body-frame travel direction leaves the moving start's at most ``rate``
+    rad/s (speeds kept): the wheels cannot re-steer faster, and a guess that jumps to the path's
+    direction in one interval (a start moving along x on a diagonal path) violates the steering
+    rows by ~1 there — fatrop then spent ~140 of its 161 toy iterations in tiny steps."""
+    a0 = math.atan2(start[1], start[0])
+    t = np.concatenate([[0.0], np.cumsum(dt)])
+    out = tw.copy()
+    for k in range(1, tw.shape[0]):
+        speed = math.hypot(tw[k, 0], tw[k, 1])
+        if speed <= 1e-9:
+            continue
+        d = math.remainder(math.atan2(tw[k, 1], tw[k, 0]) - a0, 2.0 * math.pi)
+        cap = rate * t[k]
+        if abs(d) <= cap:
+            break  # the path's own direction is reachable from here on
+        a = a0 + math.copysign(cap, d)
+        out[k, 0], out[k, 1] = speed * math.cos(a), speed * math.sin(a)
+    return out
+
+
 def retime(
     vehicle: Vehicle,
     pose: np.ndarray,
@@ -424,6 +445,8 @@ def retime(
     sw = np.array([np.max(np.hypot(*wheel_velocity(t[0], t[1], t[2], px, py))) for t in tw])
     f = np.where(sw > 1e-9, sig / np.maximum(sw, 1e-9), 0.0)
     tw = tw * f[:, None]
+    if v0 > 0.0:
+        tw = _turn_from_start(tw, _body_twist(start_x), dtg, 0.5 * vehicle.max_steer_rate)
     vel = np.zeros((H + 1, 3))
     vel[:, 0], vel[:, 1] = _rot(pose[:, 2], tw[:, 0], tw[:, 1])
     vel[:, 2] = tw[:, 2]

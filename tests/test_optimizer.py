@@ -91,7 +91,7 @@ def solved(carrier, opt):
     out = {}
     for name, segs in SHAPES.items():
         ref = search_like(carrier, segs)
-        out[name] = (ref, opt.optimize_detailed(ref, carrier))
+        out[name] = (ref, opt.optimize_detailed(ref, carrier, method="c-aws"))
     return out
 
 
@@ -144,7 +144,7 @@ def test_phase_keyframes_are_at_rest_and_resteer_takes_time(solved, carrier):
 def test_start_while_moving(carrier, opt):
     ref = search_like(carrier, [(1.5, 0.0, 0.0, 4.0), (1.5, 0.0, 0.3, 3.0)])
     start = opt.StartState(0.0, 0.0, 0.0, vx=1.5)
-    res = opt.optimize_detailed(ref, carrier, start_state=start)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws", start_state=start)
     traj = res.trajectory
     assert_feasible(traj, carrier, res.report)
     np.testing.assert_allclose(traj.twist[0], [1.5, 0.0, 0.0], atol=1e-12)
@@ -159,7 +159,7 @@ def test_start_exactly_at_the_wheel_speed_limit_with_yaw(carrier, opt):
     ws = wheel_states(carrier, vx, 0.0, wz)
     assert abs(np.max(np.abs(ws.speed)) - carrier.max_wheel_speed) < 1e-12
     ref = search_like(carrier, [(2.5, 0.0, 0.0, 4.0)])
-    res = opt.optimize_detailed(ref, carrier, start_state=start)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws", start_state=start)
     assert_feasible(res.trajectory, carrier, res.report)
 
 
@@ -168,8 +168,8 @@ def test_start_in_world_frame_and_body_frame_agree(carrier, opt):
     body = opt.StartState(1.0, 2.0, 0.7, vx=0.5, vy=0.5)
     c, s = math.cos(0.7), math.sin(0.7)
     world = opt.StartState(1.0, 2.0, 0.7, vx=c * 0.5 - s * 0.5, vy=s * 0.5 + c * 0.5, frame="world")
-    a = opt.optimize(ref, carrier, start_state=body)
-    b = opt.optimize(ref, carrier, start_state=world)
+    a = opt.optimize(ref, carrier, method="c-aws", start_state=body)
+    b = opt.optimize(ref, carrier, method="c-aws", start_state=world)
     np.testing.assert_allclose(a.twist[0], [0.5, 0.5, 0.0], atol=1e-12)
     np.testing.assert_allclose(a.pose, b.pose, atol=1e-6)
 
@@ -185,9 +185,9 @@ def test_start_from_rest_is_finite(solved):
 def test_infeasible_start_is_rejected(carrier, opt):
     ref = search_like(carrier, [(2.0, 0.0, 0.0, 4.0)])
     with pytest.raises(PlannerError, match="start state"):
-        opt.optimize(ref, carrier, start_state=opt.StartState(0.0, 0.0, 0.0, vx=3.0))
+        opt.optimize(ref, carrier, method="c-aws", start_state=opt.StartState(0.0, 0.0, 0.0, vx=3.0))
     with pytest.raises(PlannerError, match="steering limits"):
-        opt.optimize(ref, carrier, start_state=opt.StartState(0.0, 0.0, 0.0, vx=0.1, vy=1.0))
+        opt.optimize(ref, carrier, method="c-aws", start_state=opt.StartState(0.0, 0.0, 0.0, vx=0.1, vy=1.0))
 
 
 def test_omni_violates_75_deg_where_caws_respects_it(carrier, opt):
@@ -197,13 +197,13 @@ def test_omni_violates_75_deg_where_caws_respects_it(carrier, opt):
     ang = math.radians(80.0)
     omni = load_vehicle("omni")
     ref = search_like(omni, [(1.5 * math.cos(ang), 1.5 * math.sin(ang), 0.0, 4.0)])
-    t_omni = opt.optimize(ref, omni)
+    t_omni = opt.optimize(ref, omni, method="omni")
     assert t_omni.method == "omni"
     rep = verify(t_omni, carrier)  # judged with the real ±75° wheels
     assert not rep["steer_angle"].ok
     assert rep["steer_angle"].value > math.radians(3.0)
     assert recheck(t_omni, carrier)["angle"] > math.radians(3.0)
-    res = opt.optimize_detailed(ref, carrier)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws")
     assert_feasible(res.trajectory, carrier, res.report)
     np.testing.assert_allclose(res.trajectory.pose[-1], ref.pose[-1], atol=1e-6)
 
@@ -214,7 +214,7 @@ def test_bicycle_converges_from_a_75_deg_guess(carrier, opt):
     bicycle = load_vehicle("bicycle")
     guess_vehicle = bicycle.with_steer_limits(math.radians(-75), math.radians(75), name="bicycle_75")
     ref = search_like(guess_vehicle, [(1.5, 0.0, 0.0, 2.0), (1.5, 0.4, 0.3, 5.0), (1.5, 0.0, 0.0, 2.0)])
-    res = opt.optimize_detailed(ref, bicycle)
+    res = opt.optimize_detailed(ref, bicycle, method="c-aws")
     traj = res.trajectory
     assert_feasible(traj, bicycle, res.report)
     rear = [i for i, w in enumerate(bicycle.wheels) if w.name in ("RL", "RR")]
@@ -230,7 +230,7 @@ def test_bicycle_converges_from_a_75_deg_guess(carrier, opt):
 def test_s_aws_has_no_lateral_velocity(opt):
     saws = load_vehicle("s_aws")
     ref = search_like(saws, [(1.5, 0.0, 0.0, 2.0), (1.5, 0.0, 0.3, 4.0)])
-    res = opt.optimize_detailed(ref, saws)
+    res = opt.optimize_detailed(ref, saws, method="s-aws")
     assert res.trajectory.method == "s-aws"
     assert_feasible(res.trajectory, saws, res.report)
     traj = res.trajectory
@@ -247,14 +247,14 @@ def test_collision_free_next_to_obstacles(carrier, opt):
     """A straight drive between two boxes 0.5 m from the footprint, and an arc past a corner."""
     field = edt_field([(4.0, 6.0, 1.6, 4.0), (10.0, 12.0, -4.0, -1.6)])
     ref = search_like(carrier, [(2.0, 0.0, 0.0, 8.0)])
-    res = opt.optimize_detailed(ref, carrier, distance_field=field)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws", distance_field=field)
     assert_feasible(res.trajectory, carrier, res.report)
     assert res.report["clearance"].value >= 0.0
     # a 90° turn between a box inside the bend (0.71 m from the search's swept footprint: the
     # smoothed path would like to cut the corner) and one outside it (0.35 m away)
     ref2 = search_like(carrier, [(2.0, 0.0, 0.0, 3.0), (1.5, 0.0, 0.45, 3.5), (2.0, 0.0, 0.0, 2.0)])
     field2 = edt_field([(6.0, 7.5, 4.5, 8.0), (8.0, 11.0, -3.5, -1.4)])
-    res2 = opt.optimize_detailed(ref2, carrier, distance_field=field2)
+    res2 = opt.optimize_detailed(ref2, carrier, method="c-aws", distance_field=field2)
     assert_feasible(res2.trajectory, carrier, res2.report)
     assert res2.report["clearance"].value >= 0.0
 
@@ -270,8 +270,9 @@ def test_diagonal_sweep_past_a_corner_is_refined_not_refused(carrier, opt):
     field = edt_field([(3.0, 4.0, -1.25, -0.25)])
     ref = search_like(carrier, [(1.2, 1.2, 0.0, 4.0)], step=1.0)
     with pytest.raises(CorridorError):
-        opt.optimize(ref, carrier, distance_field=field, params=replace(opt.OptimizerParams(), corridor_refine=0))
-    res = opt.optimize_detailed(ref, carrier, distance_field=field)
+        opt.optimize(ref, carrier, method="c-aws", distance_field=field,
+                     params=replace(opt.OptimizerParams(), corridor_refine=0))
+    res = opt.optimize_detailed(ref, carrier, method="c-aws", distance_field=field)
     assert_feasible(res.trajectory, carrier, res.report)
     assert res.report["clearance"].value >= 0.0
     assert res.trajectory.n_knots > ref.n_knots  # the step was split
@@ -285,7 +286,7 @@ def test_a_single_step_between_two_stops_still_moves(carrier, opt, segments):
     """With one constant acceleration per interval, a lone interval from rest to rest cannot move:
     such a step is split in two (it was made a dwell, i.e. infeasible, before)."""
     ref = search_like(carrier, segments)
-    res = opt.optimize_detailed(ref, carrier)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws")
     assert_feasible(res.trajectory, carrier, res.report)
     assert np.allclose(res.trajectory.pose[-1], ref.pose[-1], atol=1e-6)
     assert np.allclose(res.trajectory.twist[-1], 0.0, atol=1e-9)
@@ -295,13 +296,13 @@ def test_reference_in_collision_is_rejected(carrier, opt):
     field = edt_field([(3.0, 5.0, -0.5, 0.5)])
     ref = search_like(carrier, [(2.0, 0.0, 0.0, 6.0)])
     with pytest.raises(PlannerError, match="collision"):
-        opt.optimize(ref, carrier, distance_field=field)
+        opt.optimize(ref, carrier, method="c-aws", distance_field=field)
 
 
 def test_nlp_is_built_once_per_shape_and_reused(carrier, opt):
     ref = search_like(carrier, [(2.0, 0.0, 0.3, 5.0)])
-    first = opt.optimize_detailed(ref, carrier)
-    again = opt.optimize_detailed(ref, carrier)
+    first = opt.optimize_detailed(ref, carrier, method="c-aws")
+    again = opt.optimize_detailed(ref, carrier, method="c-aws")
     assert again.build_s == 0.0
     np.testing.assert_allclose(first.trajectory.pose, again.trajectory.pose, atol=1e-9)
     assert again.trajectory.timing.headless_s <= again.total_s
@@ -312,8 +313,12 @@ def test_fatrop_and_ipopt_agree(carrier, opt):
 
     ref = search_like(carrier, [(1.8, 0.5, 0.2, 5.0)])
     base = opt.OptimizerParams()
-    a = opt.optimize_detailed(ref, carrier, params=replace(base, solver=replace(base.solver, solver="fatrop")))
-    b = opt.optimize_detailed(ref, carrier, params=replace(base, solver=replace(base.solver, solver="ipopt")))
+    a = opt.optimize_detailed(
+        ref, carrier, method="c-aws", params=replace(base, solver=replace(base.solver, solver="fatrop"))
+    )
+    b = opt.optimize_detailed(
+        ref, carrier, method="c-aws", params=replace(base, solver=replace(base.solver, solver="ipopt"))
+    )
     assert a.report.ok and b.report.ok
     assert abs(a.trajectory.duration - b.trajectory.duration) < 0.02 * b.trajectory.duration
     np.testing.assert_allclose(a.trajectory.pose, b.trajectory.pose, atol=0.05)
@@ -326,7 +331,7 @@ def test_solver_failure_raises(carrier, opt):
     prm = replace(base, solver=replace(base.solver, max_iter=2))
     ref = search_like(carrier, [(2.0, 0.0, 0.3, 5.0)])
     with pytest.raises(SolverError, match="attempt 1"):
-        opt.optimize(ref, carrier, params=prm)
+        opt.optimize(ref, carrier, method="c-aws", params=prm)
 
 
 def test_output_is_the_trajectory_contract(solved):
@@ -345,7 +350,7 @@ def test_direction_flip_on_a_moving_knot_becomes_a_stop(carrier, opt):
     there and re-steers."""
     ref = search_like(carrier, [(2.0, 0.0, 0.0, 3.0), (0.0, 0.0, 0.5, 2.0)])
     assert len(set(ref.phase)) == 1
-    res = opt.optimize_detailed(ref, carrier)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws")
     assert_feasible(res.trajectory, carrier, res.report)
     rest = np.flatnonzero(np.all(res.trajectory.twist == 0.0, axis=1))
     assert rest.size >= 3  # start, the stop before turning (a dwell: two knots), the goal
@@ -353,10 +358,10 @@ def test_direction_flip_on_a_moving_knot_becomes_a_stop(carrier, opt):
 
 def test_bucket_padding_stays_out_of_the_output(carrier, opt):
     ref = search_like(carrier, [(2.0, 0.0, 0.2, 4.0)])
-    res = opt.optimize_detailed(ref, carrier)
+    res = opt.optimize_detailed(ref, carrier, method="c-aws")
     assert res.built_horizon >= res.grid_horizon
     assert res.trajectory.n_knots == res.grid_horizon + 1
-    exact = opt.optimize_detailed(ref, carrier, params=opt.OptimizerParams(buckets=None))
+    exact = opt.optimize_detailed(ref, carrier, method="c-aws", params=opt.OptimizerParams(buckets=None))
     assert exact.built_horizon == exact.grid_horizon == res.grid_horizon
     np.testing.assert_allclose(exact.trajectory.pose[-1], res.trajectory.pose[-1], atol=1e-9)
     assert abs(exact.trajectory.duration - res.trajectory.duration) < 0.05 * exact.trajectory.duration
@@ -381,9 +386,9 @@ def test_omni_plans_as_a_mass_point_without_steering_rate(carrier, opt):
 
     omni = load_vehicle("omni")
     ref = search_like(omni, [(1.5, 0.0, 0.0, 2.0), (0.0, 0.0, 0.0, 0.2), (0.0, 1.5, 0.0, 2.0)])
-    res = opt.optimize_detailed(ref, omni, params=optimizer_params("omni"))
+    res = opt.optimize_detailed(ref, omni, method="omni", params=optimizer_params("omni"))
     assert "steer_rate" not in res.report.checks
-    constrained = opt.optimize_detailed(ref, omni)
+    constrained = opt.optimize_detailed(ref, omni, method="omni")
     assert constrained.report["steer_rate"].ok
     assert not verify(res.trajectory, omni)["steer_rate"].ok  # judged with the rate limit after all
     # with the rate rows the plan either waits at the stop for the 90° re-steer (1.5 s at 60°/s,
