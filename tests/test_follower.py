@@ -15,6 +15,7 @@ from bridge.model.vehicle import load_vehicle
 from planner.follower import FollowerCore, FollowerParams, PoseSample
 from planner.mpc import MpcParams, MpcSolution
 from sim.synthetic_paths import search_like
+from tests.helpers.trajectories import crab_arc_trajectory
 
 V = load_vehicle("baggage_carrier")
 #: The follower's parameters in these tests: IPOPT's wall-time limit far beyond any solve, so a real
@@ -22,24 +23,6 @@ V = load_vehicle("baggage_carrier")
 #: because the machine is loaded (a default-params test once failed that way on 2 busy cores). Late
 #: and failed solves are injected with :func:`patch_solve` instead.
 P = FollowerParams(mpc=MpcParams(max_wall_s=60.0))
-
-
-def crab_arc_trajectory(duration: float = 5.0, heading: float = 0.5, dt: float = 0.05) -> Trajectory:
-    """Trapezoidal speed profile (1 m/s², 1 m/s) along a crab direction with a slow yaw."""
-    ts = np.arange(0.0, duration + 1e-9, dt)
-    speed = np.clip(np.minimum(ts, duration - ts), 0.0, 1.0)
-    twist = np.column_stack([speed * math.cos(heading), speed * math.sin(heading), 0.1 * speed])
-    pose = np.zeros((len(ts), 3))
-    for i in range(1, len(ts)):
-        x, y, th = pose[i - 1]
-        a, b, w = twist[i - 1]
-        pose[i] = (x + (math.cos(th) * a - math.sin(th) * b) * dt, y + (math.sin(th) * a + math.cos(th) * b) * dt,
-                   th + w * dt)
-    ws = [wheel_states(V, *tw) for tw in twist]
-    return Trajectory(
-        ts, pose, twist, np.array([w.steer for w in ws]), np.array([w.speed for w in ws]),
-        np.array([w.direction for w in ws]), np.zeros(len(ts), dtype=int), V.wheel_names,
-    )
 
 
 def run_ideal(core: FollowerCore, traj: Trajectory, start: tuple[float, float, float], steps: int = 200,
