@@ -71,7 +71,8 @@ class ClearancePolicy:
 
     def shortfall(self, clr: np.ndarray | float) -> np.ndarray:
         """φ(c) = (1 − c/c_des)₊², elementwise."""
-        short = np.clip(1.0 - np.asarray(clr) * (1.0 / self.desired), 0.0, 1.0)
+        # (ufunc min/max: np.clip's Python wrapper costs more than the work on a successor batch)
+        short = np.minimum(np.maximum(1.0 - np.asarray(clr) * (1.0 / self.desired), 0.0), 1.0)
         return short * short
 
     def pose_clearance(self, checker: FootprintChecker, pose: np.ndarray) -> float:

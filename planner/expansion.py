@@ -240,7 +240,7 @@ def time_segments(model: EdgeModel, vehicle: Vehicle, state: WheelState, phase: 
     total = 0.0
     last = len(pieces) - 1
     for k, z in enumerate(pieces):
-        eb = model.step(state, moves.take(np.array([k])), end_at_rest=(k == last))
+        eb = model.step(state, moves.take(slice(k, k + 1)), end_at_rest=(k == last))  # (views, no copies)
         if not bool(eb.feasible[0]):
             return None
         if bool(eb.stop[0]):

@@ -34,7 +34,7 @@ from functools import lru_cache
 import numpy as np
 
 from bridge.model.kinematics import limit_product, wheel_velocity
-from bridge.model.se2 import compose, relative, se2_exp, se2_log, wrap_angle, wrap_scalar
+from bridge.model.se2 import SMALL_ANGLE, relative, se2_exp, se2_log, wrap_angle, wrap_scalar
 from bridge.model.vehicle import Vehicle
 
 #: Below this (rad) a yaw change is a pure translation; below ``_TINY_ICM`` (m) an ICM is the centre.
@@ -75,7 +75,7 @@ class WheelReps:
     ok: np.ndarray  #: (P, N, 2) bool, representation reachable within the limits
     feasible: np.ndarray  #: (P,) bool, every rolling wheel has a valid representation
 
-    def take(self, index: np.ndarray) -> WheelReps:
+    def take(self, index: np.ndarray | slice) -> WheelReps:
         return WheelReps(self.arc[index], self.angle[index], self.ok[index], self.feasible[index])
 
 
@@ -250,8 +250,9 @@ class ManoeuvreSet:
             disp_t=np.ascontiguousarray(disp.T),
         )
 
-    def take(self, rows: np.ndarray) -> ManoeuvreSet:
-        """The subset ``rows`` (for the goal connection, which times one edge at a time)."""
+    def take(self, rows: np.ndarray | slice) -> ManoeuvreSet:
+        """The subset ``rows`` (for the goal connection, which times one edge at a time; a slice
+        gives views instead of copies)."""
         return ManoeuvreSet(
             self.zeta[rows], self.reps.take(rows), self.t_min[rows], self.forced, self.rep1[rows],
             self.angle[rows], self.dflag[rows], self.still[rows], self.disp[rows], self.dt_rest[rows],
@@ -442,11 +443,20 @@ class Connection:
 def ends_at(start: np.ndarray, segments: tuple[np.ndarray, ...] | list[np.ndarray], goal: np.ndarray,
             tol: float = 1e-6) -> bool:
     """True when driving ``segments`` from ``start`` ends on ``goal`` (position and heading, to ``tol``)."""
-    pose = np.asarray(start, dtype=float)
+    # Scalar arithmetic (the formulas of se2_exp and compose): called for every candidate shot.
+    x, y, th = (float(v) for v in start)
     for z in segments:
-        pose = compose(pose, se2_exp(z))
-    err = relative(pose, goal)
-    return bool(math.hypot(err[0], err[1]) <= tol and abs(err[2]) <= tol)
+        zx, zy, dth = float(z[0]), float(z[1]), float(z[2])
+        if abs(dth) < SMALL_ANGLE:
+            sc, cc = 1.0 - dth * dth / 6.0, dth / 2.0
+        else:
+            half = math.sin(0.5 * dth)
+            sc, cc = math.sin(dth) / dth, 2.0 * half * half / dth
+        dx, dy = sc * zx - cc * zy, cc * zx + sc * zy
+        c, s = math.cos(th), math.sin(th)
+        x, y, th = x + c * dx - s * dy, y + s * dx + c * dy, th + dth
+    gx, gy, gth = (float(v) for v in goal)
+    return bool(math.hypot(gx - x, gy - y) <= tol and abs(wrap_scalar(gth - th)) <= tol)
 
 
 def _nonzero(segments: list[np.ndarray]) -> list[np.ndarray]:

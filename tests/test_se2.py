@@ -41,6 +41,22 @@ def test_exp_closed_form() -> None:
     np.testing.assert_allclose(c, [0.0, 5e-13, 2.0 / math.pi], atol=1e-15)
 
 
+def test_arc_coefficient_keeps_full_precision_at_small_angles() -> None:
+    # (1 − cos θ)/θ against its series θ/2 − θ³/24 + θ⁵/720 (exact to float64 for |θ| < 1e-3): the
+    # naive form returns 0 below ~1.5e-8 rad and loses about half its digits near 1e-6.
+    th = np.array([-3e-6, -1e-6, -2e-8, 1.0000001e-9, 5e-9, 1e-8, 3e-8, 1e-7, 9.99e-7, 1e-6, 1e-4, 1e-3])
+    series = th / 2.0 - th**3 / 24.0 + th**5 / 720.0
+    _, c = arc_coefficients(th)
+    np.testing.assert_allclose(c, series, rtol=1e-14, atol=0.0)
+    naive = (1.0 - np.cos(th)) / th  # what the formula was: it fails the same bound by far
+    assert np.max(np.abs(naive / series - 1.0)) > 1e-3
+    # Larger angles: the identity 2·sin²(θ/2) = 1 − cos θ, no cancellation there.
+    big = np.array([0.1, 1.0, -2.5, math.pi, 3.0])
+    np.testing.assert_allclose(arc_coefficients(big)[1], (1.0 - np.cos(big)) / big, rtol=1e-13)
+    # And the exponential built on it: a 1e-8 rad arc of 1 m bends the end sideways by θ/2 · 1 m.
+    np.testing.assert_allclose(se2_exp(np.array([1.0, 0.0, 1e-8]))[1], 5e-9, rtol=1e-12)
+
+
 def test_log_inverts_exp() -> None:
     rng = np.random.default_rng(2)
     zeta = np.column_stack([rng.uniform(-3, 3, 200), rng.uniform(-3, 3, 200), rng.uniform(-3, 3, 200)])

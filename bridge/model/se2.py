@@ -57,11 +57,17 @@ def exp_terms(zx: T, zy: T, s: Any, c: Any) -> tuple[T, T]:
 
 
 def arc_coefficients(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(sin θ/θ, (1 − cos θ)/θ)`` elementwise, with their Taylor expansions below :data:`SMALL_ANGLE`."""
+    """``(sin θ/θ, (1 − cos θ)/θ)`` elementwise, with their Taylor expansions below :data:`SMALL_ANGLE`.
+
+    The second is evaluated as ``2·sin²(θ/2)/θ`` (the same function): ``1 − cos θ`` cancels
+    catastrophically for small θ (it is exactly 0 in float64 below about 1.5e-8 rad, and loses
+    half its digits near 1e-6), the half-angle form keeps full relative precision.
+    """
     small = np.abs(th) < SMALL_ANGLE
     safe = np.where(small, 1.0, th)
     s = np.where(small, 1.0 - th * th / 6.0, np.sin(safe) / safe)
-    c = np.where(small, th / 2.0, (1.0 - np.cos(safe)) / safe)
+    half = np.sin(0.5 * safe)
+    c = np.where(small, th / 2.0, 2.0 * half * half / safe)
     return s, c
 
 
@@ -100,9 +106,10 @@ def compose(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
     p = np.asarray(pose, dtype=float)
     q = np.asarray(rel, dtype=float)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0], out[..., 1] = compose_terms(p[..., 0], p[..., 1], c, s, q[..., 0], q[..., 1])
-    out[..., 2] = p[..., 2] + q[..., 2]
+    x, y = compose_terms(p[..., 0], p[..., 1], c, s, q[..., 0], q[..., 1])
+    th = p[..., 2] + q[..., 2]
+    out = np.empty((*np.shape(th), 3))  # (the terms broadcast already: no np.broadcast_shapes call)
+    out[..., 0], out[..., 1], out[..., 2] = x, y, th
     return out
 
 
