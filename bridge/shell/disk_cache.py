@@ -42,12 +42,12 @@ SUFFIX = ".npz"
 Arrays = dict[str, np.ndarray]
 
 
-def cache_dir() -> Path:
-    """``$CAWS_CACHE_DIR/maps`` (or ``$XDG_CACHE_HOME/caws-stack/maps``, or ``~/.cache/caws-stack/maps``)."""
+def cache_dir(sub: str = "maps") -> Path:
+    """``$CAWS_CACHE_DIR/<sub>`` (or ``$XDG_CACHE_HOME/caws-stack/<sub>``, or ``~/.cache/caws-stack/<sub>``)."""
     root = os.environ.get("CAWS_CACHE_DIR") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache"), "caws-stack"
     )
-    return Path(root) / "maps"
+    return Path(root) / sub
 
 
 def enabled() -> bool:
@@ -78,8 +78,47 @@ def source_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _path(kind: str, key: str, root: Path | None = None) -> Path:
-    return (root or cache_dir()) / f"{kind}-{key[:32]}{SUFFIX}"
+def entry_path(kind: str, key: str, root: Path | None = None, suffix: str = SUFFIX) -> Path:
+    """Where the entry of ``key`` lives (128 bits of the key in the name)."""
+    return (root or cache_dir()) / f"{kind}-{key[:32]}{suffix}"
+
+
+def write_atomic(path: Path, write: Callable[[str], object], *, max_entries: int = MAX_ENTRIES,
+                 max_bytes: int = MAX_BYTES) -> bool:
+    """``write(tmp_name)`` into a temporary file beside ``path``, renamed into place (readers never
+    see half a file), then the directory pruned to its bounds. False when it could not be written."""
+    if not enabled():
+        return False
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        write(tmp)
+        os.replace(tmp, path)
+        tmp = None
+    except Exception as exc:  # a writer's own failure (disk full, a library's error) costs the entry only
+        log.debug("disk cache: cannot write %s: %s", path, exc)
+        return False
+    finally:
+        if tmp is not None:
+            _remove(Path(tmp))
+    prune(path.parent, max_entries, max_bytes, keep=path, suffix=path.suffix)
+    return True
+
+
+def touch(path: Path) -> None:
+    """Mark an entry as just used (the pruning order)."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
+def discard(path: Path, reason: str) -> None:
+    """Log and remove an entry that could not be used, so the next process recomputes it."""
+    log.warning("disk cache: ignoring %s (%s); recomputing", path, reason)
+    _remove(path)
 
 
 def load(kind: str, key: str, check: Callable[[Arrays], bool] | None = None, *,
@@ -88,24 +127,19 @@ def load(kind: str, key: str, check: Callable[[Arrays], bool] | None = None, *,
     logged once and removed, so the caller recomputes and stores a good copy)."""
     if not enabled():
         return None
-    path = _path(kind, key, root)
+    path = entry_path(kind, key, root)
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
     except (FileNotFoundError, NotADirectoryError):
         return None
     except Exception as exc:  # a corrupt or foreign file: any failure of the reader means "recompute"
-        log.warning("disk cache: ignoring unreadable %s (%s: %s); recomputing", path, type(exc).__name__, exc)
-        _remove(path)
+        discard(path, f"unreadable: {type(exc).__name__}: {exc}")
         return None
     if check is not None and not _passes(check, arrays):
-        log.warning("disk cache: ignoring %s (its contents fail the check); recomputing", path)
-        _remove(path)
+        discard(path, "its contents fail the check")
         return None
-    try:
-        os.utime(path)  # a hit makes the entry the most recently used
-    except OSError:
-        pass
+    touch(path)  # a hit makes the entry the most recently used
     return arrays
 
 
@@ -123,26 +157,14 @@ def store(kind: str, key: str, arrays: Mapping[str, np.ndarray], *, root: Path |
     Returns False (logged at debug level) when the directory is not writable: a read-only home
     costs recomputation, nothing else.
     """
-    if not enabled():
-        return False
-    path = _path(kind, key, root)
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as fh:
-            savez: Any = np.savez  # (its stubs type **kwds as its allow_pickle flag)
+    path = entry_path(kind, key, root)
+
+    def write(tmp: str) -> None:
+        savez: Any = np.savez  # (its stubs type **kwds as its allow_pickle flag)
+        with open(tmp, "wb") as fh:
             savez(fh, **dict(arrays))
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as exc:
-        log.debug("disk cache: cannot write %s: %s", path, exc)
-        return False
-    finally:
-        if tmp is not None:
-            _remove(Path(tmp))
-    prune(path.parent, max_entries, max_bytes, keep=path)
-    return True
+
+    return write_atomic(path, write, max_entries=max_entries, max_bytes=max_bytes)
 
 
 def cached(kind: str, parts: tuple[Any, ...], build: Callable[[], Mapping[str, np.ndarray]],
@@ -158,13 +180,15 @@ def cached(kind: str, parts: tuple[Any, ...], build: Callable[[], Mapping[str, n
     return built, False
 
 
-def prune(root: Path, max_entries: int = MAX_ENTRIES, max_bytes: int = MAX_BYTES, keep: Path | None = None) -> int:
-    """Remove the least recently used entries until ``root`` holds at most ``max_entries`` files and
-    ``max_bytes`` bytes (``keep``, the entry just written, stays). Returns how many were removed."""
+def prune(root: Path, max_entries: int = MAX_ENTRIES, max_bytes: int = MAX_BYTES, keep: Path | None = None,
+          suffix: str = SUFFIX) -> int:
+    """Remove the least recently used ``suffix`` entries until ``root`` holds at most ``max_entries``
+    of them and ``max_bytes`` bytes (``keep``, the entry just written, stays). Returns how many were
+    removed."""
     entries = []
     try:
         for p in root.iterdir():
-            if p.suffix == SUFFIX:
+            if p.suffix == suffix:
                 try:
                     st = p.stat()
                 except OSError:
