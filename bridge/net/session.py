@@ -12,6 +12,13 @@ multi-host deployments; TLS and access control are the user's choice then. (A ke
 zenoh's default value cannot be told from an unset one; without the opt-out it keeps the
 hardened value, the safe direction.)
 
+Across hosts (README "Across hosts"): the launcher's router can also listen on and connect to
+other hosts' routers (:class:`RouterOptions`, ``caws launch --listen/--connect``). With a
+certificate directory (``caws certs``, ``--tls DIR``) every link is mutual TLS: the router uses its
+host certificate, every local process its *role* certificate (``CAWS_TLS_DIR`` + ``CAWS_TLS_ROLE``,
+set by the launcher) on ``tls/127.0.0.1:<port>``, and the router enforces the role rules of
+:mod:`bridge.net.acl`. Nothing changes without those options: loopback TCP, scouting off.
+
 Zenoh sessions are not fork-safe: open them only in processes started with ``subprocess`` or the
 ``spawn`` start method, and always close them (``with open_session() as s:``).
 """
@@ -23,6 +30,9 @@ import logging
 import os
 import re
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -38,6 +48,10 @@ PORT_ENV = "CAWS_ZENOH_PORT"
 CONFIG_ENV = "ZENOH_CONFIG"
 #: Set to 1 to let a ZENOH_CONFIG file listen beyond loopback or turn multicast scouting on.
 OPEN_ENV = "CAWS_ZENOH_OPEN"
+#: Certificate directory made by ``caws certs``: when set, a process authenticates with mutual TLS.
+TLS_DIR_ENV = "CAWS_TLS_DIR"
+#: The role certificate (``$CAWS_TLS_DIR/roles/<role>.crt``) this process presents.
+TLS_ROLE_ENV = "CAWS_TLS_ROLE"
 LOOPBACK = "127.0.0.1"
 _LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -57,9 +71,97 @@ def resolve_port(port: int | None = None) -> int:
     return value
 
 
-def endpoint(port: int | None = None) -> str:
-    """The router endpoint ``tcp/127.0.0.1:<port>``."""
-    return f"tcp/{LOOPBACK}:{resolve_port(port)}"
+def endpoint(port: int | None = None, *, tls: bool | None = None) -> str:
+    """The router endpoint ``tcp/127.0.0.1:<port>`` (``tls/...`` when TLS is on, see :func:`identity_from_env`)."""
+    if tls is None:
+        tls = bool(os.environ.get(TLS_DIR_ENV))
+    return f"{'tls' if tls else 'tcp'}/{LOOPBACK}:{resolve_port(port)}"
+
+
+@dataclass(frozen=True)
+class Identity:
+    """A TLS identity: the CA that signs every peer, and this end's certificate and key."""
+
+    ca: str
+    cert: str
+    key: str
+
+    @classmethod
+    def from_dir(cls, pki: str | Path, kind: str, name: str) -> Identity:
+        """``kind`` is ``roles`` or ``hosts``; ``name`` the role or host.
+
+        :raises ConfigError: a file is missing (one line naming it and how to make it).
+        """
+        base = Path(pki)
+        ident = cls(str(base / "ca.crt"), str(base / kind / f"{name}.crt"), str(base / kind / f"{name}.key"))
+        for f in (ident.ca, ident.cert, ident.key):
+            if not Path(f).is_file():
+                what = "role" if kind == "roles" else "host"
+                raise ConfigError(f"TLS: {f} not found; make it with `caws certs {pki} ...` (is {name!r} a known "
+                                  f"{what}?)")
+        return ident
+
+
+def identity_from_env() -> Identity | None:
+    """This process's role identity from ``CAWS_TLS_DIR`` / ``CAWS_TLS_ROLE`` (None: plain TCP).
+
+    :raises ConfigError: the directory is set but the role is not, or its files are missing.
+    """
+    pki = os.environ.get(TLS_DIR_ENV)
+    if not pki:
+        return None
+    role = os.environ.get(TLS_ROLE_ENV)
+    if not role:
+        raise ConfigError(f"{TLS_DIR_ENV} is set but {TLS_ROLE_ENV} is not; set it to your role, "
+                          f"e.g. {TLS_ROLE_ENV}=operator")
+    return Identity.from_dir(pki, "roles", role)
+
+
+def apply_tls(cfg: zenoh.Config, ident: Identity) -> None:
+    """Mutual TLS with ``ident`` for both directions (listening and connecting)."""
+    for key, value in (("root_ca_certificate", ident.ca), ("enable_mtls", True),
+                       ("listen_certificate", ident.cert), ("listen_private_key", ident.key),
+                       ("connect_certificate", ident.cert), ("connect_private_key", ident.key),
+                       ("verify_name_on_connect", True)):
+        _insert(cfg, f"transport/link/tls/{key}", value)
+
+
+_REMOTE_EP = re.compile(r"^(tcp|tls)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
+
+
+def check_remote_endpoint(ep: str, what: str) -> str:
+    """Validate a ``--listen``/``--connect`` endpoint: ``tcp/HOST:PORT`` or ``tls/HOST:PORT``.
+
+    :raises ConfigError: anything else (one line with the expected form).
+    """
+    m = _REMOTE_EP.match(ep.strip())
+    if not m or not 1 <= int(m.group(3)) <= 65535:
+        raise ConfigError(f"{what} {ep!r}: give tls/HOST:PORT (or tcp/HOST:PORT without TLS), e.g. tls/10.0.0.1:7448")
+    return ep.strip()
+
+
+@dataclass(frozen=True)
+class RouterOptions:
+    """What a router does beyond its loopback listener (all empty: the loopback-only default)."""
+
+    listen: Sequence[str] = ()
+    connect: Sequence[str] = ()
+    identity: Identity | None = None
+    #: zenoh ``access_control`` section (see :func:`bridge.net.acl.acl_config`), or None
+    acl: dict[str, Any] | None = None
+    #: route zenoh's access-control denials to stderr (TRACE of one module) so they can be counted
+    log_denials: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for ep in self.listen:
+            check_remote_endpoint(ep, "--listen")
+        for ep in self.connect:
+            check_remote_endpoint(ep, "--connect")
+        if self.identity is not None:
+            plain = [e for e in (*self.listen, *self.connect) if e.startswith("tcp/")]
+            if plain:
+                raise ConfigError(f"{', '.join(plain)}: with TLS on, every endpoint must be tls/HOST:PORT")
 
 
 def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:
@@ -169,23 +271,42 @@ def client_config(port: int | None = None) -> zenoh.Config:
     :raises ConfigError: a bad port, or a ``ZENOH_CONFIG`` file that cannot be loaded or opens
         the stack beyond loopback without ``CAWS_ZENOH_OPEN=1``.
     """
+    ident = identity_from_env()
     cfg = zenoh.Config()
     _insert(cfg, "mode", "client")
-    _insert(cfg, "connect/endpoints", [endpoint(port)])
+    _insert(cfg, "connect/endpoints", [endpoint(port, tls=ident is not None)])
     # A client listens nowhere; the default would bind tcp/[::]:0 on every interface.
     _insert(cfg, "listen/endpoints", [])
     _loopback_only(cfg)
-    return _merge_env_file(cfg, router=False, own_endpoint=endpoint(port))
+    if ident is not None:
+        apply_tls(cfg, ident)
+    return _merge_env_file(cfg, router=False, own_endpoint=endpoint(port, tls=ident is not None))
 
 
-def router_config(port: int | None = None) -> zenoh.Config:
-    """Config of the stack's router: listens on ``tcp/127.0.0.1:<port>`` only (see :func:`client_config`)."""
+def router_config(port: int | None = None, options: RouterOptions | None = None) -> zenoh.Config:
+    """Config of the stack's router: listens on ``tcp/127.0.0.1:<port>`` only (see :func:`client_config`).
+
+    ``options`` adds the other hosts' links: more listen endpoints, routers to connect to, mutual
+    TLS (then the loopback listener is ``tls/127.0.0.1:<port>`` too, so an uncertified local
+    process cannot join either) and access control.
+    """
+    opts = options or RouterOptions()
+    tls = opts.identity is not None
+    own = endpoint(port, tls=tls)
     cfg = zenoh.Config()
     _insert(cfg, "mode", "router")
-    _insert(cfg, "listen/endpoints", [endpoint(port)])
-    _insert(cfg, "connect/endpoints", [])
+    _insert(cfg, "listen/endpoints", [own, *opts.listen])
+    _insert(cfg, "connect/endpoints", list(opts.connect))
     _loopback_only(cfg)
-    return _merge_env_file(cfg, router=True, own_endpoint=endpoint(port))
+    # (zenoh's router defaults already retry a peer router that is not up yet, or whose link
+    # was cut, in the background; open() does not wait for it)
+    if opts.identity is not None:
+        apply_tls(cfg, opts.identity)
+    if opts.acl is not None:
+        _insert(cfg, "access_control", opts.acl)
+    for key, value in opts.extra.items():
+        _insert(cfg, key, value)
+    return _merge_env_file(cfg, router=True, own_endpoint=own)
 
 
 def listen_endpoints(cfg: zenoh.Config) -> list[str]:
@@ -253,12 +374,16 @@ def effective_config(cfg: zenoh.Config) -> dict[str, Any]:
 _logging_ready = False
 
 
-def _init_zenoh_logging() -> None:
+#: zenoh's log filter that makes the router write one line per access-control denial
+DENIAL_LOG_FILTER = "error,zenoh::net::routing::interceptor::access_control=trace"
+
+
+def _init_zenoh_logging(level: str = "error") -> None:
     global _logging_ready
     if not _logging_ready:
-        # Route zenoh's own (Rust) logs through Python logging at warning level.
+        # zenoh's own (Rust) logs go to stderr; errors only, unless RUST_LOG says otherwise.
         try:
-            zenoh.init_log_from_env_or("error")
+            zenoh.init_log_from_env_or(level)
         except Exception:  # pragma: no cover - older zenoh-python without the helper
             pass
         _logging_ready = True
@@ -281,25 +406,29 @@ def open_session(port: int | None = None) -> zenoh.Session:
     try:
         return zenoh.open(cfg)
     except Exception as exc:
+        tls = " with the role certificate of $CAWS_TLS_ROLE (is it signed by the router's CA?)" \
+            if os.environ.get(TLS_DIR_ENV) else ""
         raise ConfigError(
-            f"cannot reach the zenoh router at {endpoint(port)} ({_plain(exc)}): start the stack first "
+            f"cannot reach the zenoh router at {endpoint(port)}{tls} ({_plain(exc)}): start the stack first "
             f"(`caws launch`, which hosts the router), or point at its port with {PORT_ENV} / --zenoh-port"
         ) from None
 
 
-def host_router(port: int | None = None) -> zenoh.Session:
+def host_router(port: int | None = None, options: RouterOptions | None = None) -> zenoh.Session:
     """Host the stack's router in this process (zenoh's own router mode). Close it to stop.
 
     :raises ConfigError: the port is taken or cannot be bound.
     """
-    _init_zenoh_logging()
-    cfg = router_config(port)
+    opts = options or RouterOptions()
+    _init_zenoh_logging(DENIAL_LOG_FILTER if opts.log_denials else "error")
+    cfg = router_config(port, opts)
     try:
         return zenoh.open(cfg)
     except Exception as exc:
+        where = ", ".join([endpoint(port, tls=opts.identity is not None), *opts.listen])
         raise ConfigError(
-            f"cannot host the zenoh router on {endpoint(port)} ({_plain(exc)}); is another stack running? "
-            f"pick another port with {PORT_ENV} or --zenoh-port"
+            f"cannot host the zenoh router on {where} ({_plain(exc)}); is another stack running, or is an "
+            f"address not on this host? pick another port with {PORT_ENV} or --zenoh-port"
         ) from None
 
 

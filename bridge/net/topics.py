@@ -61,6 +61,11 @@ class Keys:
         return f"{self.root}/cmd/estop"
 
     @property
+    def estop_clear(self) -> str:
+        """Where a secured deployment's VCU takes E-stop *clears* from (ACL: operator only)."""
+        return f"{self.root}/cmd/estop/clear"
+
+    @property
     def pose(self) -> str:
         return f"{self.root}/state/pose"
 
@@ -81,6 +86,14 @@ class Keys:
 
     def can_signals(self, channel: str, message: str) -> str:
         return f"{self.root}/can/{check_chunk(channel, 'CAN channel')}/signals/{check_chunk(message, 'message')}"
+
+    def acl_denials(self, host: str) -> str:
+        """A router's access-control denial counts (published by that host's launcher)."""
+        return f"{self.root}/net/acl/{check_chunk(host, 'host name')}"
+
+    @property
+    def acl_denials_all(self) -> str:
+        return f"{self.root}/net/acl/*"
 
     def alive(self, node: str) -> str:
         return f"{self.root}/alive/{check_chunk(node, 'node name')}"

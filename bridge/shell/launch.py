@@ -35,6 +35,9 @@ from typing import IO, Any
 from bridge.errors import ConfigError, StackError
 from bridge.net.session import (
     PORT_ENV,
+    TLS_DIR_ENV,
+    TLS_ROLE_ENV,
+    RouterOptions,
     bound_tcp_listeners,
     host_router,
     listen_endpoints,
@@ -42,7 +45,7 @@ from bridge.net.session import (
     router_config,
 )
 from bridge.net.topics import ROBOT_ENV, Keys
-from bridge.shell.node import LAUNCHER_NODE, LAUNCHER_PID_ENV
+from bridge.shell.node import LAUNCHER_PID_ENV, LAUNCHER_TOKEN_ENV, launcher_token_name
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +153,16 @@ class LaunchConfig:
     env: dict[str, str] = field(default_factory=dict)
     output: IO[str] | None = None  #: where prefixed child output goes (default stderr)
     python: str = sys.executable
+    #: links to other hosts' routers, TLS and access control (None: loopback only)
+    router: RouterOptions | None = None
+    #: certificate directory: each node then authenticates with ``roles/<node>.crt``
+    tls_dir: str | None = None
+    #: this host's name (for the denial counts' key); default: the host certificate's name
+    host_name: str = "local"
+
+
+#: s between publications of the router's denial counts
+DENIALS_PERIOD_S = 1.0
 
 
 class Launcher:
@@ -176,6 +189,10 @@ class Launcher:
         # Every child is forked from this one thread: PR_SET_PDEATHSIG fires when the forking
         # thread exits, so a short-lived caller thread must not be the children's "parent".
         self._spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="caws-spawn")
+        self._tap: Any = None
+        self._denials: Any = None
+        self._denials_stop = threading.Event()
+        self._denials_thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -185,6 +202,16 @@ class Launcher:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    @property
+    def token_name(self) -> str:
+        """This launcher's liveliness token node name (``launcher``, or ``launcher-<host>``)."""
+        return launcher_token_name(self.config.host_name)
+
+    @property
+    def _multi_host(self) -> bool:
+        r = self.config.router
+        return r is not None and bool(r.listen or r.connect or r.extra)
 
     @property
     def session(self) -> Any:
@@ -202,28 +229,77 @@ class Launcher:
         if stray:
             raise StackError(_refusal(self.keys.robot, self.port, stray))
         if self._host:
+            opts = self.config.router
+            if opts is not None and opts.log_denials:
+                self._start_denial_tap()
             before = set(bound_tcp_listeners() or [])
-            self._router = host_router(self.port)
+            try:
+                self._router = host_router(self.port, opts)
+            except BaseException:
+                self._stop_denial_tap()
+                raise
             bound = bound_tcp_listeners()
             new = [e for e in bound if e not in before] if bound is not None else []
-            self.endpoints = new or listen_endpoints(router_config(self.port))
+            configured = listen_endpoints(router_config(self.port, opts))
+            self.endpoints = _label_tls(new, configured) or configured
         else:
             from bridge.net.session import open_session
 
             self._router = open_session(self.port)
         try:
             present = self._alive_now()
+            if self._multi_host:
+                # other hosts' nodes of this robot are expected; only a duplicate of ours conflicts
+                present &= {self.token_name, *(n.name for n in self.config.nodes)}
             if present:
                 raise StackError(_refusal(self.keys.robot, self.port, [(0, n) for n in sorted(present)]))
             self._liveliness_sub = self._router.liveliness().declare_subscriber(
                 self.keys.alive_all, self._on_liveliness, history=True
             )
-            self._token = self._router.liveliness().declare_token(self.keys.alive(LAUNCHER_NODE))
+            self._token = self._router.liveliness().declare_token(self.keys.alive(self.token_name))
         except BaseException:
             self._router.close()
             self._router = None
+            self._stop_denial_tap()
             raise
+        if self._denials is not None:
+            self._denials_thread = threading.Thread(target=self._publish_denials, daemon=True,
+                                                    name="caws-acl-counts")
+            self._denials_thread.start()
         log.info("zenoh router on %s", ", ".join(self.endpoints) or f"port {self.port}")
+
+    def _start_denial_tap(self) -> None:
+        from bridge.net.acl import DenialCounts, tap_denials
+
+        self._denials = DenialCounts()
+        tap_denials(self._denials)
+
+    def _stop_denial_tap(self) -> None:
+        """The tap stays (see :func:`bridge.net.acl.tap_denials`); only the publication stops."""
+        self._tap = None
+
+    def denial_counts(self) -> dict[str, Any] | None:
+        """What this host's router denied for this robot's keys (None: not counted)."""
+        return None if self._denials is None else self._denials.snapshot(self.keys.robot)
+
+    def _publish_denials(self) -> None:
+        """Publish the counts every second (a late subscriber, e.g. ``caws status``, sees them soon)."""
+        import json
+
+        key = self.keys.acl_denials(self.config.host_name)
+        seq = 0
+        while not self._denials_stop.wait(DENIALS_PERIOD_S):
+            snap = self.denial_counts()
+            router = self._router
+            if snap is None or router is None:
+                continue
+            seq += 1
+            payload = {"schema": "caws.acl_denials/1", "seq": seq, "stamp": time.time(),
+                       "host": self.config.host_name, **snap}
+            try:
+                router.put(key, json.dumps(payload))
+            except Exception as exc:  # shutting down
+                log.debug("denial counts not published: %s", exc)
 
     def _alive_now(self, timeout: float = 1.0) -> set[str]:
         """Liveliness tokens of this robot present right now (another launch, or its orphans)."""
@@ -273,6 +349,10 @@ class Launcher:
         env[PORT_ENV] = str(self.port)
         env[ROBOT_ENV] = self.config.robot
         env[LAUNCHER_PID_ENV] = str(os.getpid())
+        env[LAUNCHER_TOKEN_ENV] = self.token_name
+        if self.config.tls_dir:
+            env[TLS_DIR_ENV] = self.config.tls_dir
+            env[TLS_ROLE_ENV] = spec.name  # the role certificate is named after the node
         env.setdefault("PYTHONUNBUFFERED", "1")
         log.debug("starting %s: %s", spec.name, " ".join(argv))
         proc = self._spawner.submit(
@@ -355,7 +435,7 @@ class Launcher:
         while not stop.is_set():
             if self.check():
                 return 1
-            if not self.children:
+            if not self.children and self.config.nodes:
                 log.error("no node left running")
                 return 1
             if on_tick is not None:
@@ -399,9 +479,20 @@ class Launcher:
             with contextlib.suppress(Exception):
                 self._liveliness_sub.undeclare()
             self._liveliness_sub = None
+        self._denials_stop.set()
+        if self._denials_thread is not None:
+            self._denials_thread.join(timeout=3.0)
+            self._denials_thread = None
         if self._router is not None:
             self._router.close()
             self._router = None
+        self._stop_denial_tap()
+
+
+def _label_tls(bound: list[str], configured: list[str]) -> list[str]:
+    """Kernel listeners (always ``tcp/``) relabelled ``tls/`` where the config asked for TLS there. Pure."""
+    tls = {e.split("/", 1)[1] for e in configured if e.startswith("tls/")}
+    return [f"tls/{e.split('/', 1)[1]}" if e.split("/", 1)[1] in tls else e for e in bound]
 
 
 def _read_environ(pid: int) -> dict[str, str]:

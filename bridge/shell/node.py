@@ -36,6 +36,14 @@ log = logging.getLogger(__name__)
 LAUNCHER_PID_ENV = "CAWS_LAUNCHER_PID"
 #: Node name of the launcher's own liveliness token (``caws/<robot>/alive/launcher``).
 LAUNCHER_NODE = "launcher"
+#: Set by a launcher whose token has another name: with one launcher per host (README "Across
+#: hosts") each host's launcher is ``launcher-<host>``, so a node watches its own host's launcher.
+LAUNCHER_TOKEN_ENV = "CAWS_LAUNCHER_TOKEN"
+
+
+def launcher_token_name(host: str | None = None) -> str:
+    """``launcher`` on a single host, ``launcher-<host>`` for a named host of a multi-host set."""
+    return LAUNCHER_NODE if host in (None, "", "local") else f"{LAUNCHER_NODE}-{host}"
 #: How long a launched node waits for the launcher's token before it takes the launcher for gone.
 LAUNCHER_TOKEN_WAIT_S = 20.0
 _PR_SET_PDEATHSIG = 1
@@ -166,6 +174,7 @@ def declare_alive(session: Any, keys: Keys, node: str) -> AliveHandle:
     :data:`LAUNCHER_TOKEN_WAIT_S`, the node stops itself. Call ``undeclare()`` on the result.
     """
     watch = timer = None
+    launcher_node = os.environ.get(LAUNCHER_TOKEN_ENV) or LAUNCHER_NODE
     if _launched_by is not None:
         seen = threading.Event()
         gone = threading.Event()
@@ -181,7 +190,7 @@ def declare_alive(session: Any, keys: Keys, node: str) -> AliveHandle:
             if not seen.is_set():
                 _stop_self(f"launcher (pid {_launched_by}) token not seen within {LAUNCHER_TOKEN_WAIT_S:g} s")
 
-        watch = session.liveliness().declare_subscriber(keys.alive(LAUNCHER_NODE), on_launcher, history=True)
+        watch = session.liveliness().declare_subscriber(keys.alive(launcher_node), on_launcher, history=True)
         timer = threading.Timer(LAUNCHER_TOKEN_WAIT_S, never_seen)
         timer.daemon = True
         timer.start()
