@@ -67,6 +67,8 @@ class Summary:
     clearance_mid_p5_m: float  #: the same, start and goal zones left out
     clearance_mid_p50_m: float
     failures: list[str]
+    cpu_p50_ms: float = math.nan  #: process CPU time per search (less sensitive to a shared machine's load)
+    cpu_p95_ms: float = math.nan
     closed_loop_trials: int = 0
     closed_loop_collisions: int = 0
     closed_loop_collided: list[str] | None = None
@@ -136,7 +138,8 @@ def closed_loop(grid: OccupancyMap, vehicle: Vehicle, trials: list[tuple[str, np
 
     hit = []
     for name, start, traj in trials:
-        rec = run_lockstep(vehicle, traj, start_pose=tuple(float(v) for v in start), grid=grid).record
+        pose0 = (float(start[0]), float(start[1]), float(start[2]))
+        rec = run_lockstep(vehicle, traj, start_pose=pose0, grid=grid).record
         if rec.collision.any():
             hit.append(f"{name} ({int(rec.collision.sum())} samples)")
         log.info("closed loop %s: %d collision samples", name, int(rec.collision.sum()))
@@ -152,17 +155,19 @@ def run(method: str, heuristic: str, vehicle_name: str, params: SearchParams, *,
     params = params.replace(heuristic=heuristic)
     # Warm-up on another map object's twin would not help: the caches live on this map.
     search(lot.map, variant, lot.starts[0], lot.starts[0] + [0.5, 0.0, 0.0], params, method=method)
-    times, exps, durs, clear, clear_mid, failures = [], [], [], [], [], []
+    times, cpus, exps, durs, clear, clear_mid, failures = [], [], [], [], [], [], []
     paths: list[tuple[str, np.ndarray, Trajectory]] = []
     for i, j, start, goal in parking_lot_pairs(lot):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             result = search(lot.map, variant, start, goal, params, method=method)
         except SearchFailed as exc:
             failures.append(f"s{i}->e{j}: {exc.code}")
             times.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
             continue
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         exps.append(result.expansions)
         durs.append(result.trajectory.duration)
         c_all, c_mid = meter.path(result.trajectory, zone)
@@ -175,7 +180,8 @@ def run(method: str, heuristic: str, vehicle_name: str, params: SearchParams, *,
     s = Summary(method, heuristic, len(times), len(exps), float(np.percentile(t, 50)),
                 float(np.percentile(t, 95)), float(t.max()), float(np.percentile(e, 50)),
                 float(np.percentile(e, 95)), float(d.mean()), float(np.percentile(d, 50)),
-                _pct(clear, 5), _pct(clear, 50), _pct(clear_mid, 5), _pct(clear_mid, 50), failures)
+                _pct(clear, 5), _pct(clear, 50), _pct(clear_mid, 5), _pct(clear_mid, 50), failures,
+                cpu_p50_ms=float(np.percentile(cpus, 50)) * 1e3, cpu_p95_ms=float(np.percentile(cpus, 95)) * 1e3)
     if n_closed_loop > 0:
         hit = closed_loop(lot.map, vehicle, paths[:n_closed_loop])
         s.closed_loop_trials, s.closed_loop_collisions, s.closed_loop_collided = (
@@ -217,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{s.time_p95_ms:8.1f} {s.time_max_ms:8.1f} {s.expansions_p50:8.0f} {s.expansions_p95:8.0f} "
                   f"{s.duration_mean_s:7.2f} {s.clearance_p5_m:7.3f} {s.clearance_p50_m:7.3f} "
                   f"{s.clearance_mid_p5_m:7.3f} {s.clearance_mid_p50_m:7.3f}", flush=True)
+            print(f"    cpu time per search: p50 {s.cpu_p50_ms:.1f} ms, p95 {s.cpu_p95_ms:.1f} ms")
             for f in s.failures:
                 print(f"    failed {f}")
             if s.closed_loop_trials:
