@@ -30,12 +30,17 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from bridge.errors import ConfigError
 from bridge.model.methods import DEFAULT_METHOD, NAMES, REGISTRY
+
+if TYPE_CHECKING:
+    from bridge.model.maps import OccupancyMap
+    from bridge.model.vehicle import Vehicle
+
 
 HELP = "the paper's benchmark in lockstep (Tables I and II): 100 car-park pairs x 4 methods"
 log = logging.getLogger("sim.bench")
@@ -68,7 +73,7 @@ def carpark_trials() -> list[Trial]:
     ]
 
 
-def random_trials(grid: Any, vehicle: Any, n: int, seed: int, min_dist: float = 8.0) -> list[Trial]:
+def random_trials(grid: OccupancyMap, vehicle: Vehicle, n: int, seed: int, min_dist: float = 8.0) -> list[Trial]:
     """``n`` seeded random pairs whose footprints are collision-free, at least ``min_dist`` apart."""
     from sim.collision import footprint_collision
 
@@ -312,8 +317,8 @@ def _pose_text(p: Sequence[float]) -> str:
     return f"({p[0]:.1f} m, {p[1]:.1f} m, {p[2]:.2f} rad)"
 
 
-def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[Trial], grid: Any, vehicle: Any,
-                 total_pairs: int | None = None) -> Any:
+def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[Trial], grid: OccupancyMap,
+                 vehicle: Vehicle, total_pairs: int | None = None) -> Any:
     """Fig. 9 style, one panel per pair (in ``trials`` order), every method's driven path on it.
 
     :param series: ``{trial name: {method: series}}`` as :func:`run_trial` keeps them.
@@ -379,7 +384,7 @@ def paths_figure(series: dict[str, dict[str, dict[str, Any]]], trials: Sequence[
     return fig
 
 
-def icm_figure(series: dict[str, dict[str, dict[str, Any]]], vehicle: Any, lim: float = 12.0) -> Any:
+def icm_figure(series: dict[str, dict[str, dict[str, Any]]], vehicle: Vehicle, lim: float = 12.0) -> Any:
     """Per method: the body-frame ICM of every turning knot of the plans drawn (all pairs kept)."""
     from sim.plots import _plt, draw_footprint, legend_below
 

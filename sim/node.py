@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -33,6 +33,10 @@ from bridge.shell.node import apply_common, declare_alive, run_periodic, stop_ev
 from sim.core import SimCore
 from sim.params import SimParams
 from sim.plant import PlantState
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +215,7 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
             resets: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
             inbox = Inbox("caws.sim_reset/1", keys.sim_reset)
 
-            def on_reset(sample: Any) -> None:
+            def on_reset(sample: zenoh.Sample) -> None:
                 msg = inbox.decode_sample(sample)
                 if msg is not None:
                     resets.put(msg)

@@ -20,13 +20,17 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from bridge.can.codec import CanCodec
 from bridge.model.messages import Inbox, Outbox
 from bridge.net.topics import Keys
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 READY_S = 120.0
 
@@ -164,7 +168,7 @@ class LaunchedStack:
         self.session = open_session(self.port)
         inbox = Inbox("caws.vcu_status/1", self.keys.vcu_status)
 
-        def on_status(sample: Any) -> None:
+        def on_status(sample: zenoh.Sample) -> None:
             msg = inbox.decode_sample(sample)
             if msg is not None:
                 with self._lock:

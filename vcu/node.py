@@ -28,7 +28,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -53,6 +53,10 @@ from vcu.core import (
     VcuConfig,
     VcuCore,
 )
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +143,7 @@ class VcuNode:
     def __init__(
         self,
         core: VcuCore,
-        session: Any,
+        session: zenoh.Session,
         bus: can.BusABC,
         keys: Keys,
         *,
@@ -194,7 +198,7 @@ class VcuNode:
             self._burst.warning("queue", "input queue full (cycle stalled?): dropping the oldest input")
         q.append(item)
 
-    def _on_twist(self, sample: Any) -> None:
+    def _on_twist(self, sample: zenoh.Sample) -> None:
         t = self.clock()
         msg = self._twist_inbox.decode_sample(sample)  # size, nesting, stamp window, seq order
         if msg is None:
@@ -209,7 +213,7 @@ class VcuNode:
                 self._fresh = True
                 self._wake.notify()
 
-    def _on_estop(self, sample: Any) -> None:
+    def _on_estop(self, sample: zenoh.Sample) -> None:
         t = self.clock()
         msg = self._estop_inbox.decode_sample(sample)
         if msg is None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
-from typing import IO, Any
+from typing import IO
 
 import can
 
@@ -82,7 +82,7 @@ class CandumpWriter:
         self.last = float("-inf")
         self.lines = 0
 
-    def line(self, msg: Any) -> str:
+    def line(self, msg: can.Message) -> str:
         """``msg`` as a candump line stamped now (the caller's frame keeps its own stamp)."""
         stamp = max(self.last, float(self.clock()))
         self.last = stamp
@@ -91,7 +91,7 @@ class CandumpWriter:
         self.lines += 1
         return format_candump(seen, self.channel)
 
-    def write(self, msg: Any) -> float:
+    def write(self, msg: can.Message) -> float:
         """Write ``msg`` stamped now; returns the stamp written."""
         assert self.stream is not None, "CandumpWriter without a stream: use line()"
         self.stream.write(self.line(msg) + "\n")

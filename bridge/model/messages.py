@@ -30,11 +30,15 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridge.burst_log import BurstLog
 from bridge.errors import MessageError
 from bridge.model.methods import NAMES as METHODS
+
+if TYPE_CHECKING:
+    import zenoh
+
 
 log = logging.getLogger(__name__)
 
@@ -491,7 +495,7 @@ class Inbox:
             self.accepted += 1
         return msg
 
-    def decode_sample(self, sample: Any) -> dict[str, Any] | None:
+    def decode_sample(self, sample: zenoh.Sample) -> dict[str, Any] | None:
         """:meth:`decode` of a zenoh sample's payload without copying an oversized one first."""
         try:
             payload = sample.payload

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
 
 HELP = "engage the VCU's E-stop (latched), or clear it with --clear"
 
@@ -28,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     inbox = Inbox("caws.vcu_status/1", keys.vcu_status)
     modes: list[str] = []
 
-    def on_status(sample: object) -> None:
+    def on_status(sample: zenoh.Sample) -> None:
         msg = inbox.decode_sample(sample)
         if msg is not None:
             modes.append(msg["mode"])

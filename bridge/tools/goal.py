@@ -36,9 +36,15 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridge.model.se2 import wrap_angle
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from bridge.net.topics import Keys
+
 
 log = logging.getLogger(__name__)
 
@@ -242,7 +248,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 ALIVE_SETTLE_S = 5.0
 
 
-def _alive_now(session: Any, keys: Any, timeout: float = 2.0) -> set[str]:
+def _alive_now(session: zenoh.Session, keys: Keys, timeout: float = 2.0) -> set[str]:
     names = set()
     for reply in session.liveliness().get(keys.alive_all, timeout=timeout):
         if reply.ok is not None:
@@ -283,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
              "status": Inbox("caws.follower_status/1", keys.follower_status),
              "pose": Inbox("caws.pose/1", keys.pose)}
 
-    def on_traj(sample: Any) -> None:
+    def on_traj(sample: zenoh.Sample) -> None:
         msg = boxes["traj"].decode_sample(sample)
         if msg is not None:
             with lock:
@@ -291,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
                     watch.on_trajectory(msg, time.monotonic())
             wake.set()
 
-    def on_status(sample: Any) -> None:
+    def on_status(sample: zenoh.Sample) -> None:
         msg = boxes["status"].decode_sample(sample)
         if msg is not None:
             with lock:
@@ -299,13 +305,13 @@ def run(args: argparse.Namespace) -> int:
                     watch.on_status(msg, time.monotonic())
             wake.set()
 
-    def on_pose(sample: Any) -> None:
+    def on_pose(sample: zenoh.Sample) -> None:
         msg = boxes["pose"].decode_sample(sample)
         if msg is not None:
             with lock:
                 pose.update(msg)
 
-    def on_alive(sample: Any) -> None:
+    def on_alive(sample: zenoh.Sample) -> None:
         node = str(sample.key_expr).rsplit("/", 1)[-1]
         with lock:
             (alive.add if str(sample.kind).endswith("PUT") else alive.discard)(node)

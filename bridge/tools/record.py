@@ -32,11 +32,16 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from bridge.errors import ConfigError
+
+if TYPE_CHECKING:
+    import can
+    import zenoh
+
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +143,7 @@ def can_frame_schema() -> dict[str, Any]:
     }
 
 
-def can_frame_doc(msg: Any, channel: str) -> dict[str, Any]:
+def can_frame_doc(msg: can.Message, channel: str) -> dict[str, Any]:
     """A python-can ``Message`` as a ``caws.can_frame/1`` document."""
     data = bytes(msg.data or b"")
     return {
@@ -244,7 +249,7 @@ class McapRecorder:
         self._add(topic, raw, _ns(recv), publish, int(seq) & 0xFFFF_FFFF if isinstance(seq, int) else 0)
         return True
 
-    def write_frame(self, msg: Any, log_time: float | None = None) -> None:
+    def write_frame(self, msg: can.Message, log_time: float | None = None) -> None:
         """Write one python-can frame on the CAN channel."""
         if self.can_topic is None:
             raise KeyError("this recorder has no CAN channel")
@@ -283,13 +288,20 @@ class McapRecorder:
 # --------------------------------------------------------------------------- the shell
 
 
-def subscribe_all(session: Any, rec: McapRecorder) -> list[Any]:
+def _json_writer(rec: McapRecorder, topic: str) -> Callable[[zenoh.Sample], None]:
+    def write(sample: zenoh.Sample) -> None:
+        rec.write_json(topic, sample.payload)
+
+    return write
+
+
+def subscribe_all(session: zenoh.Session, rec: McapRecorder) -> list[Any]:
     """Declare one zenoh subscriber per JSON channel of ``rec``; undeclare them when done."""
     subs = []
     for topic in rec.schemas:
         if topic == rec.can_topic:
             continue
-        subs.append(session.declare_subscriber(topic, lambda s, t=topic: rec.write_json(t, s.payload)))
+        subs.append(session.declare_subscriber(topic, _json_writer(rec, topic)))
     return subs
 
 

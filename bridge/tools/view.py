@@ -28,9 +28,17 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridge.errors import ConfigError, StackError
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from bridge.model.maps import OccupancyMap
+    from bridge.model.vehicle import Vehicle
+    from bridge.net.topics import Keys
+
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +62,12 @@ def _to_world(pose: Sequence[float], pts: Iterable[Point]) -> list[Point]:
     return [(x + c * px - s * py, y + s * px + c * py) for px, py in pts]
 
 
-def footprint_world(vehicle: Any, pose: Sequence[float]) -> list[Point]:
+def footprint_world(vehicle: Vehicle, pose: Sequence[float]) -> list[Point]:
     """The vehicle's footprint polygon (body frame) placed at ``pose`` (x, y, yaw): world points."""
     return _to_world(pose, [(float(px), float(py)) for px, py in vehicle.footprint])
 
 
-def wheel_outlines(vehicle: Any, pose: Sequence[float], steer: Sequence[float] | None = None,
+def wheel_outlines(vehicle: Vehicle, pose: Sequence[float], steer: Sequence[float] | None = None,
                    width: float = WHEEL_WIDTH_M) -> list[list[Point]]:
     """One rectangle per wheel (length = the wheel's diameter), turned by its steering angle (rad,
     body frame; 0 when unknown), at ``pose``: four world corners each, in the order of the wheels."""
@@ -102,7 +110,7 @@ class PathTrace:
         return True
 
 
-def occupancy_bytes(grid: Any) -> bytes:
+def occupancy_bytes(grid: OccupancyMap) -> bytes:
     """The map as one uint8 per cell (100 occupied, 0 free), row 0 = lowest y, as ``foxglove.Grid`` wants."""
     import numpy as np
 
@@ -137,7 +145,7 @@ class _State:
 class FoxgloveView:
     """Channels on one foxglove ``Context``, and the conversion of the stack's state into them."""
 
-    def __init__(self, vehicle: Any, grid: Any, keys: Any, context: Any = None) -> None:
+    def __init__(self, vehicle: Vehicle, grid: OccupancyMap, keys: Keys, context: Any = None) -> None:
         fg = _require_foxglove()
         from foxglove.channels import FrameTransformChannel, GridChannel, SceneUpdateChannel
 
@@ -253,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
                                            (keys.follower_status, "caws.follower_status/1"),
                                            (keys.trajectory, "caws.trajectory/1"))}
 
-    def on_sample(key: str, sample: Any) -> None:
+    def on_sample(key: str, sample: zenoh.Sample) -> None:
         msg = inboxes[key].decode_sample(sample)
         if msg is None:
             return

@@ -45,7 +45,8 @@ def six_wheel_dbc(text: str | None = None, drop: tuple[str, ...] = ()) -> str:
             extra_blocks.append(new_block)
             for line in src.splitlines():
                 if re.match(rf"^(CM_ (BO_|SG_) {old_id} |BA_ \"GenMsgCycleTime\" BO_ {old_id} |VAL_ {old_id} )", line):
-                    extra_lines.append(line.replace(f" {old_id} ", f" {new_id} ", 1).replace(f"WM_{name}", f"WM_{wheel}"))
+                    moved = line.replace(f" {old_id} ", f" {new_id} ", 1)
+                    extra_lines.append(moved.replace(f"WM_{name}", f"WM_{wheel}"))
     anchor = _block(src, 0x120)  # insert the new messages before VCU_STATUS
     out = out.replace(anchor, "\n\n".join([*extra_blocks, anchor]), 1)
     return out.rstrip("\n") + "\n" + "\n".join(extra_lines) + "\n"
