@@ -33,10 +33,11 @@ class PlannerCore:
     errors: int = 0  #: plans answered with an error document
 
     def __post_init__(self) -> None:
-        from planner.search import prepare
+        from planner.methods import prepare
 
         self.vehicles.setdefault(self.vehicle.name, self.vehicle)
-        prepare(self.grid, self.vehicle, self.params)  # tables and distance field before "ready"
+        # tables, distance field and the search's lazily imported modules before "ready"
+        prepare(self.grid, self.vehicle, self.params)
 
     def plan_document(self, start: Sequence[float], goal: Sequence[float], method: str | None = None,
                       vehicle: str | None = None, should_cancel: Callable[[], bool] | None = None,
