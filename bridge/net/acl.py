@@ -19,7 +19,7 @@ A rule denies; zenoh lets a matching *deny* win over an *allow* (checked with 1.
 
 Zenoh has no API for its denials; it writes one TRACE line per denied message from the module
 ``zenoh::net::routing::interceptor::access_control``. :class:`DenialTap` reads the launcher's own
-stderr (where the router it hosts writes) and counts those lines; the launcher publishes the
+stdout and stderr (where the router it hosts writes) and counts those lines; the launcher publishes the
 counts on ``caws/<robot>/net/acl/<host>`` and ``caws status`` shows them. (That module logs
 every *allowed* message at TRACE too; the tap drops those lines unread beyond a byte search.) Counted: what *this*
 host's router denied. Not counted: a client refused at the TLS handshake (it never becomes a
@@ -147,23 +147,24 @@ class DenialCounts:
 
 
 class DenialTap:
-    """Counts zenoh's denial lines on this process's stderr (fd 2); passes every other line on.
+    """Counts zenoh's denial lines written to one file descriptor; passes every other line on.
 
-    Why fd 2 and not Python logging: the router is zenoh's Rust code, which writes its log to the
-    process's stderr directly. The tap swaps fd 2 for a pipe and copies to the original stderr
-    from one thread, dropping the denial lines themselves (one per denied message: a flood would
+    Why a file descriptor and not Python logging: the router is zenoh's Rust code, whose log
+    writer writes to the process's stdout (fd 1) directly. The tap swaps the fd for a pipe and
+    copies to the original from one thread, dropping the denial lines themselves (one per denied message: a flood would
     flood the terminal) in favour of the counts and a burst-limited log line.
     """
 
-    def __init__(self, counts: DenialCounts) -> None:
+    def __init__(self, counts: DenialCounts, fd: int) -> None:
         self.counts = counts
+        self.fd = fd
         self._saved: int | None = None
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
         read_fd, write_fd = os.pipe()
-        self._saved = os.dup(2)
-        os.dup2(write_fd, 2)
+        self._saved = os.dup(self.fd)
+        os.dup2(write_fd, self.fd)
         os.close(write_fd)
         self._thread = threading.Thread(target=self._pump, args=(read_fd, self._saved), daemon=True,
                                         name="caws-acl-tap")
@@ -200,7 +201,7 @@ class DenialTap:
 
 
 
-_tap: DenialTap | None = None
+_taps: list[DenialTap] = []
 _tap_lock = threading.Lock()
 
 
@@ -210,10 +211,11 @@ def tap_denials(counts: DenialCounts) -> None:
     One tap per process, never removed: zenoh's runtime threads go on logging for a while after
     a session's ``close()`` returns, and those lines must not reach the terminal either.
     """
-    global _tap
     with _tap_lock:
-        if _tap is None:
-            _tap = DenialTap(counts)
-            _tap.start()
-        else:
-            _tap.counts = counts
+        if not _taps:
+            for fd in (1, 2):  # zenoh's log goes to stdout; stderr too, should a build differ
+                tap = DenialTap(counts, fd)
+                tap.start()
+                _taps.append(tap)
+        for tap in _taps:
+            tap.counts = counts

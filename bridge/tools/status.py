@@ -1,5 +1,8 @@
 """``caws status``: live view of the VCU status and of which nodes are alive; readiness for scripts.
 
+Across hosts it also shows what each host's router denied (``acl <host>: denied N (...)``, from
+``caws/<robot>/net/acl/<host>``, see :mod:`bridge.net.acl`).
+
 ``--once`` prints one snapshot; ``--wait [S]`` waits (default 60 s) until the needed nodes are
 alive and reporting, then prints it. Both exit :data:`EXIT_OK` (0) when every node of ``--need``
 (default ``vcu``) is ready and :data:`EXIT_NOT_READY` (3) when one is not (also when no router is
@@ -87,8 +90,12 @@ def not_ready(need: tuple[str, ...], alive: set[str], reported: dict[str, float]
 
 
 def format_status(alive: set[str], vcu: dict[str, Any] | None, follower: dict[str, Any] | None,
-                  pose: dict[str, Any] | None = None) -> str:
-    """One block of text describing the stack (pure, testable)."""
+                  pose: dict[str, Any] | None = None, denials: dict[str, dict[str, Any]] | None = None) -> str:
+    """One block of text describing the stack (pure, testable).
+
+    :param denials: host → that host's router's access-control denial counts
+        (``caws.acl_denials/1``: ``denied``, ``by`` "subject message key" → n).
+    """
     lines = [f"nodes alive: {', '.join(sorted(alive)) if alive else '(none)'}"]
     if vcu is None:
         lines.append("vcu: no status received")
@@ -114,7 +121,34 @@ def format_status(alive: set[str], vcu: dict[str, Any] | None, follower: dict[st
             f"follower: {follower['state']}, progress {100 * follower['progress']:.0f} %, "
             f"error {follower.get('tracking_error_m') or 0:.3f} m"
         )
+    for host, d in sorted((denials or {}).items()):
+        by = d.get("by") or {}
+        top = sorted(by.items(), key=lambda kv: -kv[1])[:3]
+        detail = "; ".join(f"{what} ×{n}" for what, n in top)
+        lines.append(f"acl {host}: denied {d.get('denied', 0)}" + (f" ({detail})" if detail else ""))
     return "\n".join(lines)
+
+
+#: bytes, the largest denial-count payload read (it lists at most a few hundred kinds)
+MAX_DENIALS_BYTES = 64 * 1024
+
+
+def decode_denials(raw: bytes) -> dict[str, Any] | None:
+    """A ``caws.acl_denials/1`` payload, or None when it is not one (bad input is dropped). Pure."""
+    import json
+
+    if len(raw) > MAX_DENIALS_BYTES:
+        return None
+    try:
+        msg = json.loads(raw)
+    except ValueError:
+        return None
+    if not isinstance(msg, dict) or msg.get("schema") != "caws.acl_denials/1":
+        return None
+    if not isinstance(msg.get("denied"), int) or not isinstance(msg.get("by"), dict) \
+            or not isinstance(msg.get("host"), str):
+        return None
+    return msg
 
 
 class _View:
@@ -127,6 +161,7 @@ class _View:
         self.alive: set[str] = set()
         self.latest: dict[str, dict[str, Any] | None] = {"vcu": None, "follower": None, "sim": None}
         self.reported: dict[str, float] = {}
+        self.denials: dict[str, dict[str, Any]] = {}
         self.boxes = {"vcu": Inbox("caws.vcu_status/1", keys.vcu_status),
                       "follower": Inbox("caws.follower_status/1", keys.follower_status),
                       "sim": Inbox("caws.pose/1", keys.pose)}
@@ -135,6 +170,12 @@ class _View:
         node = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.lock:
             (self.alive.add if str(sample.kind).endswith("PUT") else self.alive.discard)(node)
+
+    def on_denials(self, sample: Any) -> None:
+        msg = decode_denials(bytes(sample.payload.to_bytes()))
+        if msg is not None:
+            with self.lock:
+                self.denials[msg["host"]] = msg
 
     def handler(self, which: str) -> Any:
         def on_sample(sample: Any) -> None:
@@ -147,7 +188,8 @@ class _View:
 
     def text(self) -> str:
         with self.lock:
-            return format_status(set(self.alive), self.latest["vcu"], self.latest["follower"], self.latest["sim"])
+            return format_status(set(self.alive), self.latest["vcu"], self.latest["follower"], self.latest["sim"],
+                                 dict(self.denials))
 
     def missing(self, need: tuple[str, ...]) -> list[str]:
         with self.lock:
@@ -159,6 +201,7 @@ class _View:
             session.declare_subscriber(keys.vcu_status, self.handler("vcu")),
             session.declare_subscriber(keys.follower_status, self.handler("follower")),
             session.declare_subscriber(keys.pose, self.handler("sim")),
+            session.declare_subscriber(keys.acl_denials_all, self.on_denials),
         ]
 
 

@@ -5,7 +5,8 @@
 lines on stdout, so the test (in the machine's namespace) reads what happened inside:
 
 - ``frames``: watch the zenoh CAN bus of ``--robot``; every 0.2 s one line
-  ``{"t": s, "n": WHEEL_CMD frames, "max_speed": m/s}``.
+  ``{"t": s, "n": WHEEL_CMD frames, "max_speed": m/s, "marked": frames with --mark-id}``.
+- ``inject``: put frames with ``--mark-id`` on the zenoh CAN bus at 50 Hz for ``--seconds``.
 - ``twist VX VY WZ``: publish body twists at 10 Hz until stopped; one line per 10 sent.
 - ``estop-clear`` / ``estop``: publish 10 E-stop clears (on the clear key) or engages.
 - ``join [--connect EP]``: try to open a session (``--connect``: a client of that endpoint
@@ -39,15 +40,39 @@ def _frames(args: argparse.Namespace) -> int:
     try:
         while time.monotonic() - t0 < args.seconds:
             end = time.monotonic() + 0.2
-            n, top = 0, 0.0
+            n, top, marked = 0, 0.0, 0
             while (left := end - time.monotonic()) > 0:
                 msg = bus.recv(left)
-                if msg is not None and msg.arbitration_id in ids:
+                if msg is None:
+                    continue
+                if msg.arbitration_id == args.mark_id:
+                    marked += 1
+                elif msg.arbitration_id in ids:
                     n += 1
                     top = max(top, abs(float(codec.decode(msg).signals["WHEEL_SPEED"])))
-            _emit(t=round(time.monotonic() - t0, 3), n=n, max_speed=top)
+            _emit(t=round(time.monotonic() - t0, 3), n=n, max_speed=top, marked=marked)
     finally:
         bus.shutdown()
+    return 0
+
+
+def _inject(args: argparse.Namespace) -> int:
+    """Put frames with ``--mark-id`` on the zenoh CAN bus at 50 Hz (as whatever role this is)."""
+    import can
+
+    from bridge.can.zenoh_bus import ZenohCanBus
+
+    bus = ZenohCanBus(channel="vcan0", robot=args.robot)
+    sent = 0
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < args.seconds:
+            bus.send(can.Message(arbitration_id=args.mark_id, data=bytes(8), is_extended_id=False))
+            sent += 1
+            time.sleep(0.02)
+    finally:
+        bus.shutdown()
+    _emit(sent=sent)
     return 0
 
 
@@ -174,7 +199,9 @@ def _latency(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mh_probe")
-    p.add_argument("mode", choices=("frames", "twist", "estop", "estop-clear", "join", "latency"))
+    p.add_argument("mode", choices=("frames", "inject", "twist", "estop", "estop-clear", "join", "latency"))
+    p.add_argument("--mark-id", type=lambda t: int(t, 0), default=0x7AB,
+                   help="CAN id that `inject` sends and `frames` counts as marked")
     p.add_argument("--robot", default="robot0")
     p.add_argument("--seconds", type=float, default=math.inf)
     p.add_argument("--vx", type=float, default=0.3)
@@ -188,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.mode == "frames":
             return _frames(args)
+        if args.mode == "inject":
+            return _inject(args)
         if args.mode == "twist":
             return _twist(args)
         if args.mode in ("estop", "estop-clear"):
