@@ -509,6 +509,14 @@ def _read_environ(pid: int) -> dict[str, str]:
     return out
 
 
+def _net_ns(pid: int) -> str | None:
+    """The network namespace of ``pid`` (``net:[4026531840]``), None where unreadable."""
+    try:
+        return os.readlink(f"/proc/{pid}/ns/net")
+    except OSError:
+        return None
+
+
 def _node_name(pid: int) -> str:
     """``vcu`` for ``python -m vcu ...`` (from /proc/<pid>/cmdline), else the executable name."""
     try:
@@ -530,6 +538,7 @@ def find_launched_nodes(robot: str, port: int, exclude: Iterable[int] = ()) -> l
     """
     skip = {os.getpid(), *exclude}
     found = []
+    own_net = _net_ns(os.getpid())
     try:
         pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
     except OSError:
@@ -537,6 +546,8 @@ def find_launched_nodes(robot: str, port: int, exclude: Iterable[int] = ()) -> l
     for pid in pids:
         if pid in skip:
             continue
+        if own_net is not None and _net_ns(pid) not in (own_net, None):
+            continue  # another network namespace is another host (its 127.0.0.1 is not ours)
         env = _read_environ(pid)
         if LAUNCHER_PID_ENV not in env or env.get(ROBOT_ENV) != robot or env.get(PORT_ENV) != str(port):
             continue
