@@ -319,3 +319,97 @@ def test_no_router_error_names_the_fix_without_rust_paths() -> None:
         open_session(free_loopback_port())
     text = str(info.value)
     assert "caws launch" in text and ".rs:" not in text and "caws router" not in text, text
+
+
+# -- across hosts (issue 14): router options, TLS, role ACL, denial lines (pure; the netns tests run it live) --
+
+
+def test_router_options_add_links_and_keep_the_loopback_listener() -> None:
+    from bridge.net.session import RouterOptions
+
+    opts = RouterOptions(listen=["tcp/10.9.0.1:7448"], connect=["tcp/10.9.0.2:7448"])
+    cfg = effective_config(router_config(17447, opts))
+    assert _endpoints(cfg["listen"]) == ["tcp/127.0.0.1:17447", "tcp/10.9.0.1:7448"]
+    assert _endpoints(cfg["connect"]) == ["tcp/10.9.0.2:7448"]
+    assert cfg["scouting"]["multicast"]["enabled"] is False
+
+
+def test_tls_identity_makes_every_link_mutual_tls(tmp_path: Path) -> None:
+    from bridge.net.session import Identity, RouterOptions
+
+    for name in ("ca.crt", "hosts/a.crt", "hosts/a.key"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("x")
+    ident = Identity.from_dir(tmp_path, "hosts", "a")
+    cfg = effective_config(router_config(17447, RouterOptions(listen=["tls/10.9.0.1:7448"], identity=ident)))
+    assert _endpoints(cfg["listen"]) == ["tls/127.0.0.1:17447", "tls/10.9.0.1:7448"]
+    tls = cfg["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == str(tmp_path / "ca.crt")
+    assert tls["connect_certificate"] == tls["listen_certificate"] == str(tmp_path / "hosts/a.crt")
+    with pytest.raises(ConfigError, match="must be tls/"):
+        RouterOptions(connect=["tcp/10.9.0.2:7448"], identity=ident)
+    with pytest.raises(ConfigError, match="not found"):
+        Identity.from_dir(tmp_path, "roles", "follower")
+
+
+@pytest.mark.parametrize("bad", ["10.0.0.1:7448", "udp/10.0.0.1:7448", "tls/10.0.0.1", "tls/10.0.0.1:99999"])
+def test_bad_remote_endpoint_is_one_line(bad: str) -> None:
+    from bridge.net.session import RouterOptions
+
+    with pytest.raises(ConfigError, match="give tls/HOST:PORT"):
+        RouterOptions(listen=[bad])
+
+
+def test_client_with_a_role_uses_tls_on_loopback(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    for name in ("ca.crt", "roles/vcu.crt", "roles/vcu.key"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("x")
+    monkeypatch.setenv("CAWS_TLS_DIR", str(tmp_path))
+    monkeypatch.delenv("CAWS_TLS_ROLE", raising=False)
+    with pytest.raises(ConfigError, match="CAWS_TLS_ROLE"):
+        client_config(7447)
+    monkeypatch.setenv("CAWS_TLS_ROLE", "vcu")
+    cfg = effective_config(client_config(7447))
+    assert _endpoints(cfg["connect"]) == ["tls/127.0.0.1:7447"]
+    assert cfg["transport"]["link"]["tls"]["connect_private_key"] == str(tmp_path / "roles/vcu.key")
+
+
+def test_acl_denies_twists_clears_and_can_writes_to_the_wrong_roles() -> None:
+    from bridge.net.acl import acl_config
+
+    acl = acl_config(["follower", "planner", "vcu", "sim", "operator"], ["host-a", "host-b"], ["host-a"])
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    subjects = {s["id"]: set(s["cert_common_names"]) for s in acl["subjects"]}
+    rules = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
+    assert subjects["not-twist-writers"] == {"planner", "vcu", "sim", "operator"}
+    assert subjects["not-estop-clearers"] == {"follower", "planner", "vcu", "sim"}
+    assert subjects["not-can-writers"] == {"follower", "planner", "operator", "host-b"}
+    assert rules["not-twist-writers"] == ["twist"] and rules["not-can-writers"] == ["can"]
+    assert subjects["authenticated"] == {"follower", "planner", "vcu", "sim", "operator", "host-a", "host-b"}
+
+
+def test_denial_lines_are_parsed_and_others_ignored() -> None:
+    from bridge.net.acl import DenialCounts, parse_denial
+
+    line = ("\x1b[2m2026\x1b[0m \x1b[35mTRACE\x1b[0m rx-1 zenoh::net::routing::interceptor::access_control: 3866 on "
+            "Interface(lo)+CertCommonName(planner)+Transport(Tls)+3866 is unauthorized to Put (ingress) on "
+            "caws/r1/cmd/body_twist")
+    d = parse_denial(line)
+    assert d is not None and (d.subject, d.message, d.flow, d.key) == ("planner", "put", "ingress",
+                                                                       "caws/r1/cmd/body_twist")
+    assert parse_denial(line.replace("is unauthorized", "is authorized")) is None
+    counts = DenialCounts()
+    for _ in range(3):
+        counts.add(d)
+    counts.add(d._replace(key="caws/r2/cmd/body_twist"))
+    assert counts.snapshot("r1") == {"denied": 3, "by": {"planner put caws/r1/cmd/body_twist": 3}}
+
+
+def test_certs_host_spec_is_checked() -> None:
+    from bridge.tools.certs import parse_host
+
+    h = parse_host("vehicle=10.0.0.1,10.0.0.9:vehicle")
+    assert (h.name, h.addresses, h.vehicle, h.cn) == ("vehicle", ("10.0.0.1", "10.0.0.9"), True, "host-vehicle")
+    for bad in ("Vehicle=10.0.0.1", "vehicle", "vehicle=10.0.0.300", "vehicle=10.0.0.1:robot"):
+        with pytest.raises(ConfigError, match="--host"):
+            parse_host(bad)

@@ -32,6 +32,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bridge.errors import ConfigError
 
@@ -121,7 +122,7 @@ def _sans(name: str, addresses: tuple[str, ...]) -> list[str]:
     return [f"DNS:{name}", "DNS:localhost", "IP:127.0.0.1", *(f"IP:{a}" for a in addresses if a != "127.0.0.1")]
 
 
-def make_pki(out: Path, hosts: list[HostSpec], roles: tuple[str, ...] = DEFAULT_ROLES) -> dict[str, object]:
+def make_pki(out: Path, hosts: list[HostSpec], roles: tuple[str, ...] = DEFAULT_ROLES) -> dict[str, Any]:
     """Write the CA, host and role certificates under ``out``; return the manifest.
 
     An existing CA in ``out`` is reused (so hosts can be added later); existing leaf files are
@@ -147,18 +148,19 @@ def make_pki(out: Path, hosts: list[HostSpec], roles: tuple[str, ...] = DEFAULT_
         _key_and_csr(openssl, out / "roles" / f"{r}.key", out / "roles" / f"{r}.csr", r)
         _sign(openssl, out / "roles" / f"{r}.crt", out / "roles" / f"{r}.csr", out, _sans(r, ()))
     old = load_manifest(out, missing_ok=True)
-    known = {h["name"]: h for h in old.get("hosts", [])} if old else {}
+    known: dict[str, dict[str, Any]] = {str(h["name"]): h for h in old.get("hosts", [])} if old else {}
     for h in hosts:
         known[h.name] = {"name": h.name, "cn": h.cn, "addresses": list(h.addresses), "vehicle": h.vehicle}
-    manifest: dict[str, object] = {
-        "hosts": sorted(known.values(), key=lambda h: h["name"]),
-        "roles": sorted(set(roles) | set(old.get("roles", []) if old else [])),
+    old_roles: list[str] = list(old.get("roles", [])) if old else []
+    manifest: dict[str, Any] = {
+        "hosts": [known[name] for name in sorted(known)],
+        "roles": sorted(set(roles) | set(old_roles)),
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
     return manifest
 
 
-def load_manifest(pki: Path, *, missing_ok: bool = False) -> dict[str, list[dict[str, object]]] | None:
+def load_manifest(pki: Path, *, missing_ok: bool = False) -> dict[str, Any] | None:
     """The ``caws-pki.json`` of a certificate directory.
 
     :raises ConfigError: it is missing (unless ``missing_ok``) or not valid JSON.
@@ -172,7 +174,9 @@ def load_manifest(pki: Path, *, missing_ok: bool = False) -> dict[str, list[dict
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: not readable JSON ({exc}); re-run caws certs") from None
-    return data  # type: ignore[no-any-return]
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: not a caws certs manifest; re-run caws certs")
+    return data
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -194,6 +198,6 @@ def run(args: argparse.Namespace) -> int:
     manifest = make_pki(out, hosts, roles)
     print(f"caws certs: CA {out / 'ca.crt'}; hosts "
           + ", ".join(f"{h['name']} (CN {h['cn']}{', vehicle' if h['vehicle'] else ''})"
-                      for h in manifest["hosts"])  # type: ignore[attr-defined]
-          + f"; roles {', '.join(manifest['roles'])}", file=sys.stderr)  # type: ignore[arg-type]
+                      for h in manifest["hosts"])
+          + f"; roles {', '.join(manifest['roles'])}", file=sys.stderr)
     return 0
