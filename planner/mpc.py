@@ -212,6 +212,10 @@ class Mpc:
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": 1e-3,
             "ipopt.linear_solver": "mumps",
+            # MUMPS' own scaling of this small, well-scaled KKT system costs ~15 % of a solve
+            # (lockstep OMNI, 3 pairs: CPU p50 3.4 -> 2.9 ms, same iteration counts)
+            "ipopt.mumps_scaling": 0,
+            "ipopt.mumps_permuting_scaling": 0,
         }
         #: from scratch (a new trajectory, after a rest): a moderate barrier
         cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, opts)

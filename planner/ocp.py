@@ -91,6 +91,11 @@ class SolverOptions:
     linear_solver: str = "mumps"  #: ma27/ma57 are not shipped with the casadi wheel
     hessian_approximation: str = "exact"  #: or "limited-memory"
     mu_strategy: str = "adaptive"
+    #: IPOPT's adaptive barrier oracle. "loqo" (one linear solve per iteration) instead of the
+    #: default "quality-function" (several per iteration: 42 % of IPOPT's time on the toy problem):
+    #: toy20 31 instead of 37 iterations at half the CPU time; the car park's first 8 (of every 7th)
+    #: pairs with IPOPT alone 8/8 instead of 4/8 within ``max_wall_time``, 10 % less CPU.
+    mu_oracle: str = "loqo"
     mu_init: float = 1e-1
     bound_push: float = 1e-2  #: IPOPT bound_push / bound_frac: keep a good warm start close
     compile: bool = True  #: compile the stage functions to C (cached on disk); else CasADi VM
@@ -436,6 +441,7 @@ def _make_solver(
             "linear_solver": options.linear_solver,
             "hessian_approximation": options.hessian_approximation,
             "mu_strategy": options.mu_strategy,
+            "mu_oracle": options.mu_oracle,
             "mu_init": options.mu_init,
             "bound_push": options.bound_push,
             "bound_frac": options.bound_push,
