@@ -114,3 +114,47 @@ def test_negative_pose_values_need_no_equals_sign(argv: list[str], expected: lis
     from bridge.cli import join_negative_values
 
     assert join_negative_values(argv) == expected
+
+
+PROBE = r"""
+import json, sys
+import planner.methods as m
+seen = {}
+search = m.search
+def probe(*args, **kwargs):
+    seen["csgraph_before_search"] = "scipy.sparse.csgraph" in sys.modules
+    return search(*args, **kwargs)
+m.search = probe
+from bridge.cli import main
+rc = main(sys.argv[1:])
+seen["ndimage"] = "scipy.ndimage" in sys.modules
+print("PROBE " + json.dumps(seen))
+sys.exit(rc)
+"""
+
+
+def _probe_plan(tmp_path: Path, cache: Path) -> tuple[dict[str, bool], dict[str, float]]:
+    import os
+
+    out = tmp_path / "p.json"
+    env = {**os.environ, "CAWS_CACHE_DIR": str(cache)}
+    env.pop("CAWS_DISK_CACHE", None)
+    r = subprocess.run([sys.executable, "-c", PROBE, "plan", "--method", "search", "--start", START, "--goal", GOAL,
+                        "--json", str(out)], capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
+    assert r.returncode == 0, r.stderr
+    line = next(x for x in r.stdout.splitlines() if x.startswith("PROBE "))
+    return json.loads(line[len("PROBE "):]), json.loads(out.read_text())["timing"]
+
+
+def test_a_second_process_reads_the_distance_field_from_disk_and_times_no_imports(tmp_path: Path) -> None:
+    """Fresh processes: the search's lazily imported module is imported before its clock starts
+    (reported as setup_s, not search_s); the first process computes the distance field (importing
+    scipy.ndimage) and stores it, the second reads it and never imports scipy.ndimage."""
+    cache = tmp_path / "cache"
+    first, timing = _probe_plan(tmp_path, cache)
+    assert first == {"csgraph_before_search": True, "ndimage": True}
+    assert timing["setup_s"] > 0.0 and timing["search_s"] > 0.0
+    assert len(list((cache / "maps").glob("field-*.npz"))) == 1
+    second, timing = _probe_plan(tmp_path, cache)
+    assert second == {"csgraph_before_search": True, "ndimage": False}
+    assert set(timing) >= {"search_s", "optimize_s", "headless_s", "setup_s"}
