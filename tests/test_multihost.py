@@ -290,7 +290,7 @@ def test_link_cut_stops_the_vcu_within_its_watchdog_and_driving_resumes(pair: di
     _poll(lambda: any(f["max_speed"] > 0.05 for f in frames.since(back)), 60, "driving resumed after the link returned")
 
 
-def test_any_identity_engages_the_estop_across_hosts(pair: dict[str, Any]) -> None:
+def test_anyone_engages_the_estop_but_only_the_operator_clears_it(pair: dict[str, Any]) -> None:
     hosts: netns.Hosts = pair["hosts"]
     env = _role(pair["env"], pair["pki"], "observer")
     res = hosts.run("b", [PY, "-m", "tests.helpers.mh_probe", "estop", "--robot", "r2"], env=env, timeout=60,
@@ -303,3 +303,19 @@ def test_any_identity_engages_the_estop_across_hosts(pair: dict[str, Any]) -> No
         return "vcu: mode ESTOP" in r.stdout
 
     _poll(estop, 30, "r2's VCU in ESTOP after an observer's engage from b")
+
+    # only the operator clears: an observer's clear on the clear key is denied by the ACL, and one on
+    # cmd/estop (which anyone may put) is refused by the VCU (--secure-estop, set by the launcher)
+    for extra in ([], ["--on-estop-key"]):
+        res = hosts.run("b", [PY, "-m", "tests.helpers.mh_probe", "estop-clear", "--robot", "r2", *extra], env=env,
+                        timeout=60, cwd=ROOT)
+        assert res.returncode == 0, res.stderr
+    # a safety property is a "never": watch a bounded window (the clears above were sent within 1 s each)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        assert estop(), "a non-operator identity cleared r2's E-stop"
+    op = _role(pair["env"], pair["pki"], "operator")
+    res = hosts.run("b", [PY, "-m", "tests.helpers.mh_probe", "estop-clear", "--robot", "r2"], env=op, timeout=60,
+                    cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    _poll(lambda: not estop(), 30, "r2's E-stop cleared by the operator")

@@ -97,6 +97,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--status-rate", type=float, default=DEFAULT_STATUS_RATE_HZ,
                         help=f"rate of caws/<robot>/vcu/status in Hz (default {DEFAULT_STATUS_RATE_HZ:g}), "
                              "plus one on every mode change")
+    parser.add_argument("--secure-estop", action="store_true",
+                        help="take an E-stop CLEAR only from caws/<robot>/cmd/estop/clear (which access control "
+                             "grants the operator alone); a clear on cmd/estop is then refused and counted. "
+                             "The launcher sets it when access control is on")
     parser.add_argument("--state-dir", default=None, metavar="DIR",
                         help=f"where the E-stop latch is kept across restarts (default ${STATE_DIR_ENV}, "
                              "else $XDG_STATE_HOME/caws or ~/.local/state/caws)")
@@ -148,6 +152,7 @@ class VcuNode:
         keys: Keys,
         *,
         event_frames: bool = False,
+        secure_estop: bool = False,
         status_rate_hz: float = DEFAULT_STATUS_RATE_HZ,
         clock: Callable[[], float] = time.monotonic,
         latch: LatchStore | None = None,
@@ -160,6 +165,8 @@ class VcuNode:
         self.bus = bus
         self.keys = keys
         self.event_frames = event_frames
+        #: clears only on the operator's key (cmd/estop/clear); engages on either key
+        self.secure_estop = secure_estop
         self.clock = clock
         self.wall_clock = wall_clock
         self.latch = latch
@@ -182,6 +189,9 @@ class VcuNode:
         self._status_out = Outbox("caws.vcu_status/1")
         self._twist_inbox = Inbox("caws.body_twist/1", keys.body_twist)
         self._estop_inbox = Inbox("caws.estop/1", keys.estop)
+        self._clear_inbox = Inbox("caws.estop/1", keys.estop_clear)
+        #: clears refused because they came on cmd/estop while --secure-estop is on
+        self.clears_refused = 0
         self._burst = BurstLog(log)
         self._last_published_mode: Mode | None = None
         self._acc_limits = dict.fromkeys(LIMIT_NAMES, False)
@@ -214,11 +224,22 @@ class VcuNode:
                 self._wake.notify()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
+        self._take_estop(self._estop_inbox.decode_sample(sample), clear_allowed=not self.secure_estop)
+
+    def _on_estop_clear(self, sample: zenoh.Sample) -> None:
+        self._take_estop(self._clear_inbox.decode_sample(sample), clear_allowed=True)
+
+    def _take_estop(self, msg: dict[str, Any] | None, *, clear_allowed: bool) -> None:
         t = self.clock()
-        msg = self._estop_inbox.decode_sample(sample)
         if msg is None:
             return
-        self._push(self._estops, EstopRequest(bool(msg["engage"]), t, f"zenoh {msg.get('source', '')}".strip()))
+        engage = bool(msg["engage"])
+        if not engage and not clear_allowed:
+            self.clears_refused += 1
+            self._burst.warning("clear", "E-stop CLEAR on %s refused: with --secure-estop only %s clears",
+                                self.keys.estop, self.keys.estop_clear)
+            return
+        self._push(self._estops, EstopRequest(engage, t, f"zenoh {msg.get('source', '')}".strip()))
 
     def _read_bus(self) -> None:
         while not self._closing.is_set():
@@ -243,6 +264,7 @@ class VcuNode:
         self._subs = [
             s.declare_subscriber(self.keys.body_twist, self._on_twist),
             s.declare_subscriber(self.keys.estop, self._on_estop),
+            s.declare_subscriber(self.keys.estop_clear, self._on_estop_clear),
         ]
         self._reader = threading.Thread(target=self._read_bus, name="vcu-can-rx", daemon=True)
         self._reader.start()
@@ -378,7 +400,8 @@ class VcuNode:
             "queue_overflow": c.queue_overflow,
             "step_errors": c.step_errors,
             "twist_payloads_rejected": self._twist_inbox.rejected,
-            "estop_payloads_rejected": self._estop_inbox.rejected,
+            "estop_payloads_rejected": self._estop_inbox.rejected + self._clear_inbox.rejected,
+            "estop_clears_refused": self.clears_refused,
             # by reason: too_large, too_deep, not_json, schema, stale, future, replay, error
             **{f"twist_rejected_{k}": v for k, v in sorted(self._twist_inbox.reasons.items())},
             **{f"estop_rejected_{k}": v for k, v in sorted(self._estop_inbox.reasons.items())},
@@ -466,7 +489,7 @@ def run(args: argparse.Namespace) -> int:
     with open_session(args.zenoh_port) as session:
         bus = open_bus(spec, can_filters=core.can_filters(), **bus_kwargs)
         node = VcuNode(core, session, bus, keys, event_frames=args.event_frames, status_rate_hz=args.status_rate,
-                       latch=latch)
+                       latch=latch, secure_estop=args.secure_estop)
         token = None
         try:
             node.start()

@@ -338,6 +338,8 @@ class Launcher:
         if spec.takes_start and c.start is not None:
             x, y, yaw = (float(v) for v in c.start)  # the '=' form: a negative value is not an option
             argv += [f"--x={x!r}", f"--y={y!r}", f"--yaw={yaw!r}"]
+        if spec.name == "vcu" and c.router is not None and c.router.acl is not None:
+            argv += ["--secure-estop"]  # clears only on cmd/estop/clear, which the ACL gives the operator
         argv += list(spec.extra) + list(c.node_args.get(spec.name, []))
         return argv
 

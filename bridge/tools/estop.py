@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         confirmed = False
         while True:
             # Repeated until confirmed: a single sample may be lost before the VCU subscribed.
-            session.put(keys.estop, out.make(engage=engage, source="caws estop"))
+            # a clear goes on its own key: with access control on, only the operator may put there
+            session.put(keys.estop if engage else keys.estop_clear, out.make(engage=engage, source="caws estop"))
             time.sleep(0.1)
             if modes and ((modes[-1] == "ESTOP") == engage):
                 confirmed = True

@@ -104,7 +104,8 @@ def _estop(args: argparse.Namespace, clear: bool) -> int:
     out = Outbox("caws.estop/1")
     with open_session() as s:
         for _ in range(10):
-            s.put(keys.estop_clear if clear else keys.estop, out.make(engage=not clear, source="mh_probe"))
+            key = keys.estop_clear if clear and not args.on_estop_key else keys.estop
+            s.put(key, out.make(engage=not clear, source="mh_probe"))
             time.sleep(0.1)
         flush_to_router(s, 3.0)
     _emit(sent=10)
@@ -209,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wz", type=float, default=0.0)
     p.add_argument("--connect", default=None)
     p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--on-estop-key", action="store_true",
+                   help="estop-clear: put the clear on cmd/estop (which a --secure-estop VCU refuses)")
     args = p.parse_args(argv)
     if args.mode == "join" and math.isinf(args.seconds):
         args.seconds = 2.0
