@@ -11,7 +11,13 @@ lines on stdout, so the test (in the machine's namespace) reads what happened in
 - ``estop-clear`` / ``estop``: publish 10 E-stop clears (on the clear key) or engages.
 - ``join [--connect EP]``: try to open a session (``--connect``: a client of that endpoint
   directly) and subscribe to ``caws/**``, then publish one twist; ``{"open": bool, "seen": n}``.
-- ``latency``: see benchmarks/multihost_bench.py.
+- ``inject --rate HZ``: any rate (0: as fast as ``send()`` goes), for flood tests.
+- ``latency``: twist → first ``WHEEL_CMD_FL`` frame that reflects it, ``--samples`` times: the
+  wheels are held at standstill (zero twists until the frames show zero speed), then one step
+  twist of ±``--vx`` is put; one line ``{"i", "ms", "tx_ms"}`` per sample: ``ms`` from just
+  before ``put`` to this process receiving the frame, ``tx_ms`` to the frame's own stamp (the
+  VCU's wall clock at send: meaningful when both hosts share a clock, as namespaces do); None
+  when no frame reflected the twist within 2 s. Used by benchmarks/multihost_bench.py.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import random
 import sys
 import threading
 import time
@@ -57,22 +64,26 @@ def _frames(args: argparse.Namespace) -> int:
 
 
 def _inject(args: argparse.Namespace) -> int:
-    """Put frames with ``--mark-id`` on the zenoh CAN bus at 50 Hz (as whatever role this is)."""
+    """Put frames with ``--mark-id`` on the zenoh CAN bus at ``--rate`` Hz (as whatever role this is)."""
     import can
 
     from bridge.can.zenoh_bus import ZenohCanBus
 
     bus = ZenohCanBus(channel="vcan0", robot=args.robot)
+    period = 1.0 / args.rate if args.rate > 0 else 0.0
     sent = 0
     try:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < args.seconds:
+        while (now := time.monotonic()) - t0 < args.seconds:
             bus.send(can.Message(arbitration_id=args.mark_id, data=bytes(8), is_extended_id=False))
             sent += 1
-            time.sleep(0.02)
+            if period:
+                # paced on the start time, so a slow send() does not lower the rate
+                time.sleep(max(0.0, t0 + sent * period - now))
+        elapsed = time.monotonic() - t0
     finally:
         bus.shutdown()
-    _emit(sent=sent)
+    _emit(sent=sent, seconds=round(elapsed, 3))
     return 0
 
 
@@ -139,7 +150,7 @@ def _join(args: argparse.Namespace) -> int:
 
 
 def _latency(args: argparse.Namespace) -> int:
-    """Twist → first WHEEL_CMD frame whose speed reflects it, repeated; one line per sample (ms)."""
+    """Twist → first WHEEL_CMD_FL frame whose speed reflects it, repeated; one line per sample (ms)."""
     from bridge.can.codec import CanCodec
     from bridge.can.zenoh_bus import ZenohCanBus
     from bridge.model.messages import Outbox
@@ -151,8 +162,11 @@ def _latency(args: argparse.Namespace) -> int:
     fl = codec.message_id("WHEEL_CMD_FL")
     out = Outbox("caws.body_twist/1")
     lock = threading.Lock()
-    waiting: dict[str, Any] = {}
-
+    # "sign": the step being waited for; "t"/"stamp": when its first frame arrived / was sent;
+    # "still": monotonic time since which every FL frame showed zero speed (None: moving)
+    state: dict[str, Any] = {"still": None}
+    stop = threading.Event()
+    rng = random.Random(args.seed)
     bus = ZenohCanBus(channel="vcan0", robot=args.robot)
 
     def reader() -> None:
@@ -160,37 +174,59 @@ def _latency(args: argparse.Namespace) -> int:
             msg = bus.recv(0.1)
             if msg is None or msg.arbitration_id != fl:
                 continue
+            t_rx = time.time()
             speed = float(codec.decode(msg).signals["WHEEL_SPEED"])
             with lock:
-                if "sign" in waiting and "t" not in waiting and speed * waiting["sign"] > 0.005:
-                    waiting["t"] = time.perf_counter()
+                if abs(speed) < 1e-6:
+                    if state["still"] is None:
+                        state["still"] = time.monotonic()
+                else:
+                    state["still"] = None
+                if "sign" in state and "t" not in state and speed * state["sign"] > 0.005:
+                    state["t"], state["stamp"] = t_rx, float(msg.timestamp)
 
-    stop = threading.Event()
+    def standstill_for(seconds: float) -> bool:
+        with lock:
+            since = state["still"]
+        return since is not None and time.monotonic() - since >= seconds
+
     th = threading.Thread(target=reader, daemon=True)
     th.start()
     try:
         with open_session() as s:
             for i in range(args.samples):
                 sign = 1.0 if i % 2 == 0 else -1.0
-                # hold zero until the wheel frames show standstill, then step
-                t_end = time.monotonic() + 3.0
-                while time.monotonic() < t_end:
+                # zero twists (inside the VCU's 0.3 s watchdog) until the frames show standstill
+                t_hold = time.monotonic()
+                while time.monotonic() - t_hold < args.hold_max:
                     s.put(keys.body_twist, out.make(vx=0.0, vy=0.0, wz=0.0))
                     time.sleep(0.05)
+                    if time.monotonic() - t_hold >= args.hold_min and standstill_for(0.2):
+                        break
+                # a random phase against the VCU's 20 ms cycle (the hold loop's 50 ms period is
+                # a multiple of it: without this every step would land at the same cycle phase)
+                time.sleep(rng.uniform(0.0, 0.05))
                 with lock:
-                    waiting.clear()
-                    waiting["sign"] = sign
-                t_send = time.perf_counter()
-                s.put(keys.body_twist, out.make(vx=0.3 * sign, vy=0.0, wz=0.0))
+                    for k in ("t", "stamp"):
+                        state.pop(k, None)
+                    state["sign"] = sign
+                t_send = time.time()
+                s.put(keys.body_twist, out.make(vx=args.vx * sign, vy=0.0, wz=0.0))
                 deadline = time.monotonic() + 2.0
-                got = None
+                got: tuple[float, float] | None = None
                 while time.monotonic() < deadline:
                     with lock:
-                        got = waiting.get("t")
+                        if "t" in state:
+                            got = (state["t"], state["stamp"])
                     if got is not None:
                         break
                     time.sleep(0.001)
-                _emit(i=i, ms=None if got is None else round(1000 * (got - t_send), 3))
+                with lock:
+                    state.pop("sign", None)
+                if got is None:
+                    _emit(i=i, ms=None, tx_ms=None)
+                else:
+                    _emit(i=i, ms=round(1000 * (got[0] - t_send), 3), tx_ms=round(1000 * (got[1] - t_send), 3))
     finally:
         stop.set()
         th.join(1.0)
@@ -210,6 +246,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wz", type=float, default=0.0)
     p.add_argument("--connect", default=None)
     p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0, help="latency: seed of the random step phase")
+    p.add_argument("--rate", type=float, default=50.0, help="inject: frames per second (0: as fast as possible)")
+    p.add_argument("--hold-min", type=float, default=0.5, help="latency: least zero-twist time between steps (s)")
+    p.add_argument("--hold-max", type=float, default=3.0, help="latency: most zero-twist time between steps (s)")
     p.add_argument("--on-estop-key", action="store_true",
                    help="estop-clear: put the clear on cmd/estop (which a --secure-estop VCU refuses)")
     args = p.parse_args(argv)
