@@ -25,10 +25,12 @@ long-running service meets new horizons without end).
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -96,7 +98,13 @@ class SolverOptions:
     #: toy20 31 instead of 37 iterations at half the CPU time; the car park's first 8 (of every 7th)
     #: pairs with IPOPT alone 8/8 instead of 4/8 within ``max_wall_time``, 10 % less CPU.
     mu_oracle: str = "loqo"
-    mu_init: float = 1e-1
+    mu_init: float = 1e-1  #: IPOPT's initial barrier parameter
+    #: fatrop's initial barrier parameter. 1 rather than 0.1: the warm start sits far inside
+    #: some inequality rows and on the boundary of others, and a larger first barrier centres it
+    #: before fatrop takes long steps. Synthetic C-AWS suite (``optimize_bench.py``, 30 paths):
+    #: 25/30 converged instead of 22/30 at 14 % less CPU; toy20 29 instead of 40 iterations; car
+    #: park (12 pairs) 348 vs 351 iterations.
+    fatrop_mu_init: float = 1.0
     bound_push: float = 1e-2  #: IPOPT bound_push / bound_frac: keep a good warm start close
     compile: bool = True  #: compile the stage functions to C (cached on disk); else CasADi VM
     compile_flags: tuple[str, ...] = ("-O1",)
@@ -186,7 +194,7 @@ def _cache_dir() -> Path:
     return Path(root) / "ocp"
 
 
-def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> list[ca.Function] | None:
+def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> tuple[list[ca.Function], Path] | None:
     """C code for the stage functions, compiled into a shared library cached on disk by the hash of
     its source (so a changed model or vehicle never loads a stale library). None if no compiler."""
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
@@ -217,7 +225,51 @@ def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> list[ca.Function
             shutil.copyfile(tmp_so, part)
             os.replace(part, out)  # atomic: concurrent processes never load a half-written file
             log.info("compiled NLP stage functions in %.1f s -> %s", time.perf_counter() - t0, out)
-    return [ca.external(fn.name(), str(out)) for fn in fns]
+    return [ca.external(fn.name(), str(out)) for fn in fns], out
+
+
+#: Sources whose text decides the stage functions (with the vehicle, model, flags and CasADi
+#: version): the content key of the on-disk index below.
+_KEY_MODULES = ("planner.ocp_stage", "bridge.model.kinematics", "bridge.model.vehicle", __name__)
+
+
+def _content_key(vehicle: Vehicle, model: ModelOptions, flags: tuple[str, ...]) -> str:
+    """A digest of everything the generated stage code depends on, cheap to compute (the source
+    digest of :func:`_compile` needs the derivatives built and the C generated: ~180 ms CPU)."""
+    h = hashlib.sha256(repr((vehicle, model, flags, getattr(ca, "__version__", ""))).encode())
+    for name in _KEY_MODULES:
+        h.update(Path(str(sys.modules[name].__file__)).read_bytes())
+    return h.hexdigest()[:20]
+
+
+def _index_path(key: str) -> Path:
+    return _cache_dir() / f"caws_index_{key}.json"
+
+
+def _load_indexed(key: str) -> tuple[list[ca.Function], dict[str, int]] | None:
+    """The compiled stage functions and row counts recorded under ``key`` (None: not recorded, or
+    the library is gone)."""
+    try:
+        doc = json.loads(_index_path(key).read_text())
+        lib = _cache_dir() / str(doc["library"])
+        if not lib.is_file():
+            return None
+        counts = {str(k): int(v) for k, v in doc["counts"].items()}
+        return [ca.external(name, str(lib)) for name in doc["functions"]], counts
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        return None
+
+
+def _record_index(key: str, lib: Path, fns: list[ca.Function], counts: dict[str, int]) -> None:
+    """Write the index entry (atomically; a failure only costs the next process the codegen)."""
+    path = _index_path(key)
+    part = path.with_suffix(f".{os.getpid()}.part")
+    doc = {"library": lib.name, "functions": [fn.name() for fn in fns], "counts": counts}
+    try:
+        part.write_text(json.dumps(doc))
+        os.replace(part, path)
+    except OSError as exc:
+        log.info("could not record the stage-function index %s: %s", path, exc)
 
 
 #: Stage functions per (vehicle variant, model variant, compile settings): 4 model variants
@@ -236,8 +288,20 @@ def get_stage_functions(vehicle: Vehicle, model: ModelOptions, options: SolverOp
     if sf is not None:
         return sf
     t0 = time.perf_counter()
-    fns, counts = _stage_derivatives(vehicle, model)
-    compiled = _compile(fns, options.compile_flags) if options.compile else None
+    # A process that finds the library recorded under the content key loads it directly (no SX
+    # derivatives, no code generation); otherwise build, compile (or find by source digest), record.
+    ckey = _content_key(vehicle, model, options.compile_flags) if options.compile else ""
+    found = _load_indexed(ckey) if options.compile else None
+    compiled: list[ca.Function] | None = None
+    if found is not None:
+        compiled, counts = found
+        fns = compiled
+    else:
+        fns, counts = _stage_derivatives(vehicle, model)
+        built = _compile(fns, options.compile_flags) if options.compile else None
+        if built is not None:
+            compiled = built[0]
+            _record_index(ckey, built[1], fns, counts)
     use = compiled or fns
     sf = StageFunctions(
         g=use[0], f=use[1], jac=use[2], grad=use[3], grad_l=use[4], hess_l=use[5], hess_triu=use[6], counts=counts,
@@ -459,7 +523,7 @@ def _make_solver(
             "print_level": 0,
             "tol": options.tol,
             "max_iter": options.max_iter,
-            "mu_init": options.mu_init,
+            "mu_init": options.fatrop_mu_init,
         }
         if fns is not None:
             common["cache"] = {
