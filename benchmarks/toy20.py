@@ -43,6 +43,9 @@ KNOTS = 21
 DT = 0.1
 END = (2.0, 2.0, 0.0)
 START_SPEED = 0.5
+#: s, the authors' toy solve as issue 12 measured it on this machine kind (IPOPT, 53 iterations);
+#: the ratios printed are against it — run their script beside this one for a same-machine figure
+THEIRS_S = 1.0
 
 
 def toy_reference(vehicle: Vehicle) -> Trajectory:
@@ -106,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"  warm x{len(warm)}: wall p50 {np.median(walls):.1f} ms (min {walls.min():.1f}), "
                 f"cpu p50 {np.median(cpus):.1f} ms, iterations {sorted({r.iterations for r, _ in warm})}"
+            )
+            print(
+                f"  vs the authors' {THEIRS_S:.2f} s: cold x{THEIRS_S / res.total_s:.1f} (cpu x{THEIRS_S / cpu:.1f}), "
+                f"warm x{THEIRS_S * 1e3 / np.median(walls):.1f} (cpu x{THEIRS_S * 1e3 / np.median(cpus):.1f})"
             )
     except (StackError, ValueError) as exc:
         print(f"toy20: {exc}")
