@@ -259,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--obstacles", action="store_true", help="add boxes near every synthetic path")
     ap.add_argument("--solver", default=None, help="fatrop (default) or ipopt")
     ap.add_argument("--hessian", default=None, help="IPOPT: exact or limited-memory")
+    ap.add_argument("--fatrop-mu-init", type=float, default=None, help="fatrop's initial barrier (default 1.0)")
+    ap.add_argument("--mu-oracle", default=None, help="IPOPT's adaptive barrier oracle (default loqo)")
     ap.add_argument("--no-compile", action="store_true", help="stage functions in the CasADi VM")
     ap.add_argument("--assembly", default=None, help="stage (default) or sx (one expanded SX NLP)")
     ap.add_argument("--buckets", action="store_true", help="pad horizons to ocp.DEFAULT_BUCKETS (default: exact)")
@@ -274,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
         sopts = replace(sopts, solver=args.solver)
     if args.hessian:
         sopts = replace(sopts, hessian_approximation=args.hessian)
+    if args.fatrop_mu_init is not None:
+        sopts = replace(sopts, fatrop_mu_init=args.fatrop_mu_init)
+    if args.mu_oracle:
+        sopts = replace(sopts, mu_oracle=args.mu_oracle)
     if args.no_compile:
         sopts = replace(sopts, compile=False)
     if args.assembly:
