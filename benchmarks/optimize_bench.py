@@ -229,8 +229,8 @@ def run(method: str, cases: list[Case], params: OptimizerParams) -> Stats:
 
             prm = replace(optimizer_params(method), solver=params.solver, buckets=params.buckets)
         try:
-            first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm)
-            again = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm)
+            first = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm, method=method)
+            again = optimize_detailed(case.reference, vehicle, distance_field=case.field, params=prm, method=method)
         except PlannerError as exc:
             st.failures.append(f"{case.name}: {str(exc)[:240]}")
             log.info("%s %s failed: %s", method, case.name, exc)
