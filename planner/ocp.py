@@ -606,10 +606,26 @@ def get_ocp(vehicle: Vehicle, horizon: int, model: ModelOptions, options: Solver
         ocp = _CACHE.get(key)
     if ocp is not None:
         return ocp, False
-    ocp = build_ocp(vehicle, horizon, model, options)
+    ocp = _load_or_build(vehicle, int(horizon), model, options)
     with _CACHE_LOCK:
         _CACHE.setdefault(key, ocp)
         return _CACHE[key], True
+
+
+def _load_or_build(vehicle: Vehicle, horizon: int, model: ModelOptions, options: SolverOptions) -> Ocp:
+    """The NLP from the on-disk solver cache of :mod:`planner.nlp_disk_cache` (a new process skips
+    the build), else built and stored there."""
+    from planner import nlp_disk_cache
+
+    t0 = time.perf_counter()
+    key = nlp_disk_cache.solver_key(vehicle, horizon, model, options)
+    hit = nlp_disk_cache.load(key)
+    if hit is not None:
+        solver, counts = hit
+        return Ocp(solver, _layout(vehicle, horizon, counts), time.perf_counter() - t0, options, model, counts)
+    ocp = build_ocp(vehicle, horizon, model, options)
+    nlp_disk_cache.store(key, ocp.solver, ocp.stage_counts)
+    return ocp
 
 
 def clear_cache(stages: bool = False) -> None:
