@@ -37,6 +37,8 @@ from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
 
 log = logging.getLogger(__name__)
+#: Lines of zenoh's access-control TRACE/DEBUG log that are not denials: dropped, not passed on.
+_ACL_NOISE = (b"is authorized to", b"caching permissions", b"Access control is enabled")
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -184,7 +186,7 @@ class DenialTap:
                 *lines, buf = buf.split(b"\n")
                 keep = []
                 for raw in lines:
-                    if b"is authorized to" in raw:  # the same TRACE module logs every allowed message
+                    if any(noise in raw for noise in _ACL_NOISE):  # the same module logs what it allows
                         continue
                     d = parse_denial(raw.decode("utf-8", "replace"))
                     if d is None:

@@ -407,7 +407,8 @@ def open_session(port: int | None = None) -> zenoh.Session:
         return zenoh.open(cfg)
     except Exception as exc:
         tls = " with the role certificate of $CAWS_TLS_ROLE (is it signed by the router's CA?)" \
-            if os.environ.get(TLS_DIR_ENV) else ""
+            if os.environ.get(TLS_DIR_ENV) else \
+            " (if the stack runs with `caws launch --tls`, set CAWS_TLS_DIR and CAWS_TLS_ROLE)"
         raise ConfigError(
             f"cannot reach the zenoh router at {endpoint(port)}{tls} ({_plain(exc)}): start the stack first "
             f"(`caws launch`, which hosts the router), or point at its port with {PORT_ENV} / --zenoh-port"
