@@ -1,6 +1,6 @@
 """Multi-host benchmark: twist → wheel frame latency and CAN frame rate between namespace hosts.
 
-Two hosts are network namespaces on one Linux bridge (``tests/helpers/netns.py``): host ``a``
+Two hosts are network namespaces on one Linux bridge (``sim/netns.py``): host ``a``
 runs ``caws launch --only vcu,sim`` (the vehicle, its router listening on its address), host
 ``b`` runs ``caws launch --router-only`` peered with it and the measuring probes
 (``tests/helpers/mh_probe.py``). Each link mode is a fresh pair of hosts:
@@ -43,12 +43,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from any directory: tests.helpers, sim
-    sys.path.insert(0, str(ROOT))
+from sim import netns
+from sim.calibration import calibrate
 
-from sim.calibration import calibrate  # noqa: E402
-from tests.helpers import netns  # noqa: E402
+#: the checkout: the probes (tests/helpers/mh_probe.py) run from it, as ``python -m`` in each host
+ROOT = Path(__file__).resolve().parents[1]
 
 log = logging.getLogger("multihost_bench")
 PY = sys.executable

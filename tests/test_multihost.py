@@ -1,6 +1,6 @@
 """The stack across hosts: network-namespace hosts, one router per host, mutual TLS, role ACL.
 
-Hosts are network namespaces on one bridge (tests/helpers/netns.py); every address lives inside
+Hosts are network namespaces on one bridge (sim/netns.py); every address lives inside
 them. ``mesh``: host a runs ``vcu,sim`` (the vehicle), b ``planner,follower``, c the operator's
 router only, d has no router and no certificate. ``pair``: a runs robots r1 and r2 (one launcher,
 one router each, peered), b a router only; a follower-role probe on b streams twists.
@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import netns
+from sim import netns
 
 pytestmark = [pytest.mark.multihost, pytest.mark.integration]
 _WHY = netns.unavailable()
