@@ -136,7 +136,9 @@ if has scenario; then
     mark "twist starts"
     caws twist 0.5 0.2 0.1 --for 4 > "$OUT/twist.txt" 2>&1 || fail "scenario: caws twist exited $?"
     mark "twist done"
-    caws estop > "$OUT/estop.txt" 2>&1 || fail "scenario: caws estop exited $?"
+    # --wait 30: under software emulation the confirming VCU status can take longer than the
+    # default 3 s to reach a freshly started tool (it returns as soon as the status confirms)
+    caws estop --wait 30 > "$OUT/estop.txt" 2>&1 || fail "scenario: caws estop exited $?"
     mark "estop done"
     thread_cpu > "$OUT/threads.txt" 2>&1
     # let the ramp to zero reach the bus: wait until VCU_STATUS reports ESTOP (MODE=3) is decoded
