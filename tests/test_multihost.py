@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 
 from sim import netns
+from sim.stack_probe import poll
 
 pytestmark = [pytest.mark.multihost, pytest.mark.integration]
 _WHY = netns.unavailable()
@@ -83,13 +84,7 @@ def _probe(hosts: netns.Hosts, host: str, env: dict[str, str], *args: str) -> Li
 
 
 def _poll(cond: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"not within {timeout:g} s: {what}")
+    return poll(cond, timeout, what, every=0.2)  # each try may start a process (caws status)
 
 
 def _launch(hosts: netns.Hosts, host: str, env: dict[str, str], log: Path, *args: str) -> subprocess.Popen[Any]:

@@ -236,7 +236,7 @@ def test_bridge_refuses_zenoh_writes_onto_vcan0_by_default(vcan0: str) -> None:
         # the mirror runs both ways (a kernel frame reaches zenoh), yet a zenoh ESTOP never reaches vcan0
         with open_bus("zenoh:vcan0", zenoh_port=rig.launcher.port, robot=rig.launcher.keys.robot) as zbus:
             poll(lambda: (raw.send(0x7A2, b"\x01"), (m := zbus.recv(timeout=0.5)) is not None
-                          and m.arbitration_id == 0x7A2)[1], SLOW, "the mirror carrying vcan0 to zenoh", interval=0.0)
+                          and m.arbitration_id == 0x7A2)[1], SLOW, "the mirror carrying vcan0 to zenoh", every=0.0)
         assert not _zenoh_write_reaches_kernel(rig, raw, 0x080, window_s=10.0)
 
 

@@ -26,6 +26,7 @@ import pytest
 from bridge.can.codec import ESTOP, WHEEL_FB, WHEELS, CanCodec
 from bridge.model.messages import Inbox, Outbox
 from sim.bus_check import LimitChecker
+from sim.stack_probe import poll as stack_poll
 
 pytestmark = pytest.mark.integration
 
@@ -40,16 +41,8 @@ JITTER_S = 0.020
 CARRIER = [("FL", 1.26, 0.55), ("FR", 1.26, -0.55), ("RL", -1.26, 0.55), ("RR", -1.26, -0.55)]
 
 
-def poll(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.02) -> Any:
-    """Wait until ``cond()`` is truthy; returns its value. Fails naming ``what`` on timeout."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
+def poll(cond: Callable[[], Any], timeout: float, what: str) -> Any:
+    return stack_poll(cond, timeout, what, every=0.02)  # frames come every 20 ms
 
 
 def closed_form(vx: float, vy: float, wz: float) -> dict[str, tuple[float, float]]:

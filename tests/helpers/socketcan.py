@@ -15,7 +15,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import pytest
 
 from bridge.can.bus import socketcan_available
+from sim.stack_probe import poll
 
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "caws.dbc"
@@ -49,17 +49,6 @@ def vcan0() -> str:
         unavailable(_REASON)
     return "socketcan:vcan0"
 
-
-def poll(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
-    """Wait until ``cond()`` is truthy and return it; fail naming ``what`` on timeout."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(interval)
 
 
 # ---- a raw AF_CAN socket, independent of python-can ---------------------------------------------
@@ -93,7 +82,7 @@ class RawCan:
                 frames.append(got)
             return until(frames)
 
-        poll(step, timeout, what, interval=0.0)
+        poll(step, timeout, what, every=0.0)
         return frames
 
     def close(self) -> None:
