@@ -42,6 +42,7 @@ import casadi as ca
 import numpy as np
 
 from bridge.model.vehicle import Vehicle
+from bridge.shell import disk_cache
 from planner.cache import MB, BoundedLru, release_memory
 from planner.ocp_stage import (
     NM,
@@ -262,14 +263,9 @@ def _load_indexed(key: str) -> tuple[list[ca.Function], dict[str, int]] | None:
 
 def _record_index(key: str, lib: Path, fns: list[ca.Function], counts: dict[str, int]) -> None:
     """Write the index entry (atomically; a failure only costs the next process the codegen)."""
-    path = _index_path(key)
-    part = path.with_suffix(f".{os.getpid()}.part")
-    doc = {"library": lib.name, "functions": [fn.name() for fn in fns], "counts": counts}
-    try:
-        part.write_text(json.dumps(doc))
-        os.replace(part, path)
-    except OSError as exc:
-        log.info("could not record the stage-function index %s: %s", path, exc)
+    doc = json.dumps({"library": lib.name, "functions": [fn.name() for fn in fns], "counts": counts})
+    if not disk_cache.write_atomic(_index_path(key), lambda tmp: Path(tmp).write_text(doc)):
+        log.info("stage-function index %s not recorded (disk cache off or not writable)", _index_path(key))
 
 
 #: Stage functions per (vehicle variant, model variant, compile settings): 4 model variants
