@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from sim.bench import LABELS, METHODS, aggregate, report_markdown
+from sim.bench_report import LABELS, METHODS, aggregate, report_markdown
 
 #: Two short car-park pairs every method solves in a few seconds (3.8 m straight on, 10.4 m with a
 #: small heading change): the whole pipeline at a fraction of the cost of the first three pairs.
@@ -117,7 +117,7 @@ def test_aggregate_counts_success_only_for_reached_runs() -> None:
 
 
 def test_failure_reasons_say_what_went_wrong() -> None:
-    from sim.bench import failure_reason
+    from sim.bench_report import failure_reason
 
     assert failure_reason({"error": "SolverError: x"}) == "SolverError: x"
     assert "limit violations" in failure_reason({"bus_violations": {"angle": 2, "rate": 0}, "metrics": {}})

@@ -17,7 +17,9 @@ from PIL import Image
 from bridge.model.maps import load_parking_lot
 from bridge.model.vehicle import load_vehicle
 from sim import plots
-from sim.bench import METHODS, Trial, icm_figure, paths_figure
+from sim.bench_figures import icm_figure, paths_figure
+from sim.bench_report import METHODS
+from sim.bench_trials import Trial
 
 
 def _boxes_overlap(a: Any, b: Any) -> bool:

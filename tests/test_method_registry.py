@@ -75,11 +75,12 @@ def test_follower_kind() -> None:
 
 
 def test_bench_reads_the_registry() -> None:
-    from sim import bench
+    from sim import bench_figures, bench_report
 
-    assert bench.METHODS == NAMES
-    assert {m.name: m.label for m in REGISTRY} == bench.LABELS
-    assert set(bench.PAPER_TABLE_I) == set(NAMES) and set(bench.PAPER_TABLE_II) == {"omni", "s-aws", "c-aws"}
+    assert bench_report.METHODS == NAMES
+    assert {m.name: m.label for m in REGISTRY} == bench_report.LABELS
+    assert set(bench_report.PAPER_TABLE_I) == set(NAMES)
+    assert set(bench_report.PAPER_TABLE_II) == {"omni", "s-aws", "c-aws"}
     # widest first, so coinciding paths stay visible as nested lines
-    widths = [bench.WIDTHS[m] for m in bench.DRAW_ORDER]
-    assert widths == sorted(widths, reverse=True) and len(set(bench.COLOURS.values())) == len(NAMES)
+    widths = [bench_figures.WIDTHS[m] for m in bench_figures.DRAW_ORDER]
+    assert widths == sorted(widths, reverse=True) and len(set(bench_figures.COLOURS.values())) == len(NAMES)
