@@ -31,7 +31,6 @@ The CAN side is :mod:`sim.wheel_can`, both together on a clock :mod:`sim.core`, 
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,16 +41,15 @@ import numpy as np
 from bridge.model.kinematics import BodyEstimate, body_twist
 from bridge.model.se2 import arc_coefficients, compose_terms, exp_terms, wrap_angle
 from bridge.model.vehicle import Vehicle
-from sim.actuators import WheelCommand, rate_limited_lag
+from sim.actuators import WheelCommand, WheelModules
 from sim.collision import CollisionResult, footprint_collision
 from sim.params import SimParams
 
 if TYPE_CHECKING:
     from bridge.model.maps import OccupancyMap
 
-log = logging.getLogger(__name__)
 
-__all__ = ["Plant", "PlantState", "advance_pose"]
+__all__ = ["Plant", "PlantState", "advance_pose", "wheel_modules"]
 
 
 def advance_pose(
@@ -78,6 +76,17 @@ def advance_pose(
     if not -math.pi <= nyaw < math.pi:
         nyaw = float(wrap_angle(nyaw))
     return nx, ny, nyaw
+
+
+def wheel_modules(vehicle: Vehicle, params: SimParams, steer_tau: float, drive_tau: float) -> WheelModules:
+    """The vehicle's wheel modules with the sim's watchdog and tolerances (one recipe for both plants)."""
+    return WheelModules(
+        vehicle.wheel_names, vehicle.steer_limits[:, 0], vehicle.steer_limits[:, 1],
+        max_speed=vehicle.max_wheel_speed, max_steer_rate=vehicle.max_steer_rate,
+        max_accel=vehicle.max_wheel_accel, steer_tau=steer_tau, drive_tau=drive_tau,
+        watchdog_s=params.watchdog_timeout_s, steer_tolerance=params.steer_tolerance_rad,
+        speed_tolerance=params.speed_tolerance_mps,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,11 +150,10 @@ class Plant:
         self.drive_tau = vehicle.drive_time_constant if p.drive_time_constant_s is None else p.drive_time_constant_s
         self.grid = grid
         self._n = vehicle.n_wheels
-        self._lo = vehicle.steer_limits[:, 0].copy()
-        self._hi = vehicle.steer_limits[:, 1].copy()
         self._footprint = np.array(vehicle.footprint, dtype=float)
         self._t = 0.0
-        self._invalid = [0] * self._n
+        #: the wheel modules' command handling (shared with :class:`sim.dynamics.DynamicPlant`)
+        self.modules = wheel_modules(vehicle, p, self.steer_tau, self.drive_tau)
         self._state: PlantState
         self._reset_state(*pose)
 
@@ -167,10 +175,7 @@ class Plant:
                 raise ValueError(f"pose {name} must be finite, got {v!r}")
         # At rest, steering at 0 (or the nearest limit): the same state as a fresh start, so a
         # reset scenario does not depend on what ran before it.
-        self._steer = np.clip(0.0, self._lo, self._hi).astype(float)
-        self._speed = np.zeros(self._n)
-        self._cmd: list[WheelCommand | None] = [None] * self._n
-        self._cmd_t = [-math.inf] * self._n
+        self.modules.reset()
         self._x, self._y, self._yaw = float(x), float(y), float(wrap_angle(yaw))
         self._twist = (0.0, 0.0, 0.0)
         self._collision_events = 0
@@ -217,40 +222,19 @@ class Plant:
             vx=vx,
             vy=vy,
             wz=wz,
-            steer=tuple(float(v) for v in self._steer),
-            speed=tuple(float(v) for v in self._speed),
+            steer=tuple(float(v) for v in self.modules.steer),
+            speed=tuple(float(v) for v in self.modules.speed),
             lateral_slip=slip,
             max_lateral_slip=max_slip,
             enabled=tuple(bool(e) for e in enabled),
             timed_out=tuple(bool(e) for e in timed_out),
-            invalid_commands=tuple(self._invalid),
+            invalid_commands=tuple(self.modules.invalid),
             collision=bool(hit is not None and hit.collision),
             collision_cells=hit.cells if hit is not None else 0,
             collision_events=self._collision_events,
         )
 
-    # ---- commands ----------------------------------------------------------------------------
-
-    def _accept(self, i: int, cmd: WheelCommand) -> None:
-        """Take a new command for wheel ``i``: reject non-finite values, clamp out-of-range ones."""
-        p = self.params
-        steer, speed = float(cmd.steer), float(cmd.speed)
-        if not (math.isfinite(steer) and math.isfinite(speed)):
-            # A wheel module cannot act on NaN; it keeps the last good command and lets its
-            # watchdog run, exactly as for a frame that never arrived.
-            self._invalid[i] += 1
-            log.debug("wheel %s: non-finite command %r ignored", self.vehicle.wheels[i].name, cmd)
-            return
-        lo, hi = float(self._lo[i]), float(self._hi[i])
-        vmax = self.vehicle.max_wheel_speed
-        clamped_steer = min(max(steer, lo), hi)
-        clamped_speed = min(max(speed, -vmax), vmax)
-        if abs(clamped_steer - steer) > p.steer_tolerance_rad or abs(clamped_speed - speed) > p.speed_tolerance_mps:
-            # The servo hits its stop and the motor its top speed anyway; the count makes the
-            # VCU's mistake visible (FAULT = CMD_INVALID) instead of hiding it.
-            self._invalid[i] += 1
-        self._cmd[i] = WheelCommand(clamped_steer, clamped_speed, bool(cmd.enable))
-        self._cmd_t[i] = self._t
+    # ---- stepping ----------------------------------------------------------------------------
 
     def step(self, dt: float, commands: Sequence[WheelCommand | None] | None = None) -> PlantState:
         """Advance the plant by ``dt`` seconds.
@@ -264,37 +248,10 @@ class Plant:
         """
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
-        n = self._n
-        if commands is not None:
-            if len(commands) != n:
-                raise ValueError(f"expected {n} wheel commands (one per wheel, or None), got {len(commands)}")
-            for i, cmd in enumerate(commands):
-                if cmd is not None:
-                    self._accept(i, cmd)
-
-        p = self.params
+        self.modules.accept_all(commands, self._t)
+        enabled, timed_out = self.modules.advance(self._t, dt)
         v = self.vehicle
-        enabled = [False] * n
-        timed_out = [False] * n
-        for i in range(n):
-            cmd = self._cmd[i]
-            # The age at the start of the step; a tiny tolerance keeps float sums of 0.01 from
-            # deciding whether the 20th or the 21st tick times out.
-            stale = cmd is None or self._t - self._cmd_t[i] > p.watchdog_timeout_s + 1e-9
-            timed_out[i] = stale
-            if not stale and cmd is not None and cmd.enable:
-                enabled[i] = True
-                self._steer[i] = rate_limited_lag(
-                    float(self._steer[i]), cmd.steer, self.steer_tau, v.max_steer_rate, dt
-                )
-                self._speed[i] = rate_limited_lag(
-                    float(self._speed[i]), cmd.speed, self.drive_tau, v.max_wheel_accel, dt
-                )
-            else:
-                # Stopped or disabled: steering stays where it is, the drive brakes at the limit.
-                self._speed[i] = rate_limited_lag(float(self._speed[i]), 0.0, 0.0, v.max_wheel_accel, dt)
-
-        body = body_twist(v, self._steer, self._speed)
+        body = body_twist(v, self.modules.steer, self.modules.speed)
         vx0, vy0, wz0 = self._twist
         self._twist = (body.vx, body.vy, body.wz)
         self._x, self._y, self._yaw = advance_pose(
