@@ -35,8 +35,8 @@ if TYPE_CHECKING:
     from planner.optimizer import OptimizerParams
 
 __all__ = [
-    "DEFAULT_METHOD", "METHODS", "PlanResult", "is_bad_input", "optimizer_params", "plan", "plan_detailed",
-    "prepare", "search_params", "vehicle_for_method",
+    "DEFAULT_METHOD", "METHODS", "SEARCH_SETTINGS", "PlanResult", "is_bad_input", "named_search_params",
+    "optimizer_params", "plan", "plan_detailed", "prepare", "search_params", "vehicle_for_method",
 ]
 
 #: Method names, in registry order (:data:`bridge.model.methods.NAMES`).
@@ -44,6 +44,13 @@ METHODS = NAMES
 
 #: A pose (x m, y m, yaw rad) or a measured start state (x, y, yaw, vx, vy, wz, body-frame twist).
 PoseLike = Sequence[float]
+
+#: Named search settings a caller outside planner can ask for (it cannot build a ``SearchParams``):
+#: the project's defaults, or the authors' (:meth:`planner.search.SearchParams.authors`).
+SEARCH_SETTINGS = ("default", "authors")
+#: s, the wall-clock limits a work-counted plan runs with: never reached on any machine, so the
+#: expansion and iteration counts alone end a search or a solve.
+_UNBOUNDED_WALL_S = 1e9
 
 
 def vehicle_for_method(vehicle: Vehicle, method: str) -> Vehicle:
@@ -70,9 +77,10 @@ def search_params(method: str, params: SearchParams | None = None) -> SearchPara
     return dataclasses.replace(params or SearchParams(), **overrides)  # type: ignore[arg-type]
 
 
-def optimizer_params(method: str) -> OptimizerParams:
+def optimizer_params(method: str, *, work_budget: bool = False) -> OptimizerParams:
     """The optimizer settings of a method (the defaults with its record's options applied).
 
+    :param work_budget: no wall-clock limit on a solver call (its iteration limit alone ends it).
     :raises ConfigError: unknown method, or a method that has no optimizer stage.
     """
     from planner.optimizer import OptimizerParams
@@ -82,10 +90,27 @@ def optimizer_params(method: str) -> OptimizerParams:
     if options is None:
         raise ConfigError(f"method {method!r} has no optimizer stage")
     base = OptimizerParams()
+    if work_budget:
+        base = dataclasses.replace(base, solver=dataclasses.replace(base.solver, max_wall_time=_UNBOUNDED_WALL_S))
     if not options.disable and not options.verify_skip:
         return base
     return dataclasses.replace(base, disable=options.disable,
                                verify=dataclasses.replace(VerifyParams(), skip=options.verify_skip))
+
+
+def named_search_params(settings: str = "default", *, work_budget: bool = False) -> SearchParams | None:
+    """The search parameters called ``settings`` (:data:`SEARCH_SETTINGS`); None: the defaults as they are.
+
+    :param work_budget: count work, not time: no wall-clock limit, the expansion limit alone ends a
+        search, so a benchmark gets the same outcome on a slow machine as on a fast one.
+    :raises ConfigError: an unknown name (the message lists the known ones).
+    """
+    if settings not in SEARCH_SETTINGS:
+        raise ConfigError(f"unknown search settings {settings!r}; use one of {', '.join(SEARCH_SETTINGS)}")
+    base = SearchParams.authors() if settings == "authors" else None
+    if not work_budget:
+        return base
+    return (base or SearchParams()).replace(max_time_s=_UNBOUNDED_WALL_S)
 
 
 def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = None) -> None:
@@ -103,7 +128,8 @@ def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = 
 
 
 def _optimize(record: Method, grid: OccupancyMap, path: Trajectory, variant: Vehicle,
-              start_state: PoseLike | None, should_cancel: Callable[[], bool] | None) -> Trajectory:
+              start_state: PoseLike | None, should_cancel: Callable[[], bool] | None,
+              work_budget: bool = False) -> Trajectory:
     """The paper's second stage: smooth the search path into a time-optimal trajectory that keeps
     every constraint (and, beyond the paper, the footprint clear of obstacles). The optimizer
     verifies its result independently and raises SolverError rather than return a trajectory that
@@ -114,7 +140,7 @@ def _optimize(record: Method, grid: OccupancyMap, path: Trajectory, variant: Veh
     return run_optimizer(
         path, variant, start_state=start_state,
         distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=record.name,
-        params=optimizer_params(record.name), should_cancel=should_cancel,
+        params=optimizer_params(record.name, work_budget=work_budget), should_cancel=should_cancel,
     )
 
 
@@ -126,6 +152,12 @@ class PlanResult:
     search: SearchResult
     method: str
     vehicle: Vehicle  #: the variant actually planned for
+
+    @property
+    def search_knots(self) -> int:
+        """Knots of the search path. The authors' optimizer has one node per search node, so this is
+        the N of the paper's "per 20 steps" times (this optimizer resamples: its N is the output's)."""
+        return self.search.trajectory.n_knots
 
 
 def plan_detailed(
@@ -139,20 +171,26 @@ def plan_detailed(
     should_cancel: Callable[[], bool] | None = None,
     start_state: PoseLike | None = None,
     optimize: bool = True,
+    settings: str = "default",
+    work_budget: bool = False,
 ) -> PlanResult:
     """:func:`plan` with the search statistics (expansions, timings, connection kind)."""
     record = get_method(method)
     variant = record.variant(vehicle)
-    settings = search_params(method, params)
+    if params is None:
+        params = named_search_params(settings, work_budget=work_budget)
+    elif work_budget:
+        params = params.replace(max_time_s=_UNBOUNDED_WALL_S)
+    chosen = search_params(method, params)
     t_setup = time.perf_counter()
-    prepare(grid, variant, settings)
+    prepare(grid, variant, chosen)
     t0 = time.perf_counter()
-    found = search(grid, variant, start, goal, settings, should_cancel=should_cancel, method=method)
+    found = search(grid, variant, start, goal, chosen, should_cancel=should_cancel, method=method)
     search_s = time.perf_counter() - t0
     trajectory = found.trajectory
     optimize_s = headless_s = 0.0
     if record.optimizer is not None and optimize:
-        trajectory = _optimize(record, grid, trajectory, variant, start_state, should_cancel)
+        trajectory = _optimize(record, grid, trajectory, variant, start_state, should_cancel, work_budget)
         optimize_s, headless_s = trajectory.timing.optimize_s, trajectory.timing.headless_s
     timing = Timing(search_s=search_s, optimize_s=optimize_s, headless_s=headless_s, setup_s=t0 - t_setup)
     trajectory = dataclasses.replace(trajectory, method=method, vehicle=vehicle.name, timing=timing)
@@ -170,6 +208,8 @@ def plan(
     should_cancel: Callable[[], bool] | None = None,
     start_state: PoseLike | None = None,
     optimize: bool = True,
+    settings: str = "default",
+    work_budget: bool = False,
 ) -> Trajectory:
     """Plan a trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) for ``vehicle`` by ``method``.
 
@@ -182,10 +222,15 @@ def plan(
     :param optimize: False: return the search path of the method's vehicle variant (the search
         alone, e.g. for tests and search benchmarks).
     :param should_cancel: polled by the search and before every optimizer attempt.
+    :param settings: named search settings when ``params`` is None (:data:`SEARCH_SETTINGS`:
+        ``"default"`` or the authors' ``"authors"``).
+    :param work_budget: count work, not wall time: the search ends on its expansion limit and the
+        solvers on their iteration limits only, so the outcome is the same on a slower machine
+        (what a benchmark needs; a live planner keeps its deadlines).
     :raises planner.errors.SearchFailed: no trajectory (NoPathFound, PlannerTimedOut, PlannerCancelled).
     :raises bridge.errors.SolverError: the optimizer found no trajectory that passes verification.
     """
     return plan_detailed(
         grid, start, goal, vehicle, method, params, should_cancel=should_cancel, start_state=start_state,
-        optimize=optimize,
+        optimize=optimize, settings=settings, work_budget=work_budget,
     ).trajectory

@@ -126,11 +126,18 @@ class ClosedLoopResult:
         return int(sum(self.bus_violations.values()))
 
 
+#: s, the follower MPC's IPOPT wall-time limit in lockstep: never reached, so its iteration limit
+#: alone ends a solve and a run's outcome is the same on a slow or loaded machine (it was 2 s, which
+#: a loaded machine could hit).
+LOCKSTEP_SOLVE_WALL_S = 1e6
+
+
 def lockstep_follower_params(follower: FollowerCores) -> FollowerParamsLike:
-    """The follower's defaults for simulated time: no wall-clock deadline (IPOPT's own time limit
-    is raised to match), so a run does not depend on how loaded the machine is."""
+    """The follower's defaults for simulated time: no wall-clock deadline, and IPOPT's own time
+    limit out of reach (:data:`LOCKSTEP_SOLVE_WALL_S`), so a run depends on work, not on how fast or
+    loaded the machine is."""
     base = follower.FollowerParams()
-    return replace(base, wall_clock_deadline=False, mpc=replace(base.mpc, max_wall_s=2.0))
+    return replace(base, wall_clock_deadline=False, mpc=replace(base.mpc, max_wall_s=LOCKSTEP_SOLVE_WALL_S))
 
 
 _RECORDED = ("t", "pose", "twist", "steer", "speed", "slip", "collision")

@@ -84,3 +84,50 @@ def test_bench_reads_the_registry() -> None:
     # widest first, so coinciding paths stay visible as nested lines
     widths = [bench_figures.WIDTHS[m] for m in bench_figures.DRAW_ORDER]
     assert widths == sorted(widths, reverse=True) and len(set(bench_figures.COLOURS.values())) == len(NAMES)
+
+
+def test_s_aws_is_followed_by_a_symmetric_robot_the_others_by_the_described_one() -> None:
+    from bridge.model.methods import followed_vehicle
+
+    for name in NAMES:
+        driven = followed_vehicle(name, CARRIER)
+        if name == "s-aws":
+            assert driven.symmetric and driven.wheels == CARRIER.wheels  # same wheels, mirrored steering
+        else:
+            assert driven is CARRIER
+    six = dataclasses.replace(CARRIER, wheels=CARRIER.wheels + CARRIER.wheels[:2])
+    with pytest.raises(ConfigError, match="4-wheel"):
+        followed_vehicle("s-aws", six)
+
+
+def test_named_search_settings_and_work_budgets() -> None:
+    from planner.methods import named_search_params
+
+    assert named_search_params() is None  # the search's own defaults, untouched
+    authors = named_search_params("authors")
+    assert authors is not None and authors == SearchParams.authors()
+    assert authors.heuristic == "paper" and authors.max_iterations == 15_000
+    for settings in ("default", "authors"):
+        counted = named_search_params(settings, work_budget=True)
+        assert counted is not None and counted.max_time_s >= 1e9  # only the expansion limit ends it
+        assert counted.max_iterations == (authors if settings == "authors" else SearchParams()).max_iterations
+    with pytest.raises(ConfigError, match="default, authors"):
+        named_search_params("fastest")
+    assert optimizer_params("c-aws", work_budget=True).solver.max_wall_time >= 1e9
+    assert optimizer_params("c-aws").solver.max_wall_time < 100  # a live planner keeps its limit
+
+
+def test_a_work_budget_ignores_the_wall_clock() -> None:
+    """A wall-time budget no machine can meet times the search out; counting work it finishes."""
+    from bridge.model.maps import load_map, parking_lot_map_path, parking_lot_pairs
+    from planner.errors import PlannerTimedOut
+    from planner.methods import plan
+
+    grid = load_map(parking_lot_map_path())
+    _, _, start, goal = next(iter(parking_lot_pairs()))
+    hopeless = SearchParams(max_time_s=1e-9, check_every=1)
+    with pytest.raises(PlannerTimedOut) as caught:
+        plan(grid, start, goal, CARRIER, "search", hopeless)
+    assert caught.value.budget == "time"
+    traj = plan(grid, start, goal, CARRIER, "search", hopeless, work_budget=True)
+    assert math.hypot(traj.pose[-1][0] - goal[0], traj.pose[-1][1] - goal[1]) < 0.5

@@ -190,6 +190,11 @@ class PlanResultLike(Protocol):
     @property
     def vehicle(self) -> Vehicle: ...
 
+    @property
+    def search_knots(self) -> int:
+        """Knots of the search path before optimization (the paper's node count N)."""
+        ...
+
 
 @runtime_checkable
 class PlannerModule(Protocol):
@@ -206,6 +211,8 @@ class PlannerModule(Protocol):
         should_cancel: Callable[[], bool] | None = ...,
         start_state: Sequence[float] | None = ...,
         optimize: bool = ...,
+        settings: str = ...,
+        work_budget: bool = ...,
     ) -> Trajectory:
         """A trajectory from ``start`` to ``goal`` (x m, y m, yaw rad) by ``method``."""
         ...
@@ -221,6 +228,8 @@ class PlannerModule(Protocol):
         should_cancel: Callable[[], bool] | None = ...,
         start_state: Sequence[float] | None = ...,
         optimize: bool = ...,
+        settings: str = ...,
+        work_budget: bool = ...,
     ) -> PlanResultLike:
         """:meth:`plan` with the search statistics."""
         ...

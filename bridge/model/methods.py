@@ -10,10 +10,13 @@ benchmarks take their choices, labels and colours from here.
 Adding a method: one :class:`Method` entry in :data:`REGISTRY` (plus a variant function here if
 none of the existing ones fits, and the method's own code, e.g. a new search or optimizer option).
 
-Every method drives the *described* vehicle: the VCU and the sim always get the vehicle file as it
-is, whatever variant the method planned for — a plan that ignores the limits (OMNI) pays for it in
-slip on the real wheels, which is what the paper's comparison measures. So no record names a VCU
-kind: there is one.
+Which vehicle follows a method's plan (:func:`followed_vehicle`): the *described* one — the VCU and
+the follower get the vehicle file as it is, whatever variant the method planned for, so a plan that
+ignores the limits (OMNI) pays for it in slip on the real wheels, which is what the paper's
+comparison measures — unless the record says the robot itself is of the method's kind
+(``follow_variant``): S-AWS is a robot whose rear wheels mirror its front ones, so its VCU and its
+follower are symmetric too (no lateral velocity at the centre), as on the paper's S-AWS platform.
+The sim's wheels are the same in every case (the variant changes no wheel position).
 """
 
 from __future__ import annotations
@@ -95,6 +98,9 @@ class Method:
     #: methods has any; a request's own parameters are the base they apply to)
     search: Mapping[str, float | int | bool | str] = field(default_factory=lambda: MappingProxyType({}))
     follower: FollowerKind = "smooth"
+    #: True: the VCU and the follower drive the planned-for variant (a robot of the method's own
+    #: kind, S-AWS); False: the described vehicle (see the module docstring)
+    follow_variant: bool = False
     colour: str = "tab:gray"  #: matplotlib colour in every bench figure
     #: line width in the bench figures; wider lines are drawn first, so coinciding paths stay
     #: visible as nested lines
@@ -120,7 +126,8 @@ REGISTRY: tuple[Method, ...] = (
         paper_table_ii=(0.99, (2.9537, 9.7958), (0.2467, 0.2083), (0.1137, 0.0571)),
     ),
     Method(
-        "s-aws", "S-AWS", symmetric_steering, OptimizerOptions(), colour="tab:orange", width=2.4,
+        "s-aws", "S-AWS", symmetric_steering, OptimizerOptions(), follow_variant=True, colour="tab:orange",
+        width=2.4,
         paper_table_i=(0.214, 0.140, 0.015, 0.08, (1.463, 0.068, 0.187), (0.305, 0.157, 0.145),
                        (1.261, 1.200, 0.640)),
         paper_table_ii=(1.00, (0.8038, 0.7884), (2.1572, 0.4868), (1.3876, 0.3268)),
@@ -165,3 +172,12 @@ def follower_kind(name: str) -> FollowerKind:
     from elsewhere) is read as smooth."""
     found = _BY_NAME.get(name)
     return found.follower if found is not None else "smooth"
+
+
+def followed_vehicle(name: str, vehicle: Vehicle) -> Vehicle:
+    """The vehicle whose VCU and follower drive method ``name``'s plans (module docstring).
+
+    :raises ConfigError: unknown method, or a variant the vehicle cannot take (S-AWS on 6 wheels).
+    """
+    record = get_method(name)
+    return record.variant(vehicle) if record.follow_variant else vehicle
