@@ -173,3 +173,100 @@ def test_plan_figure_legends_hide_nothing(lot: Any, vehicle: Any, tmp_path: Path
     assert x0 < gx < x1 and y0 < gy < y1  # the goal is in the view, and no legend is on the axes
     out = plot_trajectory(tmp_path / "plan.png", lot.map, traj, vehicle, initial=result.search.trajectory)
     assert white_margin(out) < 0.05
+
+
+def _sheet_series(trials: list[Trial], seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Every method per trial; slide ratios of very different magnitudes (and zeros) per method."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict[str, Any]] = {}
+    for t in trials:
+        per = {}
+        for k, m in enumerate(METHODS):
+            s = _series(_arc(t.start[0], t.start[1], 20))
+            lam = np.abs(rng.normal(0.0, 10.0 ** (-1 - 2 * k), len(s["t"])))
+            lam[:5] = 0.0
+            s["slide"] = lam.tolist()
+            per[m] = s
+        out[t.name] = per
+    return out
+
+
+def test_contact_sheets_cover_every_trial_with_a_series_split_into_pages(tmp_path: Path, lot: Any,
+                                                                         vehicle: Any) -> None:
+    from sim.bench_figures import contact_sheets, sheet_trials
+
+    trials = [Trial(f"s{i}-e{j}", (24.0 + i, 20.0, 0.0), (42.0, 23.0 + j, 1.57)) for i in range(2) for j in range(6)]
+    series = _sheet_series(trials)
+    del series["s0-e2"]["s-aws"]  # a method without a run for this pair
+    series["s1-e5"] = {}  # a pair with no run at all: on no sheet
+    # The caller passes only 2 trials (the bench draws few pairs large): the sheets still show all 11.
+    shown = sheet_trials(series, trials[:2])
+    assert [t.name for t in shown[:2]] == ["s0-e0", "s0-e1"]
+    assert {t.name for t in shown} == {t.name for t in trials} - {"s1-e5"}
+    # ... the others in pair-number order, with the poses of their planned path's ends
+    assert [t.name for t in shown[2:]] == [f"s0-e{j}" for j in range(2, 6)] + [f"s1-e{j}" for j in range(5)]
+    ref = np.asarray(series["s1-e3"]["c-aws"]["ref_pose"])
+    assert next(t for t in shown if t.name == "s1-e3").goal == pytest.approx(tuple(ref[-1]))
+    files = contact_sheets(tmp_path, series, trials[:2], lot.map, vehicle, per_page=4)
+    names = [f.name for f in files]
+    assert names == [f"{kind}_sheet_{k:02d}.png" for k in (1, 2, 3) for kind in ("paths", "slide")]
+    for f in files:
+        assert f.stat().st_size < 2_000_000
+        with Image.open(f) as img:
+            assert min(img.size) > 200
+    with pytest.raises(ValueError, match="per_page"):
+        contact_sheets(tmp_path, series, trials, lot.map, vehicle, per_page=0)
+
+
+def test_paths_sheet_panels_name_their_pair_and_missing_methods(lot: Any, vehicle: Any) -> None:
+    from sim.bench_figures import paths_sheet
+
+    trials = [Trial("s0-e0", (24.0, 20.0, 0.0), (42.0, 23.0, 1.57)), Trial("s3-e4", (24.0, 30.0, 0.0),
+                                                                         (42.0, 33.0, 1.57))]
+    series = _sheet_series(trials)
+    del series["s3-e4"]["omni"]
+    fig = paths_sheet(series, trials, lot.map, vehicle, page=2, pages=3)
+    assert_readable(fig)
+    visible = [ax for ax in fig.get_axes() if ax.get_visible()]
+    assert [ax.get_title().split("\n")[0] for ax in visible] == ["s0-e0", "s3-e4"]
+    assert "no run: OMNI" in visible[1].get_title() and "no run" not in visible[0].get_title()
+    # one driven line per method with a run, plus the two footprints: 4 + 2 and 3 + 2 lines
+    assert [len(ax.get_lines()) for ax in visible] == [6, 5]
+    assert "page 2 of 3" in fig.get_suptitle()
+
+
+def test_slide_sheet_is_log_scale_with_a_floor_that_keeps_zeros_visible(vehicle: Any) -> None:
+    from sim.bench_figures import SLIDE_FLOOR, slide_sheet
+
+    trials = [Trial("s0-e0", (24.0, 20.0, 0.0), (42.0, 23.0, 1.57))]
+    series = _sheet_series(trials)
+    series["s0-e0"]["c-aws"]["slide"] = [0.0] * len(series["s0-e0"]["c-aws"]["t"])  # never slides
+    fig = slide_sheet(series, trials)
+    assert_readable(fig)
+    ax = fig.get_axes()[0]
+    assert ax.get_yscale() == "log"
+    assert ax.get_ylim()[0] < SLIDE_FLOOR  # the floor line is inside the view
+    lines = ax.get_lines()
+    floor_lines = [ln for ln in lines if ln.get_linestyle() == ":"]
+    assert len(floor_lines) == 1 and np.all(np.asarray(floor_lines[0].get_ydata()) == SLIDE_FLOOR)
+    data = [np.asarray(ln.get_ydata(), float) for ln in lines if ln.get_linestyle() != ":"]
+    assert len(data) == len(METHODS)
+    assert all(np.all(d >= SLIDE_FLOOR) for d in data)  # zeros sit on the floor, nothing under it
+    assert sum(bool(np.all(d == SLIDE_FLOOR)) for d in data) == 1  # C-AWS's zeros, drawn
+    assert "on the floor: C-AWS" in ax.get_title()
+    # OMNI's 1e-1 and the floor's 1e-6 both in view: five decades on one axis
+    top = max(float(d.max()) for d in data)
+    assert ax.get_ylim()[1] >= top and top / SLIDE_FLOOR > 1e4
+
+
+def test_bench_figures_keep_the_large_figures_and_add_the_sheets(tmp_path: Path, lot: Any, vehicle: Any) -> None:
+    from sim.bench_figures import figures
+
+    trials = [Trial("s0-e1", (24.0, 20.0, 0.0), (42.0, 23.0, 1.57)), Trial("s1-e2", (24.0, 30.0, 0.0),
+                                                                         (42.0, 33.0, 1.57))]
+    series = _sheet_series(trials)
+    files = figures(tmp_path, series, trials[:1], lot.map, vehicle, total_pairs=2)  # positional call as bench's
+    assert [f.name for f in files] == ["paths.png", "slide.png", "icm.png", "paths_sheet_01.png",
+                                       "slide_sheet_01.png"]
+    assert all(f.exists() for f in files)
+    assert figures(tmp_path / "none", {}, trials, lot.map, vehicle) == []
