@@ -8,11 +8,13 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from PIL import Image
 
-from sim.bench_report import LABELS, METHODS, aggregate, report_markdown
+from bridge.errors import ConfigError
+from sim.bench_report import LABELS, METHODS, aggregate, report_from_results, report_markdown
 
 #: Two short car-park pairs every method solves in a few seconds (3.8 m straight on, 10.4 m with a
 #: small heading change): the whole pipeline at a fraction of the cost of the first three pairs.
@@ -49,22 +51,31 @@ def test_bench_on_two_short_pairs_produces_all_outputs(tmp_path: Path) -> None:
             assert not r["bus_violations"] and not m["collided"]
     report = (out / "report.md").read_text()
     assert "with 1 job." in report and "Table I" in report and "Table II" in report
-    part_i, part_ii = report.split("## Table II", 1)
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
-            for line in part_i.splitlines() if line.startswith("| ") and not line.startswith("| Method")}
-    table_ii = [line for line in part_ii.splitlines() if line.startswith("| ") and not line.startswith("| Method")]
-    assert sorted(rows) == sorted(LABELS.values()) and len(table_ii) == len(METHODS)
+    t1 = {r[0]: r for r in _rows(_section(report, "Table I: dynamic performance, project's"))}
+    p1 = {r[0]: r for r in _rows(_section(report, "Table I: dynamic performance, paper's"))}
+    t2 = {r[0]: r for r in _rows(_section(report, "Table II: success"))}
+    assert sorted(t1) == sorted(p1) == sorted(t2) == sorted(LABELS.values())
     for method in METHODS:
         label = LABELS[method]
         mine = [r for r in trials if r["method"] == method]
         ok = [r for r in mine if r.get("ok")]
-        # Table II: the success rate, recomputed from the trials
-        line = next(ln for ln in table_ii if ln.split("|")[1].strip() == label)
-        assert f"{100 * len(ok) / len(mine):.1f} %" in line.split("|")[2], line
-        # Table I: the mean tracking error over the successful trials, recomputed
+        followed = [r for r in mine if r.get("stage") == "follow" and "timing" in r]
+        for r in followed:  # every followed trial carries the paper family, front axle named
+            assert r["metrics"]["paper"]["front_wheels"] == ["FL", "FR"], r["metrics"]["paper"]
+        # Table II: both success rates, recomputed from the trials
+        assert t2[label][1] == f"{100 * len(ok) / len(mine):.1f} %", t2[label]
+        if method != "search":
+            assert t2[label][2].startswith(f"{100 * len(followed) / len(mine):.1f} %"), t2[label]
+        # Table I: the mean tracking error over each family's trials, recomputed
         if ok:
             mean = sum(r["metrics"]["tracking_error_m"] for r in ok) / len(ok)
-            assert _cell_number(rows[label][0]) == pytest.approx(mean, abs=6e-4), rows[label]
+            assert _cell_number(t1[label][2]) == pytest.approx(mean, abs=6e-4), t1[label]
+        if followed:
+            mean = sum(r["metrics"]["paper"]["tracking_error_m"] for r in followed) / len(followed)
+            assert _cell_number(p1[label][2]) == pytest.approx(mean, abs=6e-4), p1[label]
+    paired = _rows(_section(report, "Paired comparison, project's"))
+    assert {r[2] for r in paired} <= {LABELS[m] for m in METHODS if m != "c-aws"}
+    assert all(r[-1] in {"holds", "not shown", "reversed", "too few pairs"} for r in paired)
     assert "(0.154)" in report  # the paper's C-AWS Δ|d| beside ours
 
 
@@ -101,19 +112,183 @@ def test_bad_method_is_a_one_line_error() -> None:
     assert proc.returncode == 2 and "teleport" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def _metrics(err: float, lam: float = 1e-4, reached: bool = True, **paper: float) -> dict[str, Any]:
+    """A trial's metrics dict (project family, with a paper family nested as run_trial's to_json gives)."""
+    pm = {"tracking_error_m": err / 2, "heading_error_rad": 0.01, "max_tracking_error_m": err, "slide_ratio": lam / 2,
+          "slide_ratio_std": lam, "mean_abs_v": [0.8, 0.1, 0.05], "mean_abs_a": [0.2, 0.1, 0.05],
+          "mean_abs_jerk": [0.01, 0.01, 0.01], "time_to_goal_s": 12.0, "sample_period_s": 0.02,
+          "front_wheels": ["FL", "FR"]}
+    pm.update(paper)
+    return {"tracking_error_m": err, "heading_error_rad": 0.01, "max_tracking_error_m": 2 * err, "slide_ratio": lam,
+            "slide_ratio_std": lam, "slip_speed_mean": 0.0, "slip_speed_max": 0.0, "mean_abs_v": [1, 0, 0],
+            "mean_abs_a": [0, 0, 0], "mean_abs_jerk": [0, 0, 0], "time_to_goal_s": 10.0 if reached else None,
+            "final_position_error_m": 0.01 if reached else 1.0, "final_heading_error_rad": 0.0, "collided": False,
+            "reached": reached, "paper": pm}
+
+
+def _trial(name: str, method: str, metrics: dict[str, Any] | None, ok: bool = True, knots: int = 21,
+           search_knots: int | None = None) -> dict[str, Any]:
+    r: dict[str, Any] = {"trial": name, "method": method, "ok": ok, "stage": "follow", "knots": knots,
+                         "duration_s": 9.0, "follower": "arrived" if ok else "failed", "bus_violations": {},
+                         "timing": {"search_s": 0.1, "optimize_s": 0.2, "headless_s": 0.1}, "metrics": metrics}
+    if search_knots is not None:
+        r["search_knots"] = search_knots
+    return r
+
+
+def _synthetic(n: int = 12) -> list[dict[str, Any]]:
+    """C-AWS tracks 0.05 m better than OMNI on every pair, the same as S-AWS give or take ±0.01 m
+    alternating, and 0.05 m worse than W/O Smooth."""
+    results = []
+    for i in range(n):
+        name = f"s{i}-e0"
+        base = 0.1 + 0.01 * i
+        wiggle = 0.01 if i % 2 else -0.01
+        results += [
+            _trial(name, "c-aws", _metrics(base)),
+            _trial(name, "omni", _metrics(base + 0.05)),
+            _trial(name, "s-aws", _metrics(base + wiggle)),
+            _trial(name, "search", _metrics(base - 0.05)),
+        ]
+    return results
+
+
+META = {"trials": 2, "machine": "m", "wall_s": 1.0, "jobs": 1, "vehicle": "v", "map": "m"}
+
+
+def _section(md: str, title: str) -> str:
+    """The text of the report section whose heading starts with ``title`` (up to the next heading)."""
+    part = md.split("\n## " + title, 1)[1] if ("\n## " + title) in md else md.split("\n### " + title, 1)[1]
+    return re.split(r"\n#{2,3} ", part, maxsplit=1)[0]
+
+
+def _rows(section: str) -> list[list[str]]:
+    """The body rows of the markdown tables in ``section``, as cells (an escaped ``\\|`` stays in its cell)."""
+    return [[c.strip() for c in re.split(r"(?<!\\)\|", line)[1:-1]] for line in section.splitlines()
+            if line.startswith("| ") and not line.startswith("| Method") and not line.startswith("| Metric")]
+
+
 def test_aggregate_counts_success_only_for_reached_runs() -> None:
-    metrics = {"tracking_error_m": 0.1, "heading_error_rad": 0.01, "slide_ratio": 0.0, "slide_ratio_std": 0.0,
-               "slip_speed_max": 0.0, "mean_abs_v": [1, 0, 0], "mean_abs_a": [0, 0, 0], "mean_abs_jerk": [0, 0, 0],
-               "time_to_goal_s": 10.0, "collided": False}
-    base = {"method": "c-aws", "stage": "follow", "knots": 21, "duration_s": 9.0, "follower": "arrived",
-            "timing": {"search_s": 0.1, "optimize_s": 0.2, "headless_s": 0.1}, "bus_violations": {}}
-    rs = [dict(base, trial="a", ok=True, metrics=metrics),
-          dict(base, trial="b", ok=False, metrics=dict(metrics, collided=True))]
+    rs = [_trial("a", "c-aws", _metrics(0.1)),
+          _trial("b", "c-aws", dict(_metrics(0.3, reached=False), collided=True), ok=False)]
     table = aggregate(rs)
     assert table["c-aws"]["success"] == 0.5 and table["c-aws"]["collisions"] == 1
     assert table["c-aws"]["optimize_s_per20"]["mean"] == pytest.approx(0.2)  # 20 intervals
-    md = report_markdown(table, {"trials": 2, "machine": "m", "wall_s": 1.0, "jobs": 1, "vehicle": "v", "map": "m"})
+    md = report_markdown(table, META)
     assert "50.0 %" in md
+
+
+def test_the_paper_family_counts_every_followed_plan_and_the_project_family_only_successes() -> None:
+    rs = [_trial("a", "c-aws", _metrics(0.1)), _trial("b", "c-aws", _metrics(0.3, reached=False), ok=False),
+          {"trial": "c", "method": "c-aws", "ok": False, "stage": "plan", "error": "PlannerTimedOut: x"}]
+    row = aggregate(rs)["c-aws"]
+    assert row["success"] == pytest.approx(1 / 3) and row["success_paper"] == pytest.approx(2 / 3)
+    assert row["tracking_error_m"]["n"] == 1 and row["tracking_error_m"]["mean"] == pytest.approx(0.1)
+    # the paper family: both followed trials, arrived or not; its own values (half the project's here)
+    assert row["paper"]["trials"] == 2 and row["paper"]["tracking_error_m"]["mean"] == pytest.approx(0.1)
+    assert row["paper"]["time_to_goal_s"]["mean"] == 12.0 and row["paper"]["mean_vx"]["mean"] == 0.8
+    assert row["time_to_goal_s"]["mean"] == 10.0 and row["mean_vx"]["mean"] == 1.0
+    md = report_markdown(aggregate(rs), META)
+    t2 = {r[0]: r for r in _rows(_section(md, "Table II: success"))}
+    assert t2["C-AWS"][1] == "33.3 %" and t2["C-AWS"][2].startswith("66.7 %") and "(98 %)" in t2["C-AWS"][2]
+    p1 = {r[0]: r for r in _rows(_section(md, "Table I: dynamic performance, paper's"))}
+    j1 = {r[0]: r for r in _rows(_section(md, "Table I: dynamic performance, project's"))}
+    assert p1["C-AWS"][1] == "2" and p1["C-AWS"][2] == "0.100 (0.154)"
+    assert j1["C-AWS"][1] == "1" and j1["C-AWS"][2] == "0.100 (0.154)"
+    assert p1["C-AWS"][-1] == "12.0" and j1["C-AWS"][-1] == "10.0"  # time to goal in both
+
+
+def test_per_20_steps_the_paper_way_divides_by_the_optimizer_nodes() -> None:
+    # 21 output knots (20 intervals) but 11 search nodes: the paper's ×20/11, the project's ×20/20
+    rs = [_trial("a", "c-aws", _metrics(0.1), knots=21, search_knots=11)]
+    row = aggregate(rs)["c-aws"]
+    assert row["optimize_s_per20"]["mean"] == pytest.approx(0.2)
+    assert row["optimize_s_per20_paper"]["mean"] == pytest.approx(0.2 * 20 / 11)
+    # without search_knots (results of before the lead recorded it), N = knots
+    row = aggregate([_trial("a", "c-aws", _metrics(0.1), knots=21)])["c-aws"]
+    assert row["optimize_s_per20_paper"]["mean"] == pytest.approx(0.2 * 20 / 21)
+    md = report_markdown(aggregate(rs), META)
+    t2 = {r[0]: r for r in _rows(_section(md, "Table II: success"))}
+    assert t2["C-AWS"][4].startswith(f"{0.2 * 20 / 11:.3f}±") and "(1.568±1.2595)" in t2["C-AWS"][4]
+
+
+def test_paired_comparison_says_holds_not_shown_and_reversed() -> None:
+    table = aggregate(_synthetic())
+    paired = table["c-aws"]["paired"]
+    omni, saws, search = (paired["project"][b]["tracking_error_m"] for b in ("omni", "s-aws", "search"))
+    assert (omni["n"], omni["wins"], omni["verdict"]) == (12, 12, "holds")
+    assert omni["mean_diff"] == pytest.approx(-0.05) and omni["ci_high"] < 0
+    assert (saws["wins"], saws["losses"], saws["verdict"]) == (6, 6, "not shown")
+    assert saws["ci_low"] < 0 < saws["ci_high"]
+    assert (search["losses"], search["verdict"]) == (12, "reversed")
+    # the paper family pairs its own values (tracking error halved here): same verdicts, half the difference
+    assert paired["paper"]["omni"]["tracking_error_m"]["mean_diff"] == pytest.approx(-0.025)
+    assert paired["paper"]["omni"]["tracking_error_m"]["verdict"] == "holds"
+    md = report_markdown(table, META)
+    for title in ("Paired comparison, project's", "Paired comparison, paper's"):
+        rows = {(r[0], r[2]): r for r in _rows(_section(md, title))}
+        assert rows[("Δ\\|d\\| (m)", "OMNI")][-1] == "holds"
+        assert rows[("Δ\\|d\\| (m)", "OMNI")][4] == "12/0/0"
+        assert rows[("Δ\\|d\\| (m)", "OMNI")][-2] == "C-AWS better"  # the paper: 0.154 against 0.236
+        assert rows[("Δ\\|d\\| (m)", "S-AWS")][-1] == "not shown"
+        assert rows[("Δ\\|d\\| (m)", "W/O Smooth")][-1] == "reversed"
+        # every other metric is equal on every pair here: all ties, a zero interval, not shown
+        assert rows[("Δθ (rad)", "OMNI")][4] == "0/0/12" and rows[("Δθ (rad)", "OMNI")][-1] == "not shown"
+    # 12 metrics × 3 baselines; only Δ|d| differs: one each way, the rest not shown
+    assert "All 36 comparisons: 1 holds, 34 not shown, 1 reversed, 0 too few pairs." in md
+
+
+def test_paired_comparison_is_deterministic() -> None:
+    a, b = aggregate(_synthetic())["c-aws"]["paired"], aggregate(_synthetic())["c-aws"]["paired"]
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def test_paired_comparison_with_one_pair_gives_no_verdict() -> None:
+    table = aggregate(_synthetic(1))
+    s = table["c-aws"]["paired"]["project"]["omni"]["tracking_error_m"]
+    assert s["n"] == 1 and s["verdict"] == "too few pairs"
+    assert "too few pairs" in report_markdown(table, META)
+    # C-AWS alone: no comparison, and the report says so
+    alone = aggregate([r for r in _synthetic(2) if r["method"] == "c-aws"])
+    assert alone["c-aws"]["paired"] == {"project": {}, "paper": {}, "n_boot": 10000, "seed": 13, "min_pairs": 2,
+                                        "level": 0.95}
+    assert "No baseline to compare with." in report_markdown(alone, META)
+
+
+def test_header_states_plant_and_search_settings_when_known() -> None:
+    md = report_markdown({}, dict(META, plant="dynamic", search="authors()"))
+    assert "Plant: dynamic." in md and "Search settings: authors()." in md
+    md = report_markdown({}, dict(META, search={"max_expansions": 200000, "preset": "defaults"}))
+    assert "Search settings: max_expansions=200000, preset=defaults." in md and "Plant:" not in md
+
+
+def test_report_from_saved_results_equals_the_report_of_the_trials(tmp_path: Path) -> None:
+    trials = _synthetic(4)
+    meta = dict(META, trials=4, plant="kinematic")
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"meta": meta, "table": {"stale": True}, "trials": trials}))
+    md = report_from_results(path)
+    assert md == report_markdown(aggregate(trials), meta)
+    assert "Plant: kinematic." in md and "(4 trials × 4 methods, lockstep)" in md
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (None, "no such file"),
+    ("{not json", "not a readable JSON results file"),
+    ('{"meta": {}}', "not a caws bench results.json"),
+    ('[1, 2]', "not a caws bench results.json"),
+])
+def test_report_from_a_bad_results_file_is_a_one_line_error(tmp_path: Path, content: str | None,
+                                                           needle: str) -> None:
+    path = tmp_path / "results.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(ConfigError, match=needle):
+        report_from_results(path)
+    proc = subprocess.run([sys.executable, "-m", "sim.bench_report", str(path)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_failure_reasons_say_what_went_wrong() -> None:
