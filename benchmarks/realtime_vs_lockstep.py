@@ -219,16 +219,21 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
 # ----------------------------------------------------------------------------- solve times
 
 
-def solve_stats(pairs: list[str], vehicle_arg: str | None) -> int:
-    """Follower MPC solve times (perf_counter around IPOPT, one process, no other load) per method
-    over lockstep runs of ``pairs``: issue 12's OMNI p99."""
+def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], rate_rows_always: bool) -> int:
+    """Follower MPC solve times (perf_counter around IPOPT, in this process) per method over
+    lockstep runs of ``pairs``: issue 12's OMNI p99, and what the change does to the runs."""
+    if rate_rows_always:
+        import planner.follower
+
+        planner.follower._bounds_steer_rate = lambda method: True  # type: ignore[attr-defined]
     vehicle = load_vehicle(vehicle_arg)
     lot = load_parking_lot()
     grid = load_map(parking_lot_map_path())
     planner = core_module("planner")
-    for method in ("omni", "s-aws", "c-aws"):
+    for method in methods:
         times: list[float] = []
         late = 0
+        arrived = 0
         for name in pairs:
             i, j = (int(part[1:]) for part in name.strip().split("-"))
             start = tuple(float(v) for v in lot.starts[i])
@@ -241,13 +246,14 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None) -> int:
             run = run_lockstep(vehicle, traj, start_pose=start, grid=grid)  # type: ignore[arg-type]
             times += run.solve_times
             late += run.late_steps
+            arrived += run.follower_state == "arrived"
             m = evaluate(vehicle, run.record, traj.t, traj.pose, goal)  # type: ignore[arg-type]
             print(f"  {method} {name}: {run.follower_state}, {len(run.solve_times)} solves, "
                   f"p50 {pct(run.solve_times, 50) * 1e3:.2f} ms, p99 {pct(run.solve_times, 99) * 1e3:.2f} ms, "
                   f"λ {m.slide_ratio:.3g}, tracking {m.tracking_error_m:.4f} m", flush=True)
         print(f"{method}: follower solve p50 {pct(times, 50) * 1e3:.2f} ms, p99 {pct(times, 99) * 1e3:.2f} ms, "
               f"max {max(times, default=math.nan) * 1e3:.2f} ms over {len(times)} solves "
-              f"({len(pairs)} pairs), failed solves {late}", flush=True)
+              f"({len(pairs)} pairs, {arrived} arrived), failed solves {late}", flush=True)
     return 0
 
 
@@ -286,9 +292,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solve-pairs", default=None, metavar="sI-eJ,...",
                     help="instead: follow these car-park pairs in lockstep with every smoothed method "
                          "and print the follower's solve-time p50/p99 per method (issue 12)")
+    ap.add_argument("--methods", default="omni,s-aws,c-aws", help="with --solve-pairs: which methods")
+    ap.add_argument("--rate-rows-always", action="store_true",
+                    help="with --solve-pairs: follow every method with the MPC's steering-rate rows (the "
+                         "follower before issue 12), for an A/B in one checkout")
     args = ap.parse_args(argv)
     if args.solve_pairs:
-        return solve_stats(args.solve_pairs.split(","), args.vehicle)
+        return solve_stats(args.solve_pairs.split(","), args.vehicle, args.methods.split(","), args.rate_rows_always)
 
     vehicle = load_vehicle(args.vehicle)
     lot = load_parking_lot()

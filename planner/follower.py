@@ -28,7 +28,7 @@ import numpy as np
 
 from bridge.errors import ConfigError
 from bridge.model.kinematics import direction_twist, wheel_states
-from bridge.model.methods import follower_kind
+from bridge.model.methods import NAMES, follower_kind, get_method
 from bridge.model.se2 import wrap_angle
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
@@ -59,6 +59,10 @@ class FollowerParams:
     #: s, the commanded twist is the plan's at one period plus this ahead: it compensates the
     #: actuation delay (VCU cycle, servo and drive lags) the kinematic MPC model does not see
     command_lead_s: float = 0.1
+    #: s, the most a pose is moved forward to the step's time (:func:`predict_pose`): its age on
+    #: one host is the sim's output phase plus transport (0–22 ms measured); an age beyond this is
+    #: taken as clock offset between hosts and not extrapolated further
+    max_pose_age_s: float = 0.05
     #: True (the node): a solve slower than ``mpc.max_wall_s`` counts as a missed deadline. False
     #: (lockstep runs): only solver failures count, so a run is deterministic whatever the load.
     wall_clock_deadline: bool = True
@@ -67,7 +71,12 @@ class FollowerParams:
 
 @dataclass(frozen=True)
 class PoseSample:
-    """A measured pose and body twist, with the time it was received (follower clock)."""
+    """A measured pose and body twist, with the time it was measured (follower clock).
+
+    The node takes that time from the message's stamp (the sim's or localizer's wall clock at
+    publication), not from when zenoh delivered it, so the core can move the pose on to its own
+    step time (:func:`predict_pose`).
+    """
 
     x: float
     y: float
@@ -107,7 +116,11 @@ class FollowerCore:
             # the last command was the plan one period plus the lead ahead: that knot is now
             # ``command_lead_s`` ahead, and the wheels may turn from its angles on
             mpc = replace(mpc, steer_lead_s=self.params.command_lead_s)
-        self.mpc = Mpc(vehicle, mpc)
+        #: MPCs by "with steering-rate rows", built on first use (:meth:`mpc_for`)
+        self._mpc_params = {True: mpc, False: replace(mpc, steer_lead_s=None)}
+        self._mpcs: dict[bool, Mpc] = {True: Mpc(vehicle, mpc)}
+        #: the MPC of the trajectory being followed (the rate-bounded one before any)
+        self.mpc = self._mpcs[True]
         self.trajectory: Trajectory | None = None
         self.t_start = 0.0
         self.state = "idle"
@@ -126,6 +139,23 @@ class FollowerCore:
         self.solve_times: list[float] = []
         self.late_steps = 0
 
+    def mpc_for(self, method: str) -> Mpc:
+        """The MPC that follows trajectories of ``method`` (built once, then kept).
+
+        Why two: a method whose plans skip the steering-rate check (its registry record's
+        ``optimizer.verify_skip`` has ``"steer_rate"``: OMNI) hands over references whose wheel
+        directions swing faster than any wheel turns. Bounding the rolling lines against the
+        commanded ones then fights the reference every period (the soft rows and the tracking
+        cost pull apart: OMNI's solve p99 was 142 ms in lockstep on five car-park pairs), while the
+        VCU rate-limits the wheels anyway, which is the effect the comparison measures. Every other
+        method (and a trajectory labelled with no known method) keeps the rows.
+        """
+        key = _bounds_steer_rate(method)
+        mpc = self._mpcs.get(key)
+        if mpc is None:
+            mpc = self._mpcs[key] = Mpc(self.vehicle, self._mpc_params[key])
+        return mpc
+
     # ------------------------------------------------------------------ reference
 
     def start(self, trajectory: Trajectory, now: float) -> None:
@@ -142,6 +172,7 @@ class FollowerCore:
         turned: 71 % of C-AWS's car-park slide ratio.)
         """
         self.trajectory = trajectory
+        self.mpc = self.mpc_for(trajectory.method)
         yaw = trajectory.pose[:, 2]
         c, s = np.cos(yaw), np.sin(yaw)
         vb = trajectory.twist
@@ -241,6 +272,12 @@ class FollowerCore:
             return self._stop("no pose received", progress, None, None)
         if now - pose.t > p.pose_timeout_s:
             return self._stop("pose stream lost", progress, None, None)
+        # Where the robot is *now*: in real time the newest pose is 0–20 ms old when a step runs
+        # (the sim's 50 Hz output phase; 10.7 ms on the demo's run, measured by
+        # benchmarks/realtime_vs_lockstep.py), i.e. 1–2 cm behind at 1.3 m/s, and the MPC would
+        # push the robot ahead of the reference by as much. Lockstep poses share the step's tick
+        # (age 0: unchanged).
+        pose = predict_pose(pose, now, p.max_pose_age_s)
         ref0 = self.reference(tau)[:, 0]
         err = math.hypot(pose.x - ref0[0], pose.y - ref0[1])
         yaw = float(ref0[2] + wrap_angle(pose.yaw - ref0[2]))  # measured yaw, unwrapped near the ref
@@ -332,6 +369,29 @@ class FollowerCore:
         return np.asarray((1.0 - f) * states[i] + f * states[i + 1], dtype=float)
 
 
+def predict_pose(pose: PoseSample, now: float, max_age_s: float = math.inf) -> PoseSample:
+    """``pose`` moved on to ``now`` with its own body twist, held over its age (at most
+    ``max_age_s``; the heading of the motion is the midpoint yaw). A pose from the future (clock
+    offset) is used as it is."""
+    age = min(now - pose.t, max_age_s)
+    if not age > 0.0:
+        return pose
+    th = pose.yaw + 0.5 * pose.wz * age
+    c, s = math.cos(th), math.sin(th)
+    return replace(pose, x=pose.x + (c * pose.vx - s * pose.vy) * age, y=pose.y + (s * pose.vx + c * pose.vy) * age,
+                   yaw=pose.yaw + pose.wz * age, t=pose.t + age)
+
+
+def _bounds_steer_rate(method: str) -> bool:
+    """Whether trajectories of ``method`` are followed with the MPC's steering-rate rows: not
+    when the method's plans skip the verifier's rate check (see :meth:`FollowerCore.mpc_for`)."""
+    try:
+        record = get_method(method)
+    except ConfigError:  # a trajectory from elsewhere: the vehicle's limits hold
+        return True
+    return record.optimizer is None or "steer_rate" not in record.optimizer.verify_skip
+
+
 def _moving_knots(traj: Trajectory, still: float = 1e-9) -> np.ndarray:
     """(K,) bool: the knots whose twist is not zero."""
     return np.asarray(np.any(np.abs(np.asarray(traj.twist, dtype=float)) > still, axis=1), dtype=bool)
@@ -376,11 +436,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class _Inputs:
     """The latest pose and the newest unconsumed trajectory, filled by zenoh's callback threads."""
 
-    def __init__(self, keys: Keys, vehicle: Vehicle, clock: Callable[[], float]) -> None:
+    def __init__(self, keys: Keys, vehicle: Vehicle, clock: Callable[[], float],
+                 wall_clock: Callable[[], float]) -> None:
         from bridge.model.messages import Inbox
 
         self._vehicle = vehicle
         self._clock = clock
+        self._wall_clock = wall_clock
         self._lock = threading.Lock()
         self._pose_in = Inbox("caws.pose/1", keys.pose)
         self._traj_in = Inbox("caws.trajectory/1", keys.trajectory)
@@ -390,7 +452,10 @@ class _Inputs:
     def on_pose(self, sample: zenoh.Sample) -> None:
         msg = self._pose_in.decode_sample(sample)
         if msg is not None:
-            ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], self._clock())
+            # measured when it was stamped: its stamp on our clock (never after receipt)
+            now = self._clock()
+            t = now - max(0.0, self._wall_clock() - float(msg["stamp"]))
+            ps = PoseSample(msg["x"], msg["y"], msg["yaw"], msg["vx"], msg["vy"], msg["wz"], t)
             with self._lock:
                 self._pose = ps
 
@@ -429,11 +494,18 @@ class _Outputs:
         self._pub_twist = pub_twist
         self._pub_status = pub_status
         self._twist_out = Outbox("caws.body_twist/1")
-        self._status_out = Outbox("caws.follower_status/1")
+        #: the status is stamped with its step's time (wall clock), not the time after the solve:
+        #: its ``progress`` is the trajectory time at that instant, and a recorder that puts a
+        #: run on the trajectory's clock (``stamp − progress·duration``) was otherwise late by
+        #: the solve (14 ms on the demo's first step, ~1 mm of tracking error per ms at 1 m/s)
+        self._step_stamp = 0.0
+        self._status_out = Outbox("caws.follower_status/1", clock=lambda: self._step_stamp)
         self._period = period
         self._zero_left = 0
 
-    def publish(self, out: FollowerOutput, has_trajectory: bool) -> None:
+    def publish(self, out: FollowerOutput, has_trajectory: bool, step_stamp: float) -> None:
+        """Publish one step's twist and status; ``step_stamp``: the step's time on the wall clock."""
+        self._step_stamp = step_stamp
         if out.twist is not None:
             # after arriving/failing, keep sending zero for 1 s, then go quiet (the VCU holds)
             if out.state == "tracking":
@@ -465,13 +537,16 @@ def run(args: argparse.Namespace) -> int:
     period = 1.0 / args.rate
     vehicle = load_vehicle(args.vehicle)
     core = FollowerCore(vehicle, FollowerParams(period_s=period, mpc=MpcParams(dt=period)))
-    inputs = _Inputs(keys, vehicle, time.monotonic)
+    inputs = _Inputs(keys, vehicle, time.monotonic, time.time)
     stop = stop_event()
     with open_session() as session:
         subs = [session.declare_subscriber(keys.pose, inputs.on_pose),
                 session.declare_subscriber(keys.trajectory, inputs.on_traj)]
         outputs = _Outputs(session.declare_publisher(keys.body_twist),
                            session.declare_publisher(keys.follower_status), period)
+        # every method's MPC now, not when its first trajectory arrives (~0.1 s of CasADi build)
+        for method in NAMES:
+            core.mpc_for(method)
         token = declare_alive(session, keys, "follower")
 
         def step(now: float) -> None:
@@ -483,7 +558,7 @@ def run(args: argparse.Namespace) -> int:
             out = core.step(now, pose)
             if out.state != prev_state:
                 log.info("state %s%s", out.state, f": {out.reason}" if out.reason else "")
-            outputs.publish(out, core.trajectory is not None)
+            outputs.publish(out, core.trajectory is not None, time.time() - (time.monotonic() - now))
 
         run_periodic(period, step, stop)
         token.undeclare()

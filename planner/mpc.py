@@ -110,6 +110,8 @@ class Mpc:
         # per wheel: the unit vector of the rolling line it was last commanded to (body frame)
         line = ca.SX.sym("line", 2, vehicle.n_wheels)
         rows = _Rows()
+        #: steering-rate rows in the NLP (0 with ``steer_lead_s=None``)
+        self.rate_rows = 0
         rows.add(s[:, 0] - s0, 0.0, 0.0, 6)
         cost = self._dynamics(rows, s, u)
         for k in range(1, n + 1):
@@ -162,6 +164,7 @@ class Mpc:
                 # the wheels turn while the drives already push (tyre scrub).
                 cross = wx_ * line[1, i] - wy_ * line[0, i]
                 rows.add(cross**2 - math.sin(turn) ** 2 * (wx_**2 + wy_**2) - slack[3], -ca.inf, 0.0)
+                self.rate_rows += 1
             if not w.unlimited:
                 # normalised by the speed scale so the slack is comparable across speeds
                 rows.add(limit_product(wx_, wy_, w.steer_min, w.steer_max) - slack[1], -ca.inf, 0.0)
