@@ -25,10 +25,29 @@ if TYPE_CHECKING:
     import can
 
     from bridge.model.maps import OccupancyMap
+    from sim.dynamics import DynamicPlant
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SimCore", "SimOutput"]
+__all__ = ["SimCore", "SimOutput", "make_plant"]
+
+
+def make_plant(
+    vehicle: Vehicle,
+    params: SimParams,
+    *,
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    grid: OccupancyMap | None = None,
+) -> Plant | DynamicPlant:
+    """The plant :attr:`SimParams.plant` names (the dynamic one imports MuJoCo only when asked for).
+
+    :raises ConfigError: ``plant="dynamic"`` without mujoco installed (one line: pip install mujoco).
+    """
+    if params.plant == "dynamic":
+        from sim.dynamics import DynamicPlant
+
+        return DynamicPlant(vehicle, params, pose=pose, grid=grid)
+    return Plant(vehicle, params, pose=pose, grid=grid)
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,7 +92,7 @@ class SimCore:
         codec: CanCodec | None = None,
     ) -> None:
         self.params = params or SimParams()
-        self.plant = Plant(vehicle, self.params, pose=pose, grid=grid)
+        self.plant = make_plant(vehicle, self.params, pose=pose, grid=grid)
         self.adapter = WheelCanAdapter(vehicle, codec)
         self._t0: float | None = None
         self._ticks = 0

@@ -12,7 +12,10 @@ from dataclasses import dataclass, field, fields
 from bridge.can.codec import WHEEL_FB, cycle_time_s
 from bridge.errors import ConfigError
 
-__all__ = ["SimParams", "feedback_period_s"]
+__all__ = ["PLANTS", "SimParams", "feedback_period_s"]
+
+#: the plants :attr:`SimParams.plant` names
+PLANTS = ("kinematic", "dynamic")
 
 
 def feedback_period_s() -> float:
@@ -47,6 +50,11 @@ class SimParams:
     :ivar speed_tolerance_mps: m/s, the same for the commanded speed beyond ``max_wheel_speed``.
     :ivar max_catchup_s: s, the most simulated time one :meth:`SimCore.step` call catches up; after a
         longer stall (a suspended process) the clock skips ahead instead of replaying the gap.
+    :ivar plant: which physics: ``"kinematic"`` (:class:`sim.plant.Plant`: the least-squares twist of
+        the wheels, fast, no mass) or ``"dynamic"`` (:class:`sim.dynamics.DynamicPlant`: a MuJoCo
+        rigid body with the vehicle file's ``[dynamics]`` mass, inertia and tyre friction).
+    :ivar dynamic_timestep_s: s, the dynamic plant's MuJoCo step (at most; each physics tick is cut
+        into whole steps). 2 ms: a fifth of the servos' and contacts' time scales, and 5 steps a tick.
     """
 
     steer_time_constant_s: float | None = None
@@ -57,15 +65,21 @@ class SimParams:
     steer_tolerance_rad: float = math.radians(0.02)
     speed_tolerance_mps: float = 0.002
     max_catchup_s: float = 0.5
+    plant: str = "kinematic"
+    dynamic_timestep_s: float = 0.002
 
     def __post_init__(self) -> None:
+        if self.plant not in PLANTS:
+            raise ConfigError(f"must be one of {', '.join(PLANTS)}, got {self.plant!r}", field="SimParams.plant")
         for f in fields(self):
+            if f.name == "plant":
+                continue
             value = getattr(self, f.name)
             if value is None and f.name.endswith("_time_constant_s"):
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"must be a finite number >= 0, got {value!r}", field=f"SimParams.{f.name}")
-        for name in ("physics_period_s", "output_period_s"):
+        for name in ("physics_period_s", "output_period_s", "dynamic_timestep_s"):
             if getattr(self, name) <= 0.0:
                 raise ConfigError("must be > 0", field=f"SimParams.{name}")
         ratio = self.output_period_s / self.physics_period_s

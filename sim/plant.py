@@ -113,6 +113,9 @@ class PlantState:
     collision: bool = False  #: the footprint overlaps a blocked cell or leaves the map (needs a map)
     collision_cells: int = 0  #: blocked cells under the footprint
     collision_events: int = 0  #: number of times a collision began since the last reset
+    #: m/s, per wheel: contact-point velocity along the heading minus ω·r (the dynamic plant measures
+    #: it; the kinematic plant has no such slip and leaves it empty)
+    longitudinal_slip: tuple[float, ...] = ()
 
     @property
     def pose(self) -> np.ndarray:

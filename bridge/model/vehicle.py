@@ -33,9 +33,29 @@ File format (units are explicit in every key name; angles may be given in ``_deg
     steer_time_constant_s = 0.05    # first-order lag of a steering servo (default 0.05 s)
     drive_time_constant_s = 0.10    # first-order lag of a drive's speed loop (default 0.10 s)
 
+    [dynamics]                      # optional: the rigid-body plant (sim.dynamics, MuJoCo)
+    mass_kg = 1200.0                # whole vehicle, wheel modules included
+    yaw_inertia_kgm2 = 1800.0       # whole vehicle, about the vertical through the centre of mass
+    cg_x_m = 0.0                    # centre of mass, body frame (default: centre of the wheels)
+    cg_y_m = 0.0
+    cg_height_m = 0.6               # above the ground
+    friction_coeff = 0.8            # tyre-ground Coulomb (sliding) friction coefficient
+    wheel_mass_kg = 30.0            # one wheel module's rotating and steered mass
+    steer_kp_nm_per_rad = 5000.0    # steering servo: position gain ...
+    steer_kd_nms_per_rad = 100.0    # ... and damping (on the error rate: set-point rate fed forward)
+    drive_kv_nms_per_rad = 3000.0   # drive motor: speed-loop gain (torque per rad/s of error)
+    drive_torque_max_nm = 400.0     # drive torque limit (default: 1.5x what max accel needs)
+
 The ``[actuators]`` table is an extension of the contract's fields, optional and defaulted: the sim
 models its wheel modules with these lags, and the VCU matches the steering's response to the
 drives' with them (a wheel whose angle arrives before its speed scrubs, see :mod:`vcu.core`).
+
+The ``[dynamics]`` table is another such extension, read only by the rigid-body plant
+(:mod:`sim.dynamics`, ``--plant dynamic``); the planner, the follower and the VCU never see it.
+Every key is optional; :class:`Dynamics` gives the defaults and why. ``cg_x_m``/``cg_y_m`` default
+to the centre of the wheel positions (the geometric centre; 1.26 m ahead of the bicycle preset's
+rear-axle control centre) and ``drive_torque_max_nm`` to 1.5 times the torque that accelerating
+the whole mass at ``limits.wheel_accel_mps2`` needs per wheel.
 """
 
 from __future__ import annotations
@@ -91,6 +111,45 @@ class Wheel:
 
 
 @dataclass(frozen=True, slots=True)
+class Dynamics:
+    """Mass, inertia, tyre friction and actuator gains of the rigid-body plant (``[dynamics]``). SI units.
+
+    The defaults describe the paper's airport baggage carrier as a ~1.2 t electric machine (the
+    paper gives its geometry, not its mass): 1200 kg is the mass class of a small electric baggage
+    tractor; the yaw inertia is that of a uniform 3.62 m × 2.20 m slab of that mass,
+    m(L² + W²)/12 ≈ 1800 kg m²; 0.8 is the textbook sliding coefficient of rubber on dry concrete or
+    asphalt (0.7–0.9); a 0.25 m wheel with its hub motor and steering fork ≈ 30 kg. The servo gains
+    make each actuator track its shaped set-point (:class:`sim.actuators.WheelModules`) within
+    about a tenth of its lag: the steering's natural frequency with the module's inertia is
+    ≈ 15 Hz, critically damped; the drive's speed error at full acceleration ≈ 0.03 m/s.
+    """
+
+    mass_kg: float = 1200.0  #: whole vehicle, wheel modules included
+    yaw_inertia_kgm2: float = 1800.0  #: whole vehicle, about the vertical through the centre of mass
+    cg_x_m: float | None = None  #: m, body frame; None: centre of the wheel positions
+    cg_y_m: float | None = None  #: m, body frame; None: centre of the wheel positions
+    cg_height_m: float = 0.6  #: m, centre of mass above the ground
+    friction_coeff: float = 0.8  #: tyre–ground Coulomb (sliding) friction coefficient
+    wheel_mass_kg: float = 30.0  #: one wheel module (wheel, hub motor, steering fork)
+    steer_kp_nm_per_rad: float = 5000.0  #: steering servo position gain
+    steer_kd_nms_per_rad: float = 100.0  #: steering servo damping on the error rate
+    drive_kv_nms_per_rad: float = 3000.0  #: drive speed-loop gain
+    drive_torque_max_nm: float | None = None  #: drive torque limit; None: 1.5x what max accel needs
+
+    def drive_torque_limit(self, vehicle: Vehicle) -> float:
+        """N m, the drive torque limit: as given, else 1.5 × the per-wheel torque that accelerates the
+        whole mass at the vehicle's ``max_wheel_accel`` (margin for slopes of the set-point lag)."""
+        if self.drive_torque_max_nm is not None:
+            return self.drive_torque_max_nm
+        return 1.5 * self.mass_kg * vehicle.max_wheel_accel * vehicle.wheel_radius / vehicle.n_wheels
+
+    def cg(self, vehicle: Vehicle) -> tuple[float, float]:
+        """m, the centre of mass in the body frame (the defaults resolved against the wheels)."""
+        cx, cy = (float(c) for c in vehicle.positions.mean(axis=0))
+        return (cx if self.cg_x_m is None else self.cg_x_m, cy if self.cg_y_m is None else self.cg_y_m)
+
+
+@dataclass(frozen=True, slots=True)
 class Vehicle:
     """A validated vehicle description. All values SI (m, s, rad)."""
 
@@ -110,6 +169,8 @@ class Vehicle:
     steer_time_constant: float = DEFAULT_STEER_TIME_CONSTANT_S
     #: s, first-order lag of a drive's speed loop below its acceleration limit (``[actuators]``)
     drive_time_constant: float = DEFAULT_DRIVE_TIME_CONSTANT_S
+    #: the rigid-body plant's mass, inertia, friction and gains (``[dynamics]``)
+    dynamics: Dynamics = field(default_factory=Dynamics)
     positions: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) wheel x, y
     steer_limits: np.ndarray = field(init=False, repr=False, compare=False)  #: (N, 2) min, max
 
@@ -147,7 +208,7 @@ def _replace(v: Vehicle, **changes: Any) -> Vehicle:
         for f in (
             "name", "description", "wheels", "wheel_radius", "max_wheel_speed", "max_wheel_accel",
             "max_steer_rate", "max_yaw_rate", "max_yaw_accel", "steering_mode", "footprint", "source",
-            "steer_time_constant", "drive_time_constant",
+            "steer_time_constant", "drive_time_constant", "dynamics",
         )
     }
     kwargs.update(changes)
@@ -311,7 +372,8 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     :raises ConfigError: naming the source and the offending field.
     """
     r = _Reader(source)
-    r.known(data, ("name", "description", "wheel_radius_m", "limits", "steering", "wheels", "footprint", "actuators"))
+    r.known(data, ("name", "description", "wheel_radius_m", "limits", "steering", "wheels", "footprint", "actuators",
+                    "dynamics"))
     name = r.string(data, "name")
     description = data.get("description", "")
     if not isinstance(description, str):
@@ -374,6 +436,7 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
     r.known(act, ("steer_time_constant_s", "drive_time_constant_s"), "actuators.")
     steer_tc = r.duration(act, "steer_time_constant_s", DEFAULT_STEER_TIME_CONSTANT_S, "actuators.")
     drive_tc = r.duration(act, "drive_time_constant_s", DEFAULT_DRIVE_TIME_CONSTANT_S, "actuators.")
+    dyn = _dynamics(r, data, len(wheels))
     return Vehicle(
         name=name,
         description=description,
@@ -389,7 +452,53 @@ def vehicle_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Vehicl
         source=source,
         steer_time_constant=steer_tc,
         drive_time_constant=drive_tc,
+        dynamics=dyn,
     )
+
+
+#: ``[dynamics]`` keys → (exclusive lower, inclusive upper) bound, SI units: a typo like 12000000 kg
+#: is an error, not a heavy robot.
+_DYNAMICS_BOUNDS: dict[str, tuple[float, float]] = {
+    "mass_kg": (0.0, 1e5),
+    "yaw_inertia_kgm2": (0.0, 1e6),
+    "cg_height_m": (0.0, 10.0),
+    "friction_coeff": (0.0, 5.0),
+    "wheel_mass_kg": (0.0, 1e4),
+    "steer_kp_nm_per_rad": (0.0, 1e7),
+    "steer_kd_nms_per_rad": (0.0, 1e6),
+    "drive_kv_nms_per_rad": (0.0, 1e7),
+    "drive_torque_max_nm": (0.0, 1e6),
+}
+
+
+def _dynamics(r: _Reader, data: Mapping[str, Any], n_wheels: int) -> Dynamics:
+    """The optional ``[dynamics]`` table: every key optional, each checked against a plausible range."""
+    dyn = data.get("dynamics", {})
+    if not isinstance(dyn, Mapping):
+        raise r.fail("dynamics", "must be a table")
+    p = "dynamics."
+    r.known(dyn, (*_DYNAMICS_BOUNDS, "cg_x_m", "cg_y_m"), p)
+    values: dict[str, float] = {}
+    for key, (lo, hi) in _DYNAMICS_BOUNDS.items():
+        if key in dyn:
+            value = r.number(dyn, key, p)
+            if not lo < value <= hi:
+                raise r.fail(p + key, f"must be in ({lo:g}, {hi:g}], got {value!r}")
+            values[key] = value
+    for key in ("cg_x_m", "cg_y_m"):
+        if key in dyn:
+            value = r.number(dyn, key, p)
+            if abs(value) > _SANITY["m"]:
+                raise r.fail(p + key, f"{value!r} is implausibly far from the control centre")
+            values[key] = value
+    out = Dynamics(**values)
+    if out.mass_kg <= n_wheels * out.wheel_mass_kg:
+        raise r.fail(
+            p + "mass_kg",
+            f"{out.mass_kg:g} kg must exceed the {n_wheels} wheel modules' {n_wheels * out.wheel_mass_kg:g} kg "
+            "(mass_kg is the whole vehicle's)",
+        )
+    return out
 
 
 def _ik_matrix(positions: np.ndarray) -> np.ndarray:
