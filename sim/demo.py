@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=NAMES, default=DEFAULT_METHOD,
                         help=f"planning method (default: {DEFAULT_METHOD})")
     parser.add_argument("--vehicle", default=None, help="vehicle preset or .toml (default baggage_carrier)")
+    parser.add_argument("--plant", choices=("kinematic", "dynamic"), default="kinematic",
+                        help="the sim's physics: kinematic (default; light enough for real time on 2 cores) "
+                             "or dynamic (MuJoCo rigid body with tyre friction, docs/plant.md)")
     parser.add_argument("--out", default="caws-demo", help="output directory (default ./caws-demo)")
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port on 127.0.0.1 (default 7447)")
     parser.add_argument("--timeout", type=float, default=240.0, help="seconds allowed for the whole run")
@@ -118,6 +121,10 @@ def validate(args: argparse.Namespace) -> tuple[Vehicle, tuple[str, str], Pose, 
     if args.zenoh_port is not None and not 0 < args.zenoh_port < 65536:
         raise ConfigError(f"--zenoh-port {args.zenoh_port}: must be a TCP port, 1..65535")
     vehicle = load_vehicle(args.vehicle)
+    if getattr(args, "plant", "kinematic") == "dynamic":
+        from sim.dynamics import DynamicPlant
+
+        DynamicPlant(vehicle)  # mujoco installed and the [dynamics] table buildable: one line if not
     bus = choose_bus(args.can)
     _check_out_dir(Path(args.out))
     lot = load_parking_lot()
@@ -192,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
         print("caws demo: no run.mcap: the mcap package is missing (pip install 'caws-stack[record]')")
         mcap_path = None
     print(f"caws demo: CAN bus {can} ({why})")
-    print(f"caws demo: {vehicle.name}, method {args.method}, car park start {start} → goal {goal}")
+    print(f"caws demo: {vehicle.name}, method {args.method}, {getattr(args, 'plant', 'kinematic')} plant, "
+          f"car park start {start} → goal {goal}")
     progress = _Progress(args.quiet)
     sink = io.StringIO() if args.quiet else None
     t0 = time.monotonic()
@@ -200,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         vehicle, goal=goal, method=args.method, start_pose=start, can=can, vehicle_arg=args.vehicle,
         map_path=str(parking_lot_map_path()), zenoh_port=args.zenoh_port, timeout_s=args.timeout,
         candump_path=out / "candump.log", mcap_path=mcap_path, on_progress=progress, output=sink,
+        plant=getattr(args, "plant", "kinematic"),
     )
     progress.done()
     traj = result.trajectory or {}
@@ -228,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
         "bus": can, "follower": result.follower_state, "reason": result.follower_reason,
         "metrics": m.to_json() if m else None, "bus_violations": result.bus_violations,
         "peak_steer_deg": result.peak_steer_fraction * limit_deg, "frames": result.frames,
-        "timing": timing, "wall_s": time.monotonic() - t0,
+        "timing": timing, "wall_s": time.monotonic() - t0, "plant": getattr(args, "plant", "kinematic"),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     mcap_note = f", {mcap_path}" if mcap_path is not None else ""

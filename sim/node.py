@@ -80,7 +80,12 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         )
         if value is not None
     }
-    params = SimParams(**overrides)
+    plant = getattr(args, "plant", None)
+    if plant == "dynamic":
+        from sim.dynamics import import_mujoco
+
+        import_mujoco()  # one line (pip install mujoco) now, not a traceback once the bus is open
+    params = SimParams(**overrides, **({"plant": plant} if plant else {}))
     return SimConfig(keys=keys, vehicle=args.vehicle, can=args.can, map=args.map, pose=pose, params=params)
 
 

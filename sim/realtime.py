@@ -156,6 +156,7 @@ def run_realtime(
     on_progress: Callable[[dict[str, Any], dict[str, Any] | None], None] | None = None,
     output: IO[str] | None = None,
     bus_time_tolerance_s: float = 0.02,
+    plant: str = "kinematic",
 ) -> RealtimeResult:
     """Run the process set on ``can`` and follow ``trajectory`` (or plan to ``goal`` first).
 
@@ -168,6 +169,7 @@ def run_realtime(
         limits every frame's change to limit × cycle time (the contract a wheel module sees); in
         real time the send stamps jitter by a few ms, so the default (one cycle) checks exactly
         that per-frame cap. Lockstep runs check the exact elapsed time (no jitter there).
+    :param plant: the sim node's physics, ``kinematic`` or ``dynamic`` (its ``--plant``).
     :raises StackError: nodes not ready, no trajectory, or the run timed out.
     """
     if (trajectory is None) == (goal is None):
@@ -180,7 +182,7 @@ def run_realtime(
     names = ["sim", "vcu", "follower"] + (["planner"] if goal is not None else [])
     cfg = LaunchConfig(
         nodes=[NODES[n] for n in names], can=can, vehicle=vehicle_arg or vehicle.source, map=map_path,
-        robot=robot, zenoh_port=port, output=output, node_args=_node_args(start_pose, state_dir.name),
+        robot=robot, zenoh_port=port, output=output, node_args=_node_args(start_pose, state_dir.name, plant),
     )
     checker = LimitChecker(vehicle.source or vehicle.name, time_tolerance_s=bus_time_tolerance_s)
     log_file = open(candump_path, "w", encoding="utf-8") if candump_path else None  # noqa: SIM115
@@ -242,13 +244,14 @@ def run_realtime(
     )
 
 
-def _node_args(start_pose: tuple[float, float, float], state_dir: str) -> dict[str, list[str]]:
+def _node_args(start_pose: tuple[float, float, float], state_dir: str,
+               plant: str = "kinematic") -> dict[str, list[str]]:
     """The sim starts at ``start_pose``; the VCU keeps its E-stop latch in a state dir of its own: an
     E-stop latched earlier on this robot name (in the user's state dir) must not hold an emulated
-    run, and the run's own latch must not outlive it."""
+    run, and the run's own latch must not outlive it. The sim gets the plant to run."""
     x0, y0, th0 = start_pose
     return {
-        "sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0))],
+        "sim": ["--x", repr(float(x0)), "--y", repr(float(y0)), "--yaw", repr(float(th0)), "--plant", plant],
         "vcu": ["--state-dir", state_dir],
     }
 

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", default=None, metavar="X,Y,YAW",
                         help="the sim's initial pose (m, m, rad; --start=-5,2,0 form for a negative x); "
                              "default: a free pose of the map (the car park: its first start pose)")
+    parser.add_argument("--plant", choices=("kinematic", "dynamic"), default=None,
+                        help="the sim's physics (its --plant; default: the sim's, kinematic)")
     parser.add_argument("--robot", default="robot0", help="robot name in the zenoh keys")
     parser.add_argument("--zenoh-port", type=int, default=None, help="router port on 127.0.0.1 (default 7447)")
     parser.add_argument("--only", default="", help="comma-separated nodes to start (default: all)")
@@ -159,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         nodes=nodes, can=args.can, vehicle=args.vehicle, map=args.map, start=start, robot=args.robot,
         zenoh_port=args.zenoh_port, restart=args.restart, router=opts,  # type: ignore[arg-type]
         tls_dir=tls_dir, host_name=host,
+        node_args={"sim": ["--plant", args.plant]} if getattr(args, "plant", None) else {},
     )
     with Launcher(cfg) as launcher:
         where = ", ".join(launcher.endpoints) or f"port {launcher.port}"
