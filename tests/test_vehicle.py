@@ -98,6 +98,14 @@ def _bad(tmp_path: Path, text: str) -> str:
         ("drive_time_constant_s = 0.10", "drive_time_constant_s = 50.0", "actuators.drive_time_constant_s"),
         ("drive_time_constant_s = 0.10", 'drive_time_constant_s = "slow"', "actuators.drive_time_constant_s"),
         ("drive_time_constant_s = 0.10", "drive_tau = 0.1", "actuators.drive_tau"),
+        ("mass_kg = 1200.0", "mass_kg = 0.0", "dynamics.mass_kg"),
+        ("mass_kg = 1200.0", "mass_kg = 100.0", "dynamics.mass_kg"),  # less than the 4 wheel modules
+        ("mass_kg = 1200.0", "mass_kg = 1.2e9", "dynamics.mass_kg"),
+        ("friction_coeff = 0.8", 'friction_coeff = "dry"', "dynamics.friction_coeff"),
+        ("friction_coeff = 0.8", "friction_coeff = -0.8", "dynamics.friction_coeff"),
+        ("cg_height_m = 0.6", "cg_height_m = nan", "dynamics.cg_height_m"),
+        ("cg_height_m = 0.6", "cg_x_m = 500.0", "dynamics.cg_x_m"),
+        ("friction_coeff = 0.8", "mu = 0.8", "dynamics.mu"),
     ],
 )
 def test_bad_field_is_named(tmp_path: Path, old: str, new: str, field: str) -> None:
@@ -115,6 +123,36 @@ def test_actuator_lags_are_optional_and_read_from_the_file(tmp_path: Path) -> No
     f.write_text(BASE.replace("drive_time_constant_s = 0.10", "drive_time_constant_s = 0.25"))
     assert load_vehicle(f).drive_time_constant == 0.25
     assert load_vehicle(f).with_steer_limits(-1.0, 1.0).drive_time_constant == 0.25  # variants keep it
+
+
+def test_dynamics_are_optional_defaulted_and_kept_by_variants(tmp_path: Path) -> None:
+    from bridge.model.methods import symmetric_steering
+    from bridge.model.vehicle import Dynamics
+
+    v = load_vehicle("baggage_carrier")
+    assert v.dynamics == Dynamics()  # the presets write the defaults out
+    assert v.dynamics.cg(v) == (0.0, 0.0)
+    assert load_vehicle("bicycle").dynamics.cg(load_vehicle("bicycle")) == (1.26, 0.0)  # centre of the wheels
+    # derived drive torque: 1.5 x 1200 kg x 2.5 m/s² x 0.25 m / 4 wheels
+    assert v.dynamics.drive_torque_limit(v) == pytest.approx(281.25)
+    f = tmp_path / "plain.toml"
+    f.write_text(BASE.split("[dynamics]")[0])
+    assert load_vehicle(f).dynamics == Dynamics()
+    f.write_text(BASE.replace("friction_coeff = 0.8", "friction_coeff = 0.3\ndrive_torque_max_nm = 150.0"))
+    mine = load_vehicle(f)
+    assert (mine.dynamics.friction_coeff, mine.dynamics.drive_torque_limit(mine)) == (0.3, 150.0)
+    assert mine.with_steer_limits(-1.0, 1.0).dynamics == mine.dynamics
+    assert symmetric_steering(mine).dynamics == mine.dynamics
+
+
+def test_dynamics_yaw_inertia_below_the_wheel_modules_is_refused(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from sim.dynamics import DynamicPlant
+
+    f = tmp_path / "light.toml"
+    f.write_text(BASE.replace("yaw_inertia_kgm2 = 1800.0", "yaw_inertia_kgm2 = 50.0"))
+    with pytest.raises(ConfigError, match=r"yaw_inertia_kgm2.*wheel modules alone"):
+        DynamicPlant(load_vehicle(f))
 
 
 def test_too_few_wheels(tmp_path: Path) -> None:
