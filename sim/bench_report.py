@@ -375,12 +375,12 @@ def _paired(table: dict[str, Any]) -> list[str]:
             lines += ["No baseline to compare with.", ""]
             continue
         head = ["Metric", "Better", "Baseline", "n", "Wins/losses/ties", "Mean diff (C-AWS − base)", "95 % CI",
-                "Paper's table", "Verdict"]
+                "Paper's table", "Verdict (C-AWS better)"]
         lines += ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
         counts: dict[str, int] = {}
         claimed: dict[str, int] = {}
-        for spec in specs:
-            for base, row in fam.items():
+        for base, row in fam.items():
+            for spec in specs:
                 s = row.get(spec.key)
                 if s is None:
                     continue

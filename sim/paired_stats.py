@@ -17,8 +17,11 @@ Per metric and baseline:
   with replacement, from a fixed seed, so the same data always give the same interval;
 * **verdict** on the paper's ordering (C-AWS better than the baseline): ``"holds"`` when the
   interval excludes 0 on C-AWS's side, ``"not shown"`` when it contains 0, ``"reversed"`` when it
-  excludes 0 on the baseline's side, ``"too few pairs"`` below ``min_pairs`` (a bootstrap of one
-  pair is that pair's difference, an interval of zero width that would "exclude 0" on no evidence).
+  excludes 0 on the baseline's side, ``"too few pairs"`` below ``min_pairs`` (default 6, no
+  interval computed). Why 6: a percentile bootstrap of a handful of pairs is far too narrow (of one
+  pair it is that pair's difference, an interval of zero width that "excludes 0" on no evidence),
+  and below 6 pairs no ordering can be shown at the 5 % level even when C-AWS wins every pair
+  (two-sided sign test: 2·2⁻⁵ = 0.0625 at 5 pairs, 0.031 at 6).
 
 Everything here is pure and deterministic (numpy only).
 """
@@ -37,8 +40,8 @@ Better = Literal["lower", "higher"]
 #: default bootstrap resamples and seed (fixed: the interval is part of a committed report)
 N_BOOT = 10_000
 SEED = 13
-#: fewest pairs a verdict is given on
-MIN_PAIRS = 2
+#: fewest pairs an interval and a verdict are given on (module docstring)
+MIN_PAIRS = 6
 #: two values are a tie within this relative / absolute difference
 TIE_RTOL = 1e-9
 TIE_ATOL = 1e-12

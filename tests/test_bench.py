@@ -250,7 +250,7 @@ def test_paired_comparison_with_one_pair_gives_no_verdict() -> None:
     assert "too few pairs" in report_markdown(table, META)
     # C-AWS alone: no comparison, and the report says so
     alone = aggregate([r for r in _synthetic(2) if r["method"] == "c-aws"])
-    assert alone["c-aws"]["paired"] == {"project": {}, "paper": {}, "n_boot": 10000, "seed": 13, "min_pairs": 2,
+    assert alone["c-aws"]["paired"] == {"project": {}, "paper": {}, "n_boot": 10000, "seed": 13, "min_pairs": 6,
                                         "level": 0.95}
     assert "No baseline to compare with." in report_markdown(alone, META)
 

@@ -69,19 +69,24 @@ def test_ties_are_counted_and_are_not_wins() -> None:
     s = compare([1.0, 2.0, 3.0, 1e-7], [1.0, 2.5, 3.0 + 1e-12, 1e-7 + 1e-22], "lower")
     assert (s.n, s.wins, s.losses, s.ties) == (4, 1, 0, 3)
     # all equal: a zero-width interval at 0 contains 0
-    s = compare([1.0, 2.0], [1.0, 2.0], "lower")
-    assert s.ties == 2 and s.ci_low == s.ci_high == 0.0 and s.verdict == "not shown"
+    s = compare([1.0, 2.0] * 3, [1.0, 2.0] * 3, "lower")
+    assert s.ties == 6 and s.ci_low == s.ci_high == 0.0 and s.verdict == "not shown"
 
 
-def test_tiny_samples_do_not_crash_and_give_no_verdict_below_two_pairs() -> None:
+def test_tiny_samples_do_not_crash_and_give_no_verdict_below_six_pairs() -> None:
     s0 = compare([], [], "lower")
     assert s0.n == 0 and math.isnan(s0.mean_diff) and math.isnan(s0.ci_low) and s0.verdict == "too few pairs"
     s1 = compare([1.0], [2.0], "lower")
     assert (s1.n, s1.wins) == (1, 1) and s1.mean_diff == -1.0
     assert math.isnan(s1.ci_low) and s1.verdict == "too few pairs"
     s2 = compare([1.0, 1.5], [2.0, 2.0], "lower")
-    # two pairs: resampled means are −1, −0.75 or −0.5 only
+    assert (s2.wins, s2.mean_diff) == (2, -0.75) and math.isnan(s2.ci_high) and s2.verdict == "too few pairs"
+    # with the threshold lowered, two pairs get an interval: resampled means are −1, −0.75 or −0.5 only
+    s2 = compare([1.0, 1.5], [2.0, 2.0], "lower", min_pairs=2)
     assert -1.0 <= s2.ci_low <= s2.ci_high <= -0.5 and s2.verdict == "holds"
+    # five wins of five: still no verdict; six: an interval, and it holds
+    assert compare([1.0] * 5, [2.0] * 5, "lower").verdict == "too few pairs"
+    assert compare([1.0] * 6, [2.0] * 6, "lower").verdict == "holds"
 
 
 def test_verdict_rules() -> None:
@@ -91,6 +96,7 @@ def test_verdict_rules() -> None:
     assert verdict(-1.0, 0.0, "lower", 10) == "not shown"  # touching 0 is containing it
     assert verdict(-1.0, 1.0, "higher", 10) == "not shown"
     assert verdict(-2.0, -1.0, "lower", 1) == "too few pairs"
+    assert verdict(-2.0, -1.0, "lower", 5) == "too few pairs" and verdict(-2.0, -1.0, "lower", 6) == "holds"
 
 
 def test_bad_input_is_a_clear_error() -> None:
