@@ -73,7 +73,7 @@ def import_mujoco() -> Any:
     :raises ConfigError: mujoco is not installed.
     """
     try:
-        import mujoco
+        import mujoco  # type: ignore[import-untyped]  # (no stubs; pyproject's override list is not this file's)
     except ImportError:
         raise ConfigError("the dynamic plant needs MuJoCo: pip install mujoco (or use --plant kinematic)") from None
     return mujoco

@@ -71,7 +71,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     pose = (float(args.x), float(args.y), float(args.yaw))
     if not all(math.isfinite(v) for v in pose):
         raise ConfigError(f"initial pose must be finite, got --x {args.x} --y {args.y} --yaw {args.yaw}")
-    overrides = {
+    overrides: dict[str, Any] = {
         name: float(value)
         for name, value in (
             ("steer_time_constant_s", getattr(args, "steer_tau", None)),
@@ -85,7 +85,9 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         from sim.dynamics import import_mujoco
 
         import_mujoco()  # one line (pip install mujoco) now, not a traceback once the bus is open
-    params = SimParams(**overrides, **({"plant": plant} if plant else {}))
+    if plant:
+        overrides["plant"] = str(plant)
+    params = SimParams(**overrides)
     return SimConfig(keys=keys, vehicle=args.vehicle, can=args.can, map=args.map, pose=pose, params=params)
 
 
