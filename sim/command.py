@@ -32,9 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drive speed-loop time constant below the acceleration limit (default: "
                              "the vehicle file's, 0.1 s for the presets)")
     parser.add_argument("--plant", choices=("kinematic", "dynamic"), default=None,
-                        help="physics: kinematic (the wheels' least-squares twist, no mass; default) or "
-                             "dynamic (a MuJoCo rigid body with the vehicle file's [dynamics] mass, inertia and "
-                             "tyre friction; needs the mujoco package)")
+                        help="physics: kinematic (the wheels' least-squares twist, no mass) or dynamic (a "
+                             "MuJoCo rigid body with the vehicle file's [dynamics] mass, inertia and tyre "
+                             "friction; needs the mujoco package; docs/plant.md) (default: kinematic)")
     parser.add_argument("--watchdog", type=float, default=None, metavar="S",
                         help="wheel-module command timeout: hold steering, brake, report CMD_TIMEOUT "
                              "(default 0.2 s = 10 WHEEL_CMD cycles)")

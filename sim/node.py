@@ -230,8 +230,8 @@ def run(config: SimConfig, stop: threading.Event | None = None) -> int:
             subscriber = session.declare_subscriber(keys.sim_reset, on_reset)
             loop = _Loop(core, bus, frames, resets, publisher, with_collision=grid is not None)
             log.info(
-                "vehicle %s on %s, start pose (%.3f, %.3f, %.4f), physics %.0f Hz, output %.0f Hz",
-                vehicle.name, config.can or "python-can default", *config.pose,
+                "vehicle %s on %s, start pose (%.3f, %.3f, %.4f), %s plant, physics %.0f Hz, output %.0f Hz",
+                vehicle.name, config.can or "python-can default", *config.pose, config.params.plant,
                 1.0 / config.params.physics_period_s, 1.0 / config.params.output_period_s,
             )
             token = declare_alive(session, keys, NODE)

@@ -4,7 +4,9 @@ slip, reset, collisions, and the WHEEL_CMD → WHEEL_FB adapter in lockstep (no 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -423,3 +425,18 @@ def test_cli_help_quotes_the_param_defaults() -> None:
     cfg = config_from_args(args)
     assert cfg.pose == (1.0, 0.0, 0.0) and cfg.params.steer_time_constant_s == 0.2
     assert cfg.params.drive_time_constant_s is None  # the vehicle's
+
+
+def test_cli_plant_flag(monkeypatch: pytest.MonkeyPatch) -> None:
+    from sim.command import add_arguments
+    from sim.node import config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert f"(default: {P.plant})" in " ".join(parser.format_help().split())  # the help quotes the default
+    assert config_from_args(parser.parse_args([])).params.plant == "kinematic"
+    if importlib.util.find_spec("mujoco") is not None:
+        assert config_from_args(parser.parse_args(["--plant", "dynamic"])).params.plant == "dynamic"
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # as if not installed: one line, before any bus opens
+    with pytest.raises(ConfigError, match="pip install mujoco"):
+        config_from_args(parser.parse_args(["--plant", "dynamic"]))
