@@ -81,7 +81,7 @@ def import_mujoco() -> Any:
 
 def _yaw_of(q: np.ndarray) -> float:
     """rad, the yaw (about world z) of the unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
+    w, x, y, z = q.tolist()
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
@@ -213,10 +213,10 @@ class DynamicPlant:
             return None
         return footprint_collision(self.grid, self._footprint, x, y, yaw)
 
-    def _pose(self, rot: np.ndarray | None = None) -> tuple[float, float, float]:
+    def _pose(self) -> tuple[float, float, float]:
         """(x, y, yaw) of the control centre from the engine; yaw in [−π, π)."""
         qpos = self.data.qpos
-        yaw = math.atan2(float(rot[1, 0]), float(rot[0, 0])) if rot is not None else _yaw_of(qpos[3:7])
+        yaw = _yaw_of(qpos[3:7])
         if yaw >= math.pi:
             yaw = -math.pi
         return float(qpos[0]), float(qpos[1]), yaw
@@ -228,35 +228,37 @@ class DynamicPlant:
         hit: CollisionResult | None,
         pose: tuple[float, float, float] | None = None,
     ) -> PlantState:
-        """The state read from the engine (positions and velocities after the last MuJoCo step)."""
+        """The state read from the engine (positions and velocities after the last MuJoCo step).
+
+        Scalar arithmetic for the chassis and one vector pass over the wheels: this runs every
+        physics tick, and numpy's per-call overhead on 3-vectors cost more than the MuJoCo steps.
+        """
         d = self.data
         qpos, qvel = d.qpos, d.qvel
-        w, qx, qy, qz = (float(v) for v in qpos[3:7])
-        # chassis rotation matrix (body → world) from the quaternion
-        rot = np.array([
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - w * qz), 2 * (qx * qz + w * qy)],
-            [2 * (qx * qy + w * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - w * qx)],
-            [2 * (qx * qz - w * qy), 2 * (qy * qz + w * qx), 1 - 2 * (qx * qx + qy * qy)],
-        ])
-        x, y, yaw = self._pose(rot) if pose is None else pose
-        v_world = np.array(qvel[0:3])  # free joint: linear velocity of the body origin, world frame
-        omega_body = np.array(qvel[3:6])  # free joint: angular velocity, body frame
-        v_body = rot.T @ v_world
-        omega_world = rot @ omega_body
+        w, qx, qy, qz = qpos[3:7].tolist()
+        # chassis rotation (body → world) from the quaternion, row by row
+        r00, r01 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - w * qz)
+        r10, r11 = 2 * (qx * qy + w * qz), 1 - 2 * (qx * qx + qz * qz)
+        r20, r21, r22 = 2 * (qx * qz - w * qy), 2 * (qy * qz + w * qx), 1 - 2 * (qx * qx + qy * qy)
+        x, y, yaw = self._pose() if pose is None else pose
+        # free joint: linear velocity of the body origin in the world frame, angular in the body frame
+        ux, uy, uz, ox, oy, oz = qvel[0:6].tolist()
+        bx = r00 * ux + r10 * uy + r20 * uz  # the origin's velocity in the body frame (Rᵀ v)
+        by = r01 * ux + r11 * uy + r21 * uz
         c, s = math.cos(yaw), math.sin(yaw)
-        # horizontal body twist: the control centre's velocity in the yaw-only frame
-        vx = c * float(v_world[0]) + s * float(v_world[1])
-        vy = -s * float(v_world[0]) + c * float(v_world[1])
-        wz = float(omega_world[2])
-        steer = np.array(qpos[self._steer_q])
-        spin = np.array(qvel[self._drive_v])
-        # the fork's point at each contact (no spin: the drive joint is below it), body frame
-        v_contact = v_body + np.cross(omega_body, self._contact)
+        # horizontal body twist: the control centre's velocity in the yaw-only frame; yaw rate about world z
+        vx = c * ux + s * uy
+        vy = -s * ux + c * uy
+        wz = r20 * ox + r21 * oy + r22 * oz
+        steer = qpos[self._steer_q]
+        speed = qvel[self._drive_v] * self._r
+        # the fork's point at each contact (no spin: the drive joint is below it), body frame: v + ω × p
+        px, py, pz = self._contact[:, 0], self._contact[:, 1], self._contact[:, 2]
+        cvx = bx + (oy * pz - oz * py)
+        cvy = by + (oz * px - ox * pz)
         cs, sn = np.cos(steer), np.sin(steer)
-        along = cs * v_contact[:, 0] + sn * v_contact[:, 1]
-        lateral = -sn * v_contact[:, 0] + cs * v_contact[:, 1]
-        speed = spin * self._r
-        lat = tuple(float(v) for v in lateral)
+        along = cs * cvx + sn * cvy
+        lat = (-sn * cvx + cs * cvy).tolist()
         return PlantState(
             t=self._t,
             x=x,
@@ -265,9 +267,9 @@ class DynamicPlant:
             vx=vx,
             vy=vy,
             wz=wz,
-            steer=tuple(float(v) for v in steer),
-            speed=tuple(float(v) for v in speed),
-            lateral_slip=lat,
+            steer=tuple(steer.tolist()),
+            speed=tuple(speed.tolist()),
+            lateral_slip=tuple(lat),
             max_lateral_slip=max(abs(v) for v in lat),
             enabled=tuple(bool(e) for e in enabled),
             timed_out=tuple(bool(e) for e in timed_out),
@@ -275,7 +277,7 @@ class DynamicPlant:
             collision=bool(hit is not None and hit.collision),
             collision_cells=hit.cells if hit is not None else 0,
             collision_events=self._collision_events,
-            longitudinal_slip=tuple(float(v) for v in along - speed),
+            longitudinal_slip=tuple((along - speed).tolist()),
         )
 
     # ---- stepping ----------------------------------------------------------------------------
