@@ -206,9 +206,9 @@ def evaluate_paper(
             mean_jerk = np.mean(np.abs(np.diff(acc, axis=0)), axis=0)
     front = front_wheels(vehicle)
     lam = slide_ratio_paper(vehicle, tw, np.asarray(record.steer, dtype=float), front)
-    moving = np.flatnonzero(np.hypot(tw[:, 0], tw[:, 1]) + np.abs(tw[:, 2]) > rest_speed) if len(tw) else []
+    moving: np.ndarray = np.flatnonzero(np.hypot(tw[:, 0], tw[:, 1]) + np.abs(tw[:, 2]) > rest_speed)
     motion_s = 0.0
-    if len(moving):
+    if moving.size:
         motion_s = float(t[min(int(moving[-1]) + 1, len(t) - 1)] - t[0])
 
     def mean_or_nan(a: np.ndarray) -> float:
