@@ -16,8 +16,9 @@ table (only the timing columns change). ``--search`` picks the project's search 
 authors' (``SearchParams.authors()``) or both.
 
 Success (Table II) means the robot reached the goal within 0.1 m and 0.05 rad, with no collision
-and no limit violation on the bus — not merely "the solver converged" (the paper's definition,
-reported beside it).
+and no limit violation on the bus; the paper's definition ("the optimizer returned a trajectory")
+is reported beside it, and each Table I quantity in both the project's and the paper's definitions
+(:mod:`sim.metrics`), with paired C-AWS-vs-baseline statistics (:mod:`sim.paired_stats`).
 
 Outputs in ``--out`` (one sub-directory per search setting with ``--search both``):
 ``results.json`` (every trial, with the command, commit, machine and its calibration),
@@ -173,6 +174,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"pairs drawn in paths.png, a panel each (default {PLOT_PAIRS}; 0 = every pair); "
                         "the contact sheets show every pair")
     parser.add_argument("--out", default="caws-bench", help="output directory (default ./caws-bench)")
+    parser.add_argument("--report", default=None, metavar="RESULTS_JSON",
+                        help="run nothing: print the report of a saved results.json (e.g. the committed "
+                        "benchmarks/results/carpark/default/results.json), recomputed from its trials")
 
 
 def select_trials(args: argparse.Namespace, vehicle: Vehicle) -> list[Trial]:
@@ -262,6 +266,12 @@ def run_meta(args: argparse.Namespace, config: BenchConfig, vehicle: Vehicle, tr
 
 def run(args: argparse.Namespace) -> int:
     from bridge.model.vehicle import load_vehicle
+
+    if args.report is not None:
+        from sim.bench_report import report_from_results
+
+        print(report_from_results(args.report), end="")
+        return 0
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
