@@ -72,6 +72,11 @@ REAR_LOCK = math.radians(0.001)
 #: rad, a knot whose worst wheel is further than this outside its limits counts as "outside the
 #: feasible zone" (the optimizer's solutions sit on the boundary, within solver tolerance of it).
 OUTSIDE_TOL = 1e-3
+#: s, the search's wall-clock budget here: large enough never to decide (its ``max_iterations``
+#: does), so the figures do not depend on the machine's speed or load. (A 10 s budget timed the
+#: bicycle_forward search out once on a loaded machine.) The optimizer's IPOPT fallback keeps its
+#: own wall-clock cap (``planner.ocp`` ``max_wall_time``), which this script cannot set.
+SEARCH_WALL_S = 1e6
 #: rad, a wheel with a steering range narrower than this is "locked": its feasible ICMs are a line.
 LOCKED_RANGE = 1e-3
 #: m, half-width of the body-frame region view and its pixel size.
@@ -650,6 +655,8 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise ValueError(f"--only: unknown {', '.join(sorted(unknown))}; use regions,manoeuvres,instance90,bicycle")
         params = SearchParams.authors() if args.settings == "authors" else SearchParams()
+        # the search's budget counts expansions only: a loaded machine draws the same figure
+        params = params.replace(max_time_s=SEARCH_WALL_S)
         out = Path(args.out)
         base = load_vehicle("baggage_carrier")
         limits = limit_cases(base)
