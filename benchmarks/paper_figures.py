@@ -30,7 +30,11 @@ on the grid, search failed, optimizer failed verification), never silently left 
 Usage::
 
     .venv/bin/python benchmarks/paper_figures.py                    # all four figures
+    .venv/bin/python benchmarks/paper_figures.py --settings both    # + the authors' search settings
     .venv/bin/python benchmarks/paper_figures.py --pair s3-e1 --out /tmp/figs
+
+The paper's manoeuvre caption samples the yaw change ω in [−π/2, π/2]; the authors' code and both
+settings here use ±π/4 (``SearchParams.yaw_max``, authors-code.md §2), and the figure says so.
 """
 
 from __future__ import annotations
@@ -370,7 +374,7 @@ def region_figure(cases: Sequence[tuple[str, Vehicle]], params: SearchParams | N
     fig, axes = plt.subplots(2, len(cases), figsize=(4.6 * len(cases), 9.6), dpi=100, squeeze=False,
                              layout="constrained")
     green = plt.get_cmap("Greens")(1.0 / 2.2)
-    for col, (label, v) in enumerate(cases):
+    for col, (_label, v) in enumerate(cases):
         xs, ys, mask = cartesian_region(v)
         icm, ok = grid_icms(v, settings)
         top, bottom = axes[0, col], axes[1, col]
@@ -400,7 +404,7 @@ def region_figure(cases: Sequence[tuple[str, Vehicle]], params: SearchParams | N
         bottom.scatter(cg[ok, 0], cg[ok, 1], s=14, color="darkgreen", gid="grid-feasible-compact")
         bottom.scatter(cg[~ok, 0], cg[~ok, 1], s=14, facecolors="none", edgecolors="0.4",
                        gid="grid-infeasible-compact")
-        bottom.set_title(f"{v.name}, {limits_text(v)} ({label}):\nthe whole plane, compactified", fontsize=8)
+        bottom.set_title(f"{v.name}, {limits_text(v)}:\nthe whole plane, compactified", fontsize=8)
     handles = [Patch(facecolor=green, label="feasible ICM: every wheel can roll about it within its limits"),
                Patch(facecolor="white", edgecolor="0.6", label="infeasible ICM"),
                Line2D([], [], color="k", lw=1.0, label="footprint (body frame)"),
@@ -409,8 +413,9 @@ def region_figure(cases: Sequence[tuple[str, Vehicle]], params: SearchParams | N
                       label=f"search grid ICM kept ({settings.n_eps + 1} ε × {settings.n_psi + 1} ψ)"),
                Line2D([], [], color="0.4", lw=0, marker="o", ms=4, markerfacecolor="none",
                       label="search grid ICM dropped"),
-               Line2D([], [], color="0.35", lw=0.8, ls=":", label="ε = π/4: |ICM| = 1 m"),
-               Line2D([], [], color="darkgreen", lw=2.5, label="feasible ICMs on a locked wheel's axle line")]
+               Line2D([], [], color="0.35", lw=0.8, ls=":", label="ε = π/4: |ICM| = 1 m")]
+    if any(len(locked_axle_icms(v)) for _, v in cases):
+        handles.append(Line2D([], [], color="darkgreen", lw=2.5, label="feasible ICMs on a locked wheel's axle line"))
     fig.suptitle("Feasible ICM regions of the baggage carrier (paper Fig. \"Feasible ICM regions\")", fontsize=10)
     _legend_below(fig, handles, ncol=4)
     return fig
@@ -635,61 +640,73 @@ def _instance_line(path: Path, cases: Sequence[Case]) -> str:
     return f"wrote {path}: " + " | ".join(parts)
 
 
+FIGURES = ("regions", "manoeuvres", "instance90", "bicycle")
+
+
+def _settings(name: str) -> SearchParams:
+    """The named search settings with a wall-clock budget that never decides (:data:`SEARCH_WALL_S`)."""
+    params = SearchParams.authors() if name == "authors" else SearchParams()
+    return params.replace(max_time_s=SEARCH_WALL_S)
+
+
+def _write_settings_figures(out: Path, only: set[str], name: str, suffix: str, pair: str) -> None:
+    """The figures that depend on the search settings (manoeuvres, instances), for settings ``name``."""
+    params = _settings(name)
+    base = load_vehicle("baggage_carrier")
+    limits = limit_cases(base)
+    start, goal = _pair(pair)
+    if "manoeuvres" in only:
+        cases = [*limits, *bicycle_cases(base)]
+        named = [(f"({'abcdef'[k]}) {lab}", v) for k, (lab, v) in enumerate(cases)]
+        path = _save(manoeuvre_figure(named, params, name), out / f"sampled_manoeuvres{suffix}.png")
+        sizes = ", ".join(f"{v.name} {build_table(v, **table_kwargs(params)).size}" for _, v in cases)
+        print(f"wrote {path}: primitives ({name} settings): {sizes}")
+    grid = load_parking_lot().map
+    figures = (("instance90", limits[:2], "±90° against ±75°", "instance_90", "instance_90_vs_75"),
+               ("bicycle", bicycle_cases(base), "Bicycle layouts, front ±75°, rear ±0.001°", "instance_0_half",
+                "instance_bicycle"))
+    for key, vehicles, what, paper, stem in figures:
+        if key not in only:
+            continue
+        t0 = time.perf_counter()
+        cases_i = [plan_case(lab, v, grid, start, goal, params) for lab, v in vehicles]
+        title = f"{what}: C-AWS on car-park pair {pair} (paper Fig. {paper}; {name} search settings)"
+        path = _save(instance_figure(cases_i, grid, start, goal, pair, title), out / f"{stem}{suffix}.png")
+        print(_instance_line(path, cases_i) + f" [{time.perf_counter() - t0:.1f} s]")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="benchmarks/results/figures", help="output directory")
     ap.add_argument("--pair", default=DEFAULT_PAIR,
                     help=f"car-park pair of the instance figures (default {DEFAULT_PAIR})")
-    ap.add_argument("--settings", choices=("default", "authors"), default="default",
-                    help="search settings: the project's defaults or SearchParams.authors() (default: default)")
-    ap.add_argument("--only", default="regions,manoeuvres,instance90,bicycle",
-                    help="comma-separated subset of regions,manoeuvres,instance90,bicycle")
+    ap.add_argument("--settings", choices=("default", "authors", "both"), default="default",
+                    help="search settings: the project's defaults, SearchParams.authors(), or both (the authors' "
+                         "files get an _authors suffix) (default: default)")
+    ap.add_argument("--only", default=",".join(FIGURES), help=f"comma-separated subset of {','.join(FIGURES)}")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     print(calibrate())
     t_all = time.perf_counter()
     try:
-        start, goal = _pair(args.pair)
+        _pair(args.pair)  # a bad pair is reported before any figure is drawn
         only = {s.strip() for s in args.only.split(",") if s.strip()}
-        unknown = only - {"regions", "manoeuvres", "instance90", "bicycle"}
+        unknown = only - set(FIGURES)
         if unknown:
-            raise ValueError(f"--only: unknown {', '.join(sorted(unknown))}; use regions,manoeuvres,instance90,bicycle")
-        params = SearchParams.authors() if args.settings == "authors" else SearchParams()
-        # the search's budget counts expansions only: a loaded machine draws the same figure
-        params = params.replace(max_time_s=SEARCH_WALL_S)
+            raise ValueError(f"--only: unknown {', '.join(sorted(unknown))}; use {','.join(FIGURES)}")
         out = Path(args.out)
-        base = load_vehicle("baggage_carrier")
-        limits = limit_cases(base)
         if "regions" in only:
+            params = _settings("default")  # the regions use only the ICM grid, the same in both settings
+            limits = limit_cases(load_vehicle("baggage_carrier"))
             path = _save(region_figure(limits, params), out / "feasible_icm_regions.png")
             counts = ", ".join(f"{lab} {int(grid_icms(v, params)[1].sum())}" for lab, v in limits)
             shares = ", ".join(f"{lab} {100.0 * float(cartesian_region(v)[2].mean()):.0f} %" for lab, v in limits)
             print(f"wrote {path}: feasible ICMs of the search's 81-point grid: {counts}; "
                   f"feasible share of the ±{REGION_HALF:g} m body-frame view: {shares}")
-        if "manoeuvres" in only:
-            cases = [*limits, *bicycle_cases(base)]
-            labels = ["(a)", "(b)", "(c)", "(d)", "(e)", "(f)"]
-            named = [(f"{labels[k]} {lab}", v) for k, (lab, v) in enumerate(cases)]
-            path = _save(manoeuvre_figure(named, params, args.settings), out / "sampled_manoeuvres.png")
-            sizes = ", ".join(f"{v.name} {build_table(v, **table_kwargs(params)).size}" for _, v in cases)
-            print(f"wrote {path}: primitives ({args.settings} settings): {sizes}")
-        grid = load_parking_lot().map
-        if "instance90" in only:
-            t0 = time.perf_counter()
-            cases_90 = [plan_case(lab, v, grid, start, goal, params) for lab, v in limits[:2]]
-            path = _save(instance_figure(cases_90, grid, start, goal, args.pair,
-                                         f"±90° against ±75°: C-AWS on car-park pair {args.pair} "
-                                         f"(paper Fig. instance_90; {args.settings} search settings)"),
-                         out / "instance_90_vs_75.png")
-            print(_instance_line(path, cases_90) + f" [{time.perf_counter() - t0:.1f} s]")
-        if "bicycle" in only:
-            t0 = time.perf_counter()
-            cases_b = [plan_case(lab, v, grid, start, goal, params) for lab, v in bicycle_cases(base)]
-            path = _save(instance_figure(cases_b, grid, start, goal, args.pair,
-                                         f"Bicycle layouts, front ±75°, rear ±0.001°: C-AWS on car-park pair "
-                                         f"{args.pair} (paper Fig. instance_0_half; {args.settings} search settings)"),
-                         out / "instance_bicycle.png")
-            print(_instance_line(path, cases_b) + f" [{time.perf_counter() - t0:.1f} s]")
+        names = ("default", "authors") if args.settings == "both" else (args.settings,)
+        for name in names:
+            suffix = "_authors" if args.settings == "both" and name == "authors" else ""
+            _write_settings_figures(out, only, name, suffix, args.pair)
     except (ValueError, StackError, OSError) as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 2

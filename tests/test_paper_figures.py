@@ -235,13 +235,19 @@ def test_plan_case_without_primitives_plans_nothing(pf: ModuleType, base: Any) -
 
 def test_main_prints_the_calibration_first_and_one_line_per_file(pf: ModuleType, tmp_path: Path,
                                                                  capsys: Any) -> None:
-    assert pf.main(["--out", str(tmp_path), "--only", "regions"]) == 0
+    assert pf.main(["--out", str(tmp_path), "--only", "regions,manoeuvres", "--settings", "both"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("calibration: python loop")
     wrote = [ln for ln in lines if ln.startswith("wrote ")]
-    assert len(wrote) == 1 and "±75° 46" in wrote[0] and "±60° 16" in wrote[0]
-    png = tmp_path / "feasible_icm_regions.png"
-    assert png.exists() and 20_000 < png.stat().st_size < 2_000_000
+    assert len(wrote) == 3
+    assert "±75° 46" in wrote[0] and "±60° 16" in wrote[0]
+    # each settings' own primitive table: the authors' 122 at ±75°, the project's defaults more
+    assert "(default settings)" in wrote[1] and "baggage_carrier 122" not in wrote[1]
+    assert "(authors settings)" in wrote[2] and "baggage_carrier 122," in wrote[2]
+    for name in ("feasible_icm_regions.png", "sampled_manoeuvres.png", "sampled_manoeuvres_authors.png"):
+        png = tmp_path / name
+        assert png.exists() and 20_000 < png.stat().st_size < 2_000_000, name
+        assert str(png) in " ".join(wrote)
     assert pf.main(["--out", str(tmp_path), "--pair", "s12-e0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--pair 's12-e0'" in err[0] and "sI-eJ" in err[0]
