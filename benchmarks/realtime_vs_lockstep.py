@@ -24,6 +24,37 @@ and prints both metric sets, then what the MCAP recording shows about the real-t
   frames the sim sent in the same step (by sender stamp) shows how much of λ is that pairing.
   The lockstep λ is re-scored the other way: with the angles one feedback cycle (20 ms) older.
 
+Findings (this machine, 2 cores; the demo's pair s1-e1, C-AWS, lockstep λ 4.78e-7 and tracking
+error 0.0175 m; every figure from a run of this script, raw outputs summarised in the issue-13 report):
+
+1. **λ ~90× in real time is a measurement artefact, not slip.** The real-time runner
+   (``sim/realtime.py``, ``_Recorder.on_pose``) gives each pose the wheel angles of the newest
+   ``WHEEL_FB`` frames decoded *when the pose arrives*. The sim sends a step's feedback frames and
+   then its pose, but over two zenoh sessions (the CAN bus's and the node's), and the pose
+   usually overtakes them: the record pairs it with the previous step's angles, 20 ms stale.
+   λ as recorded 4.2e-5 … 4.6e-5 in five unloaded runs; the same records with each pose paired
+   with its own step's frames (by sender stamp) 4.8e-7 … 5.8e-7; and the lockstep record with
+   angles one feedback cycle stale scores 5.47e-5. Fix (sim's owner): pair by sender stamp
+   when the record is built, not at arrival.
+2. **Twice (up to 5.6×) the tracking error was the record's clock.** The runner puts the run on
+   the trajectory's clock from the first follower status, t0 = stamp − progress·duration; the
+   follower stamped a status *after* the step's solve, and that first solve is a cold one
+   (12–60 ms measured, longer on a loaded machine), so the whole record was shifted late by it.
+   Before the fix: 0.0271 and 0.0508 m unloaded, 0.0334 m with 2 busy processes, 0.0980 and
+   0.0245 m with 3 (first solve 60 ms in the 0.098 m run); the same records on time 0.015–0.023 m.
+   Fixed in the follower (a status is stamped with its step's time): 0.0160, 0.0168 m unloaded,
+   0.0159 m with 2 busy processes, 0.0182, 0.0155 m with 3.
+3. **Pose age** at a follower step is the phase between the sim's 50 Hz output and the
+   follower's 10 Hz loop: 2.8–19.7 ms mean, constant within a run (both run on absolute
+   deadlines), 0 in lockstep. The follower now dates a pose by its stamp and moves it on to the
+   step time with its own twist (``planner.follower.predict_pose``).
+4. **Command latency** (follower twist stamp → next ``WHEEL_CMD`` frame) is the VCU's 50 Hz
+   phase: 3.8–14 ms mean per run, 0 in lockstep. Inherent to an unsynchronised VCU cycle (the
+   VCU's ``--event-frames`` sends at once instead); the follower's command lead (0.1 s) covers
+   it. Under load the VCU cycle stretches (max 44–58 ms seen) and the slip λ measured with the
+   right pairing rose to 1.0e-6 … 3.4e-6 in three of five loaded runs (0.5e-6 … 0.6e-6 after
+   the follower fixes, three runs): real slip from late frames, small against the artefact.
+
 Usage::
 
     .venv/bin/python benchmarks/realtime_vs_lockstep.py [--scenario default|short] [--method c-aws]
@@ -39,9 +70,11 @@ import io
 import json
 import math
 import socket
+import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -160,7 +193,7 @@ def realtime_paired_lambda(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics,
 
 
 def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, mcap_path: Path,
-                         duration: float) -> list[str]:
+                         traj: Trajectory, goal: tuple[float, float, float], after_solve: bool) -> list[str]:
     topics = read_mcap(mcap_path)
     codec = CanCodec()
     robot = next((t.split("/")[1] for t in topics if t.startswith("caws/")), "robot0")
@@ -172,7 +205,9 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
     lines = []
     # follower steps: a tracking status is published right after the step's solve
     tracking = [(pub, doc) for _rx, pub, doc in statuses if doc["state"] == "tracking"]
-    starts = [pub - (doc.get("solve_ms") or 0.0) / 1000.0 for pub, doc in tracking]
+    # the follower stamps a status with its step's time (planner.follower._Outputs); a follower
+    # from before that stamped it after the solve (--status-after-solve)
+    starts = [pub - (doc.get("solve_ms") or 0.0) / 1000.0 * after_solve for pub, doc in tracking]
     periods = np.diff(starts)
     solves = [doc["solve_ms"] / 1000.0 for _pub, doc in tracking if doc.get("solve_ms") is not None]
     lines.append(f"  follower step period   {dist(periods)}; |period − 100 ms| p95 "
@@ -203,12 +238,17 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
     # the trajectory-clock origin: the runner takes the first tracking status inside the plan,
     # t0 = stamp − progress·duration; the stamp is after the solve, progress before it
     first = next(((pub, doc) for pub, doc in tracking if 0.0 < doc["progress"] < 1.0), None)
-    if first is not None:
-        lines.append(f"  record clock origin    late by the solve of the status it is inferred from: "
-                     f"{(first[1].get('solve_ms') or 0.0):.2f} ms (every ms is ~1 mm of error at 1 m/s)")
     rec = res.record
+    if first is not None:
+        late = (first[1].get("solve_ms") or 0.0) / 1000.0
+        shifted = replace(rec, t=rec.t + late) if after_solve else replace(rec, t=rec.t - late)
+        m2 = evaluate(vehicle, shifted, traj.t, traj.pose, goal)
+        fixed, other = (m2, m) if after_solve else (m, m2)
+        lines.append(f"  record clock origin    a status stamped after its solve puts it late by that solve "
+                     f"({late * 1e3:.2f} ms here): tracking error {other.tracking_error_m:.4f} m late, "
+                     f"{fixed.tracking_error_m:.4f} m on time")
     lines.append(f"  record samples         {len(rec.t)} over {rec.t[-1] - rec.t[0]:.2f} s "
-                 f"(trajectory {duration:.2f} s); sample interval {dist(np.diff(rec.t))}")
+                 f"(trajectory {traj.duration:.2f} s); sample interval {dist(np.diff(rec.t))}")
     lam_rec, lam_pair, paired = realtime_paired_lambda(vehicle, res, m, frames, poses)
     lines.append(f"  λ as recorded          {lam_rec:.3g}  (pose + newest WHEEL_FB decoded on arrival)")
     lines.append(f"  λ same-step pairing    {lam_pair:.3g}  ({paired} samples paired with the WHEEL_FB "
@@ -219,6 +259,26 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
 # ----------------------------------------------------------------------------- solve times
 
 
+def _instrument_mpc() -> list[tuple[float, int]]:
+    """Wrap the follower MPC's solve in this process to record (thread CPU s, IPOPT iterations)
+    per call: wall time swings with whatever else the machine runs, these do not."""
+    from planner.mpc import Mpc
+
+    seen: list[tuple[float, int]] = []
+    real = Mpc.solve
+
+    def solve(self: Any, *a: Any, **kw: Any) -> Any:
+        warm = self._lam_x is not None and self._lam_g is not None
+        c0 = time.thread_time()
+        sol = real(self, *a, **kw)
+        stats = (self._warm if warm else self._cold).stats()
+        seen.append((time.thread_time() - c0, int(stats.get("iter_count", 0))))
+        return sol
+
+    Mpc.solve = solve  # type: ignore[method-assign]
+    return seen
+
+
 def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], rate_rows_always: bool) -> int:
     """Follower MPC solve times (perf_counter around IPOPT, in this process) per method over
     lockstep runs of ``pairs``: issue 12's OMNI p99, and what the change does to the runs."""
@@ -226,11 +286,13 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], r
         import planner.follower
 
         planner.follower._bounds_steer_rate = lambda method: True  # type: ignore[attr-defined]
+    cpu = _instrument_mpc()
     vehicle = load_vehicle(vehicle_arg)
     lot = load_parking_lot()
     grid = load_map(parking_lot_map_path())
     planner = core_module("planner")
     for method in methods:
+        cpu.clear()
         times: list[float] = []
         late = 0
         arrived = 0
@@ -251,6 +313,11 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], r
             print(f"  {method} {name}: {run.follower_state}, {len(run.solve_times)} solves, "
                   f"p50 {pct(run.solve_times, 50) * 1e3:.2f} ms, p99 {pct(run.solve_times, 99) * 1e3:.2f} ms, "
                   f"λ {m.slide_ratio:.3g}, tracking {m.tracking_error_m:.4f} m", flush=True)
+        cpu_s = [c for c, _i in cpu]
+        iters = [i for _c, i in cpu]
+        print(f"{method}: follower solve CPU (thread time) p50 {pct(cpu_s, 50) * 1e3:.2f} ms, "
+              f"p99 {pct(cpu_s, 99) * 1e3:.2f} ms; IPOPT iterations p50 {pct(iters, 50):.0f}, "
+              f"p99 {pct(iters, 99):.0f}, max {max(iters, default=0)}", flush=True)
         print(f"{method}: follower solve p50 {pct(times, 50) * 1e3:.2f} ms, p99 {pct(times, 99) * 1e3:.2f} ms, "
               f"max {max(times, default=math.nan) * 1e3:.2f} ms over {len(times)} solves "
               f"({len(pairs)} pairs, {arrived} arrived), failed solves {late}", flush=True)
@@ -292,6 +359,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solve-pairs", default=None, metavar="sI-eJ,...",
                     help="instead: follow these car-park pairs in lockstep with every smoothed method "
                          "and print the follower's solve-time p50/p99 per method (issue 12)")
+    ap.add_argument("--load", type=int, default=0, metavar="N",
+                    help="N busy-loop processes during the real-time run (a loaded machine)")
+    ap.add_argument("--status-after-solve", action="store_true",
+                    help="the follower under test stamps its status after the solve (before issue 13's fix)")
     ap.add_argument("--methods", default="omni,s-aws,c-aws", help="with --solve-pairs: which methods")
     ap.add_argument("--rate-rows-always", action="store_true",
                     help="with --solve-pairs: follow every method with the MPC's steering-rate rows (the "
@@ -327,20 +398,28 @@ def main(argv: list[str] | None = None) -> int:
             mcap_path = out_dir / "run.mcap"
             sink = io.StringIO()
             t1 = time.monotonic()
-            rt = run_realtime(
-                vehicle, trajectory=traj.to_json(), start_pose=start, can="zenoh:vcan0",  # type: ignore[arg-type]
-                vehicle_arg=args.vehicle, map_path=str(parking_lot_map_path()), zenoh_port=free_port(),
-                timeout_s=args.timeout, mcap_path=mcap_path, output=sink,
-            )
+            hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+            try:
+                rt = run_realtime(
+                    vehicle, trajectory=traj.to_json(), start_pose=start, can="zenoh:vcan0",  # type: ignore[arg-type]
+                    vehicle_arg=args.vehicle, map_path=str(parking_lot_map_path()), zenoh_port=free_port(),
+                    timeout_s=args.timeout, mcap_path=mcap_path, output=sink,
+                )
+            finally:
+                for hog in hogs:  # ours, by PID
+                    hog.kill()
+                    hog.wait()
             if keep is not None:
                 (keep / "nodes.log").write_text(sink.getvalue())
             m_rt = evaluate(vehicle, rt.record, traj.t, traj.pose, goal)  # type: ignore[arg-type]
             solves = [s / 1000.0 for s in rt.solve_ms]
-            print(f"real time: follower {rt.follower_state}, {time.monotonic() - t1:.1f} s wall, solve p50/p99 "
+            print(f"real time ({args.load} busy processes): follower {rt.follower_state}, "
+                  f"{time.monotonic() - t1:.1f} s wall, solve p50/p99 "
                   f"{pct(solves, 50) * 1e3:.2f}/{pct(solves, 99) * 1e3:.2f} ms (wall clock), "
                   f"bus violations {rt.bus_violations}", flush=True)
             rows.append(("real time", m_rt))
-            diag = realtime_diagnostics(vehicle, rt, m_rt, mcap_path, traj.duration)
+            diag = realtime_diagnostics(vehicle, rt, m_rt, mcap_path, traj, goal,  # type: ignore[arg-type]
+                                        args.status_after_solve)
     print()
     print("\n".join(metrics_table(rows)))
     print()
