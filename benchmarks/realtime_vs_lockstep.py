@@ -45,15 +45,16 @@ error 0.0175 m; every figure from a run of this script, raw outputs summarised i
    Fixed in the follower (a status is stamped with its step's time): 0.0160, 0.0168 m unloaded,
    0.0159 m with 2 busy processes, 0.0182, 0.0155 m with 3.
 3. **Pose age** at a follower step is the phase between the sim's 50 Hz output and the
-   follower's 10 Hz loop: 2.8–19.7 ms mean, constant within a run (both run on absolute
+   follower's 10 Hz loop: 2.8–16.9 ms mean per run, nearly constant within a run (both run on absolute
    deadlines), 0 in lockstep. The follower now dates a pose by its stamp and moves it on to the
    step time with its own twist (``planner.follower.predict_pose``).
 4. **Command latency** (follower twist stamp → next ``WHEEL_CMD`` frame) is the VCU's 50 Hz
-   phase: 3.8–14 ms mean per run, 0 in lockstep. Inherent to an unsynchronised VCU cycle (the
-   VCU's ``--event-frames`` sends at once instead); the follower's command lead (0.1 s) covers
-   it. Under load the VCU cycle stretches (max 44–58 ms seen) and the slip λ measured with the
-   right pairing rose to 1.0e-6 … 3.4e-6 in three of five loaded runs (0.5e-6 … 0.6e-6 after
-   the follower fixes, three runs): real slip from late frames, small against the artefact.
+   phase: 3.8–14.2 ms mean per run, 0 in lockstep. Inherent to an unsynchronised VCU cycle (the
+   VCU's ``--event-frames`` sends at once instead); the follower's command lead (0.1 s) is tuned
+   without it. Under load the VCU cycle stretches (max 44–58 ms seen) and λ with the right
+   pairing was 0.99e-6 … 3.4e-6 in the three loaded runs before the follower fixes, 0.50e-6 …
+   0.65e-6 in the three after (too few runs to credit the fixes with it): real slip, small
+   against the artefact.
 
 Usage::
 
