@@ -18,11 +18,11 @@ Files written to ``--out`` (default ``benchmarks/results/figures``):
   optimized trajectory (blue), wheel-speed arrows at the footprints. Lower: every moving knot's ICM
   before (+) and after (•) optimization in the compactified coordinates over the feasible zone
   (red), coloured blue → green over time.
-* ``instance_bicycle.png`` (paper Fig. ``fig:instance_0_half``): the same for front ±75°, rear
-  ±0.001°: rear wheels symmetric to the front (x = −1.26 m) and rear wheels moved forward beside the
-  control centre (x = 0, front unchanged at +1.26 m), both built here from ``baggage_carrier`` with
-  :func:`dataclasses.replace`; and, third, the shipped ``bicycle`` preset (wheelbase 2.52 m, the
-  control centre on the rear axle).
+* ``instance_bicycle.png`` (paper Fig. ``fig:instance_0_half``): the same, on its own pair
+  (``--bicycle-pair``), for front ±75°, rear ±0.001°: rear wheels symmetric to the front
+  (x = −1.26 m) and rear wheels moved forward beside the control centre (x = 0, front unchanged at
+  +1.26 m), both built here from ``baggage_carrier`` with :func:`dataclasses.replace`; and, third,
+  the shipped ``bicycle`` preset (wheelbase 2.52 m, the control centre on the rear axle).
 
 A case that cannot be planned is drawn with what exists and says why in its panel (no primitive
 on the grid, search failed, optimizer failed verification), never silently left out.
@@ -31,7 +31,7 @@ Usage::
 
     .venv/bin/python benchmarks/paper_figures.py                    # all four figures
     .venv/bin/python benchmarks/paper_figures.py --settings both    # + the authors' search settings
-    .venv/bin/python benchmarks/paper_figures.py --pair s3-e1 --out /tmp/figs
+    .venv/bin/python benchmarks/paper_figures.py --pair s3-e1 --bicycle-pair s0-e0 --out /tmp/figs
 
 The paper's manoeuvre caption samples the yaw change ω in [−π/2, π/2]; the authors' code and both
 settings here use ±π/4 (``SearchParams.yaw_max``, authors-code.md §2), and the figure says so.
@@ -67,10 +67,13 @@ from sim.calibration import calibrate
 
 log = logging.getLogger("paper_figures")
 
-#: The car-park pair of the instance figures: both ±90° and ±75° change between forward and
-#: backward on it (2 phases each), and the shipped bicycle's optimizer succeeds on it (it fails
-#: verification on most pairs; issue 13 figures notes).
+#: The car-park pair of the ±90°/±75° figure: both change between forward and backward on it
+#: (2 phases each) and their paths differ (on s5-e7, for one, the two plans coincide).
 DEFAULT_PAIR = "s3-e6"
+#: The pair of the bicycle figure: the one pair of 24 tried (every third of the 100) on which the
+#: optimizer's result passes verification for both front-75°/rear-0.001° layouts that can search
+#: (the rear-forward variant failed verification on the other 23, the shipped preset on 16).
+DEFAULT_BICYCLE_PAIR = "s5-e7"
 #: rad, the paper's locked rear wheels: ±0.001°.
 REAR_LOCK = math.radians(0.001)
 #: rad, a knot whose worst wheel is further than this outside its limits counts as "outside the
@@ -583,9 +586,10 @@ def instance_figure(cases: Sequence[Case], grid: OccupancyMap, start: Sequence[f
         bottom.set_title("ICMs of the moving knots, compactified; " + ("; ".join(parts) or "no knots"), fontsize=8)
     if mappable is not None:
         fig.colorbar(mappable, ax=axes[1, :].tolist(), label="t / duration of its trajectory (1)", shrink=0.7)
-    handles = [Patch(facecolor=plt.get_cmap("Reds")(1 / 2.2), label="feasible ICM zone"),
-               Line2D([], [], color="tab:red", lw=2.5, label="feasible ICMs on a locked axle line"),
-               Line2D([], [], color=INITIAL, lw=1.6, label="search path (initial)"),
+    handles: list[Any] = [Patch(facecolor=plt.get_cmap("Reds")(1 / 2.2), label="feasible ICM zone")]
+    if any(len(locked_axle_icms(c.vehicle)) for c in cases):
+        handles.append(Line2D([], [], color="tab:red", lw=2.5, label="feasible ICMs on a locked axle line"))
+    handles += [Line2D([], [], color=INITIAL, lw=1.6, label="search path (initial)"),
                Line2D([], [], color=REFINED, lw=1.1, label="optimized trajectory (refined)"),
                Line2D([], [], color="0.3", lw=0, marker=r"$\rightarrow$", ms=10,
                       label=f"wheel velocity × {ARROW_S:g} s (m), at the footprints"),
@@ -607,7 +611,7 @@ def _pair(name: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     lot = load_parking_lot()
     m = re.fullmatch(r"s(\d+)-e(\d+)", name)
     if m is None or int(m.group(1)) >= len(lot.starts) or int(m.group(2)) >= len(lot.ends):
-        raise ValueError(f"--pair {name!r}: use sI-eJ with I < {len(lot.starts)} and J < {len(lot.ends)}, "
+        raise ValueError(f"pair {name!r}: use sI-eJ with I < {len(lot.starts)} and J < {len(lot.ends)}, "
                          "e.g. s0-e1")
     return (tuple(float(v) for v in lot.starts[int(m.group(1))]),
             tuple(float(v) for v in lot.ends[int(m.group(2))]))
@@ -649,12 +653,12 @@ def _settings(name: str) -> SearchParams:
     return params.replace(max_time_s=SEARCH_WALL_S)
 
 
-def _write_settings_figures(out: Path, only: set[str], name: str, suffix: str, pair: str) -> None:
-    """The figures that depend on the search settings (manoeuvres, instances), for settings ``name``."""
+def _write_settings_figures(out: Path, only: set[str], name: str, suffix: str, pairs: dict[str, str]) -> None:
+    """The figures that depend on the search settings (manoeuvres, instances), for settings ``name``;
+    ``pairs`` maps an instance figure's key to its car-park pair."""
     params = _settings(name)
     base = load_vehicle("baggage_carrier")
     limits = limit_cases(base)
-    start, goal = _pair(pair)
     if "manoeuvres" in only:
         cases = [*limits, *bicycle_cases(base)]
         named = [(f"({'abcdef'[k]}) {lab}", v) for k, (lab, v) in enumerate(cases)]
@@ -669,6 +673,8 @@ def _write_settings_figures(out: Path, only: set[str], name: str, suffix: str, p
         if key not in only:
             continue
         t0 = time.perf_counter()
+        pair = pairs[key]
+        start, goal = _pair(pair)
         cases_i = [plan_case(lab, v, grid, start, goal, params) for lab, v in vehicles]
         title = f"{what}: C-AWS on car-park pair {pair} (paper Fig. {paper}; {name} search settings)"
         path = _save(instance_figure(cases_i, grid, start, goal, pair, title), out / f"{stem}{suffix}.png")
@@ -679,7 +685,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="benchmarks/results/figures", help="output directory")
     ap.add_argument("--pair", default=DEFAULT_PAIR,
-                    help=f"car-park pair of the instance figures (default {DEFAULT_PAIR})")
+                    help=f"car-park pair of the ±90°/±75° figure (default {DEFAULT_PAIR})")
+    ap.add_argument("--bicycle-pair", default=DEFAULT_BICYCLE_PAIR,
+                    help=f"car-park pair of the bicycle figure (default {DEFAULT_BICYCLE_PAIR})")
     ap.add_argument("--settings", choices=("default", "authors", "both"), default="default",
                     help="search settings: the project's defaults, SearchParams.authors(), or both (the authors' "
                          "files get an _authors suffix) (default: default)")
@@ -689,7 +697,9 @@ def main(argv: list[str] | None = None) -> int:
     print(calibrate())
     t_all = time.perf_counter()
     try:
-        _pair(args.pair)  # a bad pair is reported before any figure is drawn
+        pairs = {"instance90": args.pair, "bicycle": args.bicycle_pair}
+        for pair in pairs.values():
+            _pair(pair)  # a bad pair is reported before any figure is drawn
         only = {s.strip() for s in args.only.split(",") if s.strip()}
         unknown = only - set(FIGURES)
         if unknown:
@@ -706,7 +716,7 @@ def main(argv: list[str] | None = None) -> int:
         names = ("default", "authors") if args.settings == "both" else (args.settings,)
         for name in names:
             suffix = "_authors" if args.settings == "both" and name == "authors" else ""
-            _write_settings_figures(out, only, name, suffix, args.pair)
+            _write_settings_figures(out, only, name, suffix, pairs)
     except (ValueError, StackError, OSError) as exc:
         print(f"paper_figures: {exc}", file=sys.stderr)
         return 2

@@ -250,4 +250,8 @@ def test_main_prints_the_calibration_first_and_one_line_per_file(pf: ModuleType,
         assert str(png) in " ".join(wrote)
     assert pf.main(["--out", str(tmp_path), "--pair", "s12-e0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--pair 's12-e0'" in err[0] and "sI-eJ" in err[0]
+    assert len(err) == 1 and "pair 's12-e0'" in err[0] and "sI-eJ" in err[0]
+    assert pf.main(["--out", str(tmp_path), "--bicycle-pair", "e1"]) == 2
+    assert "pair 'e1'" in capsys.readouterr().err
+    assert pf.main(["--out", str(tmp_path), "--only", "maps"]) == 2
+    assert "--only: unknown maps" in capsys.readouterr().err
