@@ -31,7 +31,9 @@ error 0.0175 m; every figure from a run of this script, raw outputs summarised i
    (``sim/realtime.py``, ``_Recorder.on_pose``) gives each pose the wheel angles of the newest
    ``WHEEL_FB`` frames decoded *when the pose arrives*. The sim sends a step's feedback frames and
    then its pose, but over two zenoh sessions (the CAN bus's and the node's), and the pose
-   usually overtakes them: the record pairs it with the previous step's angles, 20 ms stale.
+   usually overtakes them (637 of 784 poses on one run, by 0.4 ms median, while its sender stamp
+   follows the frames' by 0.01 ms): the record pairs it with the previous step's angles, 20 ms
+   stale.
    λ as recorded 4.2e-5 … 4.6e-5 in five unloaded runs; the same records with each pose paired
    with its own step's frames (by sender stamp) 4.8e-7 … 5.8e-7; and the lockstep record with
    angles one feedback cycle stale scores 5.47e-5. Fix (sim's owner): pair by sender stamp
@@ -193,6 +195,23 @@ def realtime_paired_lambda(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics,
     return lam_rec, lam_pair, paired
 
 
+def pose_overtakes_feedback(vehicle: Vehicle, frames: list[tuple[float, float, str, dict[str, Any]]],
+                            poses: list[tuple[float, float, Any]]) -> tuple[int, int]:
+    """(poses received before the last of their own step's WHEEL_FB frames, poses with a full
+    step of frames): how often the recorder's arrival-time pairing takes the previous step's."""
+    fb = sorted((ts, rx) for rx, ts, name, _sig in frames if name.startswith("WHEEL_FB_"))
+    ts = np.array([f[0] for f in fb])
+    rx = np.array([f[1] for f in fb])
+    overtaken = total = 0
+    for pose_rx, stamp, _doc in poses:
+        lo = int(np.searchsorted(ts, stamp - 0.010, side="right"))
+        hi = int(np.searchsorted(ts, stamp + 1e-4, side="right"))
+        if hi - lo == vehicle.n_wheels:
+            total += 1
+            overtaken += bool(pose_rx < rx[lo:hi].max())
+    return overtaken, total
+
+
 def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, mcap_path: Path,
                          traj: Trajectory, goal: tuple[float, float, float], after_solve: bool) -> list[str]:
     topics = read_mcap(mcap_path)
@@ -250,6 +269,9 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
                      f"{fixed.tracking_error_m:.4f} m on time")
     lines.append(f"  record samples         {len(rec.t)} over {rec.t[-1] - rec.t[0]:.2f} s "
                  f"(trajectory {traj.duration:.2f} s); sample interval {dist(np.diff(rec.t))}")
+    overtaken, n_steps = pose_overtakes_feedback(vehicle, frames, poses)
+    lines.append(f"  pose before its frames {overtaken} of {n_steps} poses reached this recorder before the last of "
+                 "the WHEEL_FB frames the sim sent just ahead of it in the same step")
     lam_rec, lam_pair, paired = realtime_paired_lambda(vehicle, res, m, frames, poses)
     lines.append(f"  λ as recorded          {lam_rec:.3g}  (pose + newest WHEEL_FB decoded on arrival)")
     lines.append(f"  λ same-step pairing    {lam_pair:.3g}  ({paired} samples paired with the WHEEL_FB "
