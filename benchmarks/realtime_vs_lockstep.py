@@ -33,11 +33,11 @@ error 0.0175 m; every figure from a run of this script, raw outputs summarised i
    then its pose, but over two zenoh sessions (the CAN bus's and the node's), and the pose
    usually overtakes them (637 of 784 poses on one run, by 0.4 ms median, while its sender stamp
    follows the frames' by 0.01 ms): the record pairs it with the previous step's angles, 20 ms
-   stale.
-   λ as recorded 4.2e-5 … 4.6e-5 in five unloaded runs; the same records with each pose paired
-   with its own step's frames (by sender stamp) 4.8e-7 … 5.8e-7; and the lockstep record with
-   angles one feedback cycle stale scores 5.47e-5. Fix (sim's owner): pair by sender stamp
-   when the record is built, not at arrival.
+   stale. λ as recorded 4.2e-5 … 4.6e-5 in five unloaded runs; the same records with each pose
+   paired with its own step's frames (by sender stamp) 4.8e-7 … 5.8e-7; and the lockstep record
+   with angles one feedback cycle stale scores 5.47e-5. Fix (sim's owner): pair by sender stamp
+   when the record is built, not at arrival; with that change tried on a copy of ``sim`` (two
+   runs, with the follower fixes below) the runner recorded λ 5.09e-7 and 5.15e-7.
 2. **Twice (up to 5.6×) the tracking error was the record's clock.** The runner puts the run on
    the trajectory's clock from the first follower status, t0 = stamp − progress·duration; the
    follower stamped a status *after* the step's solve, and that first solve is a cold one
@@ -273,7 +273,7 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
     lines.append(f"  pose before its frames {overtaken} of {n_steps} poses reached this recorder before the last of "
                  "the WHEEL_FB frames the sim sent just ahead of it in the same step")
     lam_rec, lam_pair, paired = realtime_paired_lambda(vehicle, res, m, frames, poses)
-    lines.append(f"  λ as recorded          {lam_rec:.3g}  (pose + newest WHEEL_FB decoded on arrival)")
+    lines.append(f"  λ as recorded          {lam_rec:.3g}  (the runner's pairing of poses and WHEEL_FB angles)")
     lines.append(f"  λ same-step pairing    {lam_pair:.3g}  ({paired} samples paired with the WHEEL_FB "
                  "frames the sim sent in the pose's step)")
     return lines

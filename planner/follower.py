@@ -7,10 +7,16 @@ misses its deadline or fails it uses the shifted previous plan; if that happens 
 if the robot leaves the tolerance tube around the reference, or if the pose stream stops, it
 commands zero (the VCU ramps the wheels down at their acceleration limit) and reports *failed*
 with the reason. There is no replanning inside: that is the planner's job, on request. At the goal
-it commands zero and reports *arrived*.
+it commands zero and reports *arrived*. The MPC follows a trajectory with the steering-rate rows
+unless the trajectory's method skips the rate check (its registry record; OMNI): see
+:meth:`FollowerCore.mpc_for`. A pose is used as of when it was measured, moved on to the step's
+time with its own twist (:func:`predict_pose`; a no-op in lockstep, where both share a tick).
 
 Shell (:func:`main`): zenoh subscriptions to ``planner/trajectory`` and ``state/pose``, a fixed
 10 Hz loop, publications of ``cmd/body_twist`` and ``follower/status``, liveliness ``follower``.
+A pose is dated by its ``stamp`` (on this clock), a status is stamped with its step's time (so
+``stamp − progress·duration`` is the trajectory's time 0): benchmarks/realtime_vs_lockstep.py
+measured what either costs otherwise.
 """
 
 from __future__ import annotations
