@@ -77,6 +77,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -102,12 +103,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def pct(values: list[float] | np.ndarray, q: float) -> float:
+def pct(values: Sequence[float] | np.ndarray, q: float) -> float:
     a = np.asarray(values, dtype=float)
     return float(np.percentile(a, q)) if a.size else math.nan
 
 
-def dist(values: list[float] | np.ndarray, unit: str = "ms", scale: float = 1000.0) -> str:
+def dist(values: Sequence[float] | np.ndarray, unit: str = "ms", scale: float = 1000.0) -> str:
     """``mean / p50 / p95 / max`` of ``values`` (s) in ``unit``."""
     a = np.asarray(values, dtype=float) * scale
     if not a.size:
@@ -306,14 +307,14 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], r
     """Follower MPC solve times (perf_counter around IPOPT, in this process) per method over
     lockstep runs of ``pairs``: issue 12's OMNI p99, and what the change does to the runs."""
     if rate_rows_always:
-        import planner.follower
+        import planner.follower as follower_mod
 
-        planner.follower._bounds_steer_rate = lambda method: True  # type: ignore[attr-defined]
+        follower_mod._bounds_steer_rate = lambda method: True
     cpu = _instrument_mpc()
     vehicle = load_vehicle(vehicle_arg)
     lot = load_parking_lot()
     grid = load_map(parking_lot_map_path())
-    planner = core_module("planner")
+    planner_core = core_module("planner")
     for method in methods:
         cpu.clear()
         times: list[float] = []
@@ -324,7 +325,7 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], r
             start = tuple(float(v) for v in lot.starts[i])
             goal = tuple(float(v) for v in lot.ends[j])
             try:
-                traj = planner.plan(grid, start, goal, vehicle, method)
+                traj = planner_core.plan(grid, start, goal, vehicle, method)
             except Exception as exc:  # a pair a method cannot plan: said, not fatal
                 print(f"  {method} {name}: no plan ({type(exc).__name__}: {exc})")
                 continue

@@ -90,12 +90,12 @@ def test_the_node_dates_a_pose_by_its_stamp_not_its_arrival() -> None:
     mono = {"t": 50.0}
     inputs = _Inputs(Keys("robot0"), V, lambda: mono["t"], lambda: wall["t"])
     payload = Outbox("caws.pose/1", clock=lambda: wall["t"] - 0.015).make(x=1.0, y=2.0, yaw=0.1, vx=1.0, vy=0.0, wz=0.0)
-    inputs.on_pose(SimpleNamespace(payload=payload))
+    inputs.on_pose(SimpleNamespace(payload=payload))  # type: ignore[arg-type]  # a Sample's one field used
     _traj, pose = inputs.take()
     assert pose is not None and pose.t == pytest.approx(50.0 - 0.015)
     # a stamp ahead of this host's clock (offset) is dated at arrival, never after it
-    inputs.on_pose(SimpleNamespace(payload=Outbox("caws.pose/1", clock=lambda: wall["t"] + 0.2).make(
-        x=1.0, y=2.0, yaw=0.1, vx=1.0, vy=0.0, wz=0.0)))
+    ahead = Outbox("caws.pose/1", clock=lambda: wall["t"] + 0.2).make(x=1.0, y=2.0, yaw=0.1, vx=1.0, vy=0.0, wz=0.0)
+    inputs.on_pose(SimpleNamespace(payload=ahead))  # type: ignore[arg-type]
     assert inputs.take()[1].t == pytest.approx(50.0)  # type: ignore[union-attr]
 
 
