@@ -57,11 +57,21 @@ error 0.0175 m; every figure from a run of this script, raw outputs summarised i
    pairing was 0.99e-6 … 3.4e-6 in the three loaded runs before the follower fixes, 0.50e-6 …
    0.65e-6 in the three after (too few runs to credit the fixes with it): real slip, small
    against the artefact.
+5. **The dynamic (MuJoCo) plant** (``--plant dynamic``, one run): lockstep λ 1.94e-6, real time
+   as recorded 4.54e-5, paired by sender stamp 1.96e-6; tracking error 0.0188 m against 0.0185 m.
+
+``--solve-pairs`` (issue 12, lockstep, 14 car-park pairs, thread CPU time and IPOPT iterations
+per solve, machine shared with other work): OMNI followed *with* the steering-rate rows
+(``--rate-rows-always``, the follower before) p99 110.5 ms CPU, 102 iterations, 3 solves at the
+iteration limit, 13 of 14 arrived; *without* them (now) p99 26.7 ms, 27 iterations, none at the
+limit, 11 of 14 arrived (s5-e5 and s3-e2 now leave the tube on heading, 0.70 and 0.72 rad), and
+on the 11 pairs both finish λ is lower on 7 and the tracking error on 9. C-AWS unchanged (same
+iterations, p99 5, and the same metrics to the last digit).
 
 Usage::
 
     .venv/bin/python benchmarks/realtime_vs_lockstep.py [--scenario default|short] [--method c-aws]
-        [--keep DIR] [--timeout 300]
+        [--plant kinematic|dynamic] [--load N] [--keep DIR] [--timeout 300]
 
 A script: it prints figures (first line: the machine calibration of :mod:`sim.calibration`).
 """
@@ -91,9 +101,10 @@ from bridge.model.methods import NAMES
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from sim.calibration import calibrate
-from sim.closed_loop import core_module, run_lockstep
+from sim.closed_loop import LockstepParams, core_module, run_lockstep
 from sim.demo import SCENARIOS
 from sim.metrics import RunMetrics, RunRecord, evaluate, slide_ratio_paper
+from sim.params import PLANTS, SimParams
 from sim.realtime import RealtimeResult, run_realtime
 
 
@@ -383,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solve-pairs", default=None, metavar="sI-eJ,...",
                     help="instead: follow these car-park pairs in lockstep with every smoothed method "
                          "and print the follower's solve-time p50/p99 per method (issue 12)")
+    ap.add_argument("--plant", choices=PLANTS, default="kinematic",
+                    help="the sim's physics in both runs (default kinematic)")
     ap.add_argument("--load", type=int, default=0, metavar="N",
                     help="N busy-loop processes during the real-time run (a loaded machine)")
     ap.add_argument("--status-after-solve", action="store_true",
@@ -403,10 +416,11 @@ def main(argv: list[str] | None = None) -> int:
     grid = load_map(parking_lot_map_path())
     t0 = time.perf_counter()
     traj: Trajectory = core_module("planner").plan(grid, start, goal, vehicle, args.method)
-    print(f"plan: {args.method} s{i}-e{j}, {traj.n_knots} knots, {traj.duration:.2f} s "
+    print(f"plan: {args.method} s{i}-e{j} ({args.plant} plant), {traj.n_knots} knots, {traj.duration:.2f} s "
           f"({time.perf_counter() - t0:.1f} s wall)", flush=True)
 
-    ls = run_lockstep(vehicle, traj, start_pose=start, grid=grid)  # type: ignore[arg-type]
+    ls = run_lockstep(vehicle, traj, start_pose=start, grid=grid,  # type: ignore[arg-type]
+                      params=LockstepParams(sim=SimParams(plant=args.plant)))
     m_ls = evaluate(vehicle, ls.record, traj.t, traj.pose, goal)  # type: ignore[arg-type]
     print(f"lockstep: follower {ls.follower_state}, {ls.wall_time_s:.1f} s wall, solve p50/p99 "
           f"{pct(ls.solve_times, 50) * 1e3:.2f}/{pct(ls.solve_times, 99) * 1e3:.2f} ms, "
@@ -427,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
                 rt = run_realtime(
                     vehicle, trajectory=traj.to_json(), start_pose=start, can="zenoh:vcan0",  # type: ignore[arg-type]
                     vehicle_arg=args.vehicle, map_path=str(parking_lot_map_path()), zenoh_port=free_port(),
-                    timeout_s=args.timeout, mcap_path=mcap_path, output=sink,
+                    timeout_s=args.timeout, mcap_path=mcap_path, output=sink, plant=args.plant,
                 )
             finally:
                 for hog in hogs:  # ours, by PID
