@@ -267,6 +267,11 @@ def _context(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams) -> _Con
         return cache[key]  # type: ignore[no-any-return]
     table = build_table(vehicle, n_eps=params.n_eps, n_psi=params.n_psi, yaw_max=params.yaw_max,
                         n_yaw=params.n_yaw, max_arc=params.max_arc, dedup_tol=params.dedup_tol)
+    if table.size == 0:
+        raise ConfigError(
+            f"vehicle {vehicle.name}: no manoeuvre of the search's ICM grid ({params.n_eps} × {params.n_psi}) is "
+            "feasible within its steering limits; widen the limits or refine SearchParams.n_eps / n_psi"
+        )
     checker = FootprintChecker.build(grid.distance_field(params.field_spacing), vehicle.footprint,
                                      params.footprint_spacing)
     samples = [checker.sweep_samples(z, params.sweep_step) for z in table.zeta]

@@ -298,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
         (out / "report.md").write_text(report_markdown(table, meta))
         grid, _ = _setup(args.map, args.vehicle)
         plotted = trials if args.plot_pairs == 0 else trials[: args.plot_pairs]
-        figs = figures(out, series, plotted, grid, vehicle, total_pairs=len(trials))
+        figs = figures(out, series, plotted, grid, vehicle, total_pairs=len(trials), all_trials=trials)
         print(report_markdown(table, meta))
         print(f"wrote {out / 'results.json'}, {out / 'report.md'}, " + ", ".join(str(f) for f in figs))
     return 0

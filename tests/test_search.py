@@ -250,3 +250,24 @@ def test_start_equal_to_goal_is_a_trivial_trajectory(open_field: OccupancyMap) -
     traj = plan(open_field, (5.0, 5.0, 1.0), (5.0, 5.0, 1.0), CARRIER)
     assert traj.n_knots == 2 and np.all(traj.twist == 0.0)
     np.testing.assert_array_equal(traj.pose[-1], (5.0, 5.0, 1.0))
+
+
+def test_a_vehicle_with_no_feasible_manoeuvre_is_one_clear_error() -> None:
+    """Rear wheels locked at ±0.001° behind the centre, front ±75°: no ICM of the 81-point grid
+    suits both axles (the feasible ones lie on the rear axle line), so the search says so — it
+    used to end in ``max() arg is an empty sequence``."""
+    import dataclasses
+    import math
+
+    from bridge.errors import ConfigError
+    from bridge.model.maps import load_map, parking_lot_map_path
+    from bridge.model.vehicle import load_vehicle
+    from planner.methods import plan
+
+    carrier = load_vehicle("baggage_carrier")
+    lock = math.radians(0.001)
+    wheels = tuple(w if w.x > 0 else dataclasses.replace(w, steer_min=-lock, steer_max=lock) for w in carrier.wheels)
+    locked = dataclasses.replace(carrier, wheels=wheels, name="rear-locked")
+    grid = load_map(parking_lot_map_path())
+    with pytest.raises(ConfigError, match="no manoeuvre of the search's ICM grid"):
+        plan(grid, (20.0, 10.0, 0.0), (30.0, 10.0, 0.0), locked, "search")
