@@ -66,7 +66,7 @@ per solve, machine shared with other work): OMNI followed *with* the steering-ra
 iteration limit, 13 of 14 arrived; *without* them (now) p99 26.7 ms, 27 iterations, none at the
 limit, 11 of 14 arrived (s5-e5 and s3-e2 now leave the tube on heading, 0.70 and 0.72 rad), and
 on the 11 pairs both finish λ is lower on 7 and the tracking error on 9. C-AWS unchanged (same
-iterations, p99 5, and the same metrics to the last digit).
+iterations, p99 5, the same printed metrics on all 14 pairs).
 
 Usage::
 
