@@ -84,6 +84,9 @@ class _Recorder:
         self.fb_ids = {self.codec.message_id(WHEEL_FB[w.name]): i for i, w in enumerate(vehicle.wheels)}
         self.wheel_steer = [0.0] * vehicle.n_wheels
         self.wheel_speed = [0.0] * vehicle.n_wheels
+        #: every decoded WHEEL_FB: (sender stamp, wheel index, steer rad, speed m/s), for pairing
+        #: each pose with its own step's frames when the record is built (:func:`_paired_wheels`)
+        self.feedback: list[tuple[float, int, float, float]] = []
         self.pose_in = Inbox("caws.pose/1", "pose")
         self.status_in = Inbox("caws.follower_status/1", "follower/status")
         self.traj_in = Inbox("caws.trajectory/1", "planner/trajectory")
@@ -99,6 +102,7 @@ class _Recorder:
                     sig = self.codec.decode(msg).signals
                     self.wheel_steer[idx] = math.radians(float(sig["STEER_ANGLE"]))
                     self.wheel_speed[idx] = float(sig["WHEEL_SPEED"])
+                    self.feedback.append((float(msg.timestamp), idx, self.wheel_steer[idx], self.wheel_speed[idx]))
                 except Exception:
                     pass
             if self.candump is not None:
@@ -231,7 +235,7 @@ def run_realtime(
         state_dir.cleanup()
     with rec.lock:
         statuses = list(rec.statuses)
-        poses = list(rec.poses)
+        poses = _paired_wheels(list(rec.poses), list(rec.feedback))
     record = _record_from(poses, statuses, trajectory)
     last = statuses[-1] if statuses else {"state": state, "reason": ""}
     report = checker.report()
@@ -312,6 +316,30 @@ def _wait(cond: Callable[[], bool], timeout: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise StackError(f"{what} within {timeout:.0f} s")
         time.sleep(0.05)
+
+
+def _paired_wheels(poses: list[dict[str, Any]], feedback: list[tuple[float, int, float, float]],
+                   slack_s: float = 1e-4) -> list[dict[str, Any]]:
+    """The poses with each wheel's angle and speed from the newest WHEEL_FB frame *sent* no later
+    than the pose (sender stamps, one host's wall clock): the sim sends a step's feedback frames,
+    then its pose, but over two zenoh sessions, and the pose usually arrives first (637 of 784
+    on the demo's run) — the arrival-time snapshot then holds the previous step's angles, 20 ms
+    stale, which scored λ ~90× the lockstep figure. A wheel with no frame yet keeps the snapshot."""
+    fb = sorted(feedback)
+    order = sorted(range(len(poses)), key=lambda k: poses[k]["stamp"])
+    out = [dict(p) for p in poses]
+    steer: dict[int, float] = {}
+    speed: dict[int, float] = {}
+    j = 0
+    for k in order:
+        limit = poses[k]["stamp"] + slack_s
+        while j < len(fb) and fb[j][0] <= limit:
+            _ts, idx, st, sp = fb[j]
+            steer[idx], speed[idx] = st, sp
+            j += 1
+        out[k]["_steer"] = [steer.get(i, v) for i, v in enumerate(poses[k]["_steer"])]
+        out[k]["_speed"] = [speed.get(i, v) for i, v in enumerate(poses[k]["_speed"])]
+    return out
 
 
 def _record_from(poses: list[dict[str, Any]], statuses: list[dict[str, Any]], traj: dict[str, Any] | None) -> RunRecord:
