@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "carpark"
 #: (search settings, method, trial): three methods on three pairs, each a success in the committed
 #: run (checked below), one of them from the authors' search settings when that run is committed.
-RERUN = (("default", "c-aws", "s0-e1"), ("default", "omni", "s3-e4"), ("default", "s-aws", "s6-e8"))
+RERUN = (("default", "c-aws", "s0-e1"), ("default", "omni", "s1-e4"), ("default", "s-aws", "s6-e8"))
 
 
 def _committed(settings: str) -> dict[str, Any]:
@@ -70,3 +70,17 @@ def test_the_committed_tables_are_the_committed_trials() -> None:
     for settings in ("default",):
         doc = _committed(settings)
         assert json.loads(json.dumps(aggregate(doc["trials"]))) == doc["table"]
+
+
+def test_the_readme_tables_are_the_committed_reports() -> None:
+    """Every table row in the README's benchmark block is a row of a committed report.md, so the
+    README cannot quote a figure the committed results do not hold."""
+    readme = (ROOT / "README.md").read_text()
+    start, end = "<!-- bench-tables: start -->", "<!-- bench-tables: end -->"
+    assert start in readme and end in readme, "README lost its benchmark block markers"
+    block = readme[readme.index(start):readme.index(end)]
+    rows = [line for line in block.splitlines() if line.startswith("| ") and not line.startswith("| Method")]
+    assert len(rows) >= 8, "the block should quote Tables I and II"
+    reports = "\n".join((p / "report.md").read_text() for p in sorted(RESULTS.iterdir()) if (p / "report.md").exists())
+    missing = [r for r in rows if r not in reports.splitlines()]
+    assert not missing, "README rows not in any committed report.md:\n" + "\n".join(missing)
