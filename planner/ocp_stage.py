@@ -30,8 +30,9 @@ contact acceleration :func:`bridge.model.kinematics.contact_acceleration` (eq. 7
   half-plane row ``D·(h·u_mid) ≥ 0`` ties the search's direction flag D_w to the in-range heading.
 - fixed (range < :attr:`ModelOptions.fixed_steer_range`, e.g. a bicycle's ±0.001° rear wheel):
   rolling along the range middle, an equality at the knot (the product would be a cone of 3·10⁻⁵ rad
-  that interior-point solvers crawl along) plus slip cones ``|h×u| ≤ σ·|h·u|`` at the middle and λ.
-  Wheels giving identical rows (both rear wheels) contribute them once.
+  that interior-point solvers crawl along) plus slip cones ``|h×u| ≤ σ·|h·u|`` at the quarter,
+  middle and λ samples. Wheels giving identical equalities (both rear wheels) contribute them
+  once; the cones stay per wheel (the same lateral velocity is a larger angle at the slower one).
 - unlimited (range ≥ π, OMNI): no limit rows.
 
 *G_δ̇lim* (paper, vector angle) between consecutive samples: ``D·D'·(a·b) ≥ cos(ω·dt/2)·S(|a|²|b|²)``
@@ -327,9 +328,18 @@ def _limit_rows(h: _Headings, lo: float, hi: float, margin: Any) -> list[Any]:
     return rows
 
 
-def _fixed_rows(h: _Headings, um: Any, opts: ModelOptions) -> tuple[list[Any], list[Any]]:
-    """(rolling equality at the knot, slip cones at the middle and λ samples) of a fixed wheel
-    that rolls along the range middle ``um``."""
+def _quarter_velocity(st: _Stage, wx: float, wy: float) -> Any:
+    """Body-frame contact velocity of the wheel at ``(wx, wy)`` a quarter into the interval."""
+    s_q = _rk4(st.s0, st.us[:3], 0.25 * st.us[3])
+    vx, vy, om, _, _, _ = _body(s_q, st.us[:3])
+    return ca.vertcat(*wheel_velocity(vx, vy, om, wx, wy))
+
+
+def _fixed_rows(h: _Headings, um: Any, opts: ModelOptions, h_quarter: Any) -> tuple[list[Any], list[Any]]:
+    """(rolling equality at the knot, slip cones at the quarter, middle and λ samples) of a fixed
+    wheel that rolls along the range middle ``um``. The quarter sample: between the equality at
+    the knot and the middle the slip angle bulges (measured: up to 0.0146 rad between samples
+    that both hold 0.008 on intervals turning ~0.5 rad, against the verifier's 0.01)."""
     eps = opts.rate_smoothing
     # At the knot only: a second sample in the same interval constrains the same (lateral)
     # component of the same control again, nearly linearly dependent — the multipliers explode
@@ -337,11 +347,10 @@ def _fixed_rows(h: _Headings, um: Any, opts: ModelOptions) -> tuple[list[Any], l
     # O(|v|·Δθ²) (see the verifier's interpolation tolerance).
     hv = h["s"][0]
     fixed = [hv[0] * um[1] - hv[1] * um[0]]
-    # ... and slip cones |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|) at the midpoint and at λ·dt
+    # ... and slip cones |h × u_mid| ≤ σ·|h·u_mid| (smooth |·|) at a quarter, the midpoint and λ·dt
     # (the heading the wheel stops with, where the interval ends at rest).
     slip = []
-    for key in ("m", "x"):
-        hv = h[key][0]
+    for hv in (h_quarter, h["m"][0], h["x"][0]):
         cr = hv[0] * um[1] - hv[1] * um[0]
         along = ca.sqrt(ca.dot(hv, um) ** 2 + eps * eps)
         slip += [opts.slip * along - cr, opts.slip * along + cr]
@@ -398,12 +407,14 @@ def _wheel_rows(
     elif kind == "fixed":
         # Wheels that give the same row (the two rear wheels of a bicycle) contribute it once:
         # duplicated equalities would make the constraint Jacobian rank deficient.
+        # The slip cones are not shared: the same lateral velocity is a larger slip angle at the
+        # slower wheel (the inner rear wheel of a turn), so every fixed wheel keeps its own.
         dup = (round(mid, 12), round(wx * math.cos(mid) + wy * math.sin(mid), 9))
+        fixed, slip = _fixed_rows(h, um, opts, _quarter_velocity(st, wx, wy))
         if dup not in seen_fixed:
             seen_fixed.add(dup)
-            fixed, slip = _fixed_rows(h, um, opts)
             rows["fixed"] += fixed
-            rows["slip"] += slip
+        rows["slip"] += slip
     if kind != "unlimited":
         # Half plane of the range middle, signed by the direction flag: makes D·h the in-range
         # heading (needed where the dwell coupling compares headings across a stop; elsewhere

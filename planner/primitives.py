@@ -19,7 +19,13 @@ The paper's primitive table (section "Path Initialization", authors' numbers in 
 4. yaw changes ``linspace(−Δθ_max, Δθ_max, K)``, capped so that the control centre's arc is at most
    ``L_c``: ``Δθ ← sign(Δθ)·min(|Δθ|, L_c/r)``;
 5. duplicates (end pose within ``tol`` on all of dx, dy, dθ of an earlier entry) dropped, in the
-   authors' loop order ε → ψ → Δθ.
+   authors' loop order ε → ψ → Δθ;
+6. (this project) the last ε ring (r ≈ 1.4e4 m) is tested for feasibility as the exact
+   translations it becomes, and a vehicle with locked wheels (range < :data:`LOCKED_RANGE`, the
+   paper's bicycle) also gets ICMs on their common axle line at the grid's radii, after the grid
+   (:func:`locked_axle_icms`): its feasible ICM set is that line, which the grid misses unless
+   the axle passes through the control centre. Neither changes the table of a vehicle without
+   locked wheels.
 
 With the authors' settings (N = M = K = 8, Δθ_max = π/4, L_c = √2/2, tol = 0.1, ε₀ = 1e-5) this
 gives 46 feasible ICM points of 81 and 122 primitives at ±75° (the regression test checks it).
@@ -46,6 +52,10 @@ _TRANSLATION_R = 1e3
 ZERO_ARC = 1e-9
 #: Numerical slack of the limit tests (relative to the squared displacement).
 _LIMIT_TOL = 1e-12
+#: rad: a wheel whose steering range is narrower than this is *locked* (a bicycle's ±0.001° rear
+#: wheel): it can only roll about ICMs on (a hair's width around) its axle line, a set of zero
+#: area that the spherical grid misses unless the line happens to be one of its rays.
+LOCKED_RANGE = 1e-3
 
 
 # --------------------------------------------------------------------------- SE(2)
@@ -283,6 +293,58 @@ def icm_feasible(vehicle: Vehicle, icm: np.ndarray) -> np.ndarray:
     return wheel_reps(vehicle, zeta).feasible
 
 
+def icm_or_translation_feasible(vehicle: Vehicle, icm: np.ndarray) -> np.ndarray:
+    """(M,) :func:`icm_feasible`, except that an ICM farther than ``_TRANSLATION_R`` is judged as
+    the exact translation :func:`build_table` turns it into (velocity ``(c_y, −c_x)``, no yaw).
+
+    The two differ only for a nearly locked wheel: rear wheels locked at ±0.001° at x = −1.26 m
+    would need 1.26 m / 1.4e4 m = 0.005° to roll about the last ε ring's ICMs, so the ring's
+    straight-ahead samples were lost although driving straight is feasible.
+    """
+    c = np.atleast_2d(np.asarray(icm, dtype=float))
+    zeta = icm_zeta(c, np.ones(len(c)))
+    far = np.hypot(c[:, 0], c[:, 1]) > _TRANSLATION_R
+    zeta[far, 2] = 0.0
+    return wheel_reps(vehicle, zeta).feasible
+
+
+def locked_axle_icms(vehicle: Vehicle, radii: np.ndarray) -> np.ndarray:
+    """(K, 2) body-frame ICMs on the axle line of the vehicle's locked wheels (:data:`LOCKED_RANGE`),
+    at signed distances ``±radii`` (m) from the line's point nearest the control centre, and that
+    point itself; (0, 2) when no wheel is locked or the locked wheels' lines differ (their feasible
+    ICMs are then at most one point, a rotation the grid samples as well as any).
+
+    A locked wheel confines every feasible ICM to its axle line (the paper's bicycle case), which a
+    spherical grid of ICMs hits only if the line is one of its rays (an axle through the control
+    centre): without these samples a bicycle whose rear axle is not there could not turn.
+    """
+    lines = set()
+    for w in vehicle.wheels:
+        if w.steer_range >= LOCKED_RANGE:
+            continue
+        mid = 0.5 * (w.steer_min + w.steer_max)
+        d = np.array([-math.sin(mid), math.cos(mid)])  # along the axle line
+        foot = np.array([w.x, w.y]) - float(np.dot([w.x, w.y], d)) * d
+        if d[1] < 0.0 or (d[1] == 0.0 and d[0] < 0.0):  # one orientation per line (mid and mid ± π)
+            d = -d
+        lines.add((round(float(foot[0]), 9), round(float(foot[1]), 9), round(float(d[0]), 9), round(float(d[1]), 9)))
+    if len(lines) != 1:
+        return np.zeros((0, 2))
+    fx, fy, dx, dy = lines.pop()
+    s = np.concatenate([[0.0], np.asarray(radii, dtype=float), -np.asarray(radii, dtype=float)])
+    return np.column_stack([fx + s * dx, fy + s * dy])
+
+
+@lru_cache(maxsize=64)
+def axle_offset(vehicle: Vehicle) -> float:
+    """m, body x of the axle line the locked wheels confine the ICMs to when it is perpendicular to
+    the body x axis (rear wheels locked straight), else 0: where a car-like turn's ICMs lie."""
+    line = locked_axle_icms(vehicle, np.array([1.0]))
+    if len(line) and abs(line[1, 0] - line[0, 0]) < 1e-9:
+        return float(line[0, 0])
+    return 0.0
+
+
 @dataclass(frozen=True)
 class PrimitiveTable:
     """The search's manoeuvres, built once per (vehicle, sampling settings)."""
@@ -312,12 +374,31 @@ def build_table(
     max_arc: float = math.sqrt(2.0) / 2.0,
     dedup_tol: float = 0.1,
     eps0: float = 1e-5,
+    axle_line: bool = True,
 ) -> PrimitiveTable:
-    """Build the paper's primitive table for ``vehicle`` (see the module docstring for the steps)."""
+    """Build the paper's primitive table for ``vehicle`` (see the module docstring for the steps).
+
+    :param axle_line: for a vehicle with locked wheels, also sample their axle line
+        (:func:`locked_axle_icms`, this project's addition: step 6 of the module docstring);
+        False gives the authors' table.
+    """
     eps, psi, icm = icm_samples(n_eps, n_psi, eps0)
-    keep_icm = icm_feasible(vehicle, icm)
+    # The last ε ring is tested as the exact translations it becomes below.
+    keep_icm = icm_or_translation_feasible(vehicle, icm)
     if vehicle.symmetric:
         keep_icm &= np.abs(icm[:, 0]) <= 1e-9 * np.maximum(1.0, np.abs(icm[:, 1]))
+    icm_total = len(icm)
+    # Locked wheels: the feasible ICMs are a line; sample it at the grid's finite radii (after the
+    # grid, so a vehicle without locked wheels gets exactly the grid's table, and line points that
+    # repeat a grid ray are dropped as duplicates).
+    radii = np.tan(np.unique(eps[(eps > 2.0 * eps0) & (np.tan(eps) <= _TRANSLATION_R)]))
+    line = locked_axle_icms(vehicle, radii) if axle_line else np.zeros((0, 2))
+    if len(line):
+        line_ok = icm_feasible(vehicle, line)
+        icm = np.vstack([icm, line])
+        eps = np.concatenate([eps, np.arctan(np.hypot(line[:, 0], line[:, 1]))])
+        psi = np.concatenate([psi, np.arctan2(line[:, 1], line[:, 0])])
+        keep_icm = np.concatenate([keep_icm, line_ok])
     yaws = np.linspace(-yaw_max, yaw_max, n_yaw)
     ends: list[np.ndarray] = []
     rows: list[tuple[float, float, np.ndarray, np.ndarray]] = []
@@ -353,8 +434,8 @@ def build_table(
         reps=reps,
         t_min=min_time(vehicle, zeta, reps.arc),
         moves=ManoeuvreSet.build(vehicle, zeta, reps),
-        icm_total=len(icm),
-        icm_feasible=int(keep_icm.sum()),
+        icm_total=icm_total,
+        icm_feasible=int(keep_icm[:icm_total].sum()),
     )
 
 
@@ -363,10 +444,13 @@ def min_turn_radius(vehicle: Vehicle, r_max: float = 50.0) -> float:
 
     Used for the Dubins-style goal connections: arcs whose ICM lies on the body y axis keep the
     centre's velocity along the heading, which every layout (also S-AWS and the bicycle) can drive.
+    A vehicle whose locked wheels confine the ICMs to an axle line ``x = x_a`` (:func:`axle_offset`)
+    turns about ``(x_a, ±ρ')`` instead: ρ is then measured along that line.
     :returns: ρ in m, or ``inf`` if even ``r_max`` is infeasible.
     """
     rho = np.geomspace(1e-3, r_max, 2000)
-    c = np.concatenate([np.column_stack([np.zeros_like(rho), rho]), np.column_stack([np.zeros_like(rho), -rho])])
+    xa = np.full_like(rho, axle_offset(vehicle))
+    c = np.concatenate([np.column_stack([xa, rho]), np.column_stack([xa, -rho])])
     ok = icm_feasible(vehicle, c)
     ok = ok[: len(rho)] & ok[len(rho):]
     if not ok[-1]:
@@ -561,14 +645,30 @@ def _dubins_forward(p: np.ndarray, g: np.ndarray, rho: float) -> list[list[np.nd
     return words
 
 
-def _dubins_raw(start: np.ndarray, goal: np.ndarray, rho: float) -> list[Connection]:
+def _axle_point(pose: np.ndarray, xa: float) -> np.ndarray:
+    """The pose of the body point ``(xa, 0)`` (same heading)."""
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    return np.array([float(pose[0]) + xa * c, float(pose[1]) + xa * s, float(pose[2])])
+
+
+def _dubins_raw(start: np.ndarray, goal: np.ndarray, rho: float, xa: float = 0.0) -> list[Connection]:
     """CSC connections with turning radius ``rho``, all forward or all backward (unchecked for the
     wheels). They need only ICMs on the body y axis, so they exist for car-like layouts (S-AWS, the
-    bicycle) that can neither crab nor rotate in place."""
+    bicycle) that can neither crab nor rotate in place.
+
+    ``xa`` ≠ 0 (m): the ICMs lie on the line ``x = xa`` instead (a bicycle whose locked rear axle
+    is not at the control centre): the words are those of the axle point ``(xa, 0)``, whose
+    velocity is along the heading, and each segment's twist is moved to the control centre,
+    ``ζ_y ← ζ_y − ζ_θ·xa``."""
     if not math.isfinite(rho):
         return []
     p = np.asarray(start, dtype=float)
     g = np.asarray(goal, dtype=float)
+    if xa != 0.0:
+        out_a = []
+        for conn in _dubins_raw(_axle_point(p, xa), _axle_point(g, xa), rho):
+            out_a.append(Connection("dubins", tuple(np.array([z[0], z[1] - z[2] * xa, z[2]]) for z in conn.segments)))
+        return out_a
     out = []
     for w in _dubins_forward(p, g, rho):
         segs = _nonzero(w)
@@ -596,7 +696,8 @@ def connections(vehicle: Vehicle, start: np.ndarray, goal: np.ndarray, rho: floa
     caller's business.
     """
     rtr = _feasible(vehicle, _rtr_raw(vehicle, start, goal, 2))
-    return _feasible(vehicle, [arc_connection(start, goal), *_dubins_raw(start, goal, rho)]) + rtr
+    dubins = _dubins_raw(start, goal, rho, axle_offset(vehicle))
+    return _feasible(vehicle, [arc_connection(start, goal), *dubins]) + rtr
 
 
 def estimate_time(vehicle: Vehicle, conn: Connection) -> float:

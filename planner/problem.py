@@ -21,7 +21,9 @@ How the search path is read
   ``max_turn_step`` split: between knots the paper's model (constant world-frame acceleration)
   deviates from a rolling motion by about ``|v|·Δθ²/8``.
 - A move from rest to rest gets two intervals at least: with one constant acceleration per
-  interval, a single interval at rest at both ends cannot move at all.
+  interval, a single interval at rest at both ends cannot move at all. For a vehicle with fixed
+  (locked) wheels a turning step from or to rest gets :data:`REST_TURN_PIECES` at least: such an
+  interval moves along one world direction, so it must be straight for a locked wheel to roll.
 - ``refine`` multiplies the pieces of chosen reference intervals (the corridor's refinement: see
   :func:`planner.optimizer.optimize_detailed`).
 - Optionally (:attr:`OptimizerParams.buckets`) the grid is padded with dwells at the goal up to a
@@ -224,9 +226,11 @@ def _insert_flip_dwells(r: _Reference, steer: np.ndarray, vehicle: Vehicle, prm:
     )
 
 
-def _piece_counts(r: _Reference, start_moving: bool, prm: OptimizerParams, refine: dict[int, int] | None) -> np.ndarray:
+def _piece_counts(r: _Reference, start_moving: bool, prm: OptimizerParams, refine: dict[int, int] | None,
+                  rest_turn_pieces: int = 1) -> np.ndarray:
     """Grid intervals per reference interval: long or sharply turning steps split evenly, a move
-    from rest to rest in two pieces at least, ``refine`` factors applied."""
+    from rest to rest in two pieces at least, a turning step from or to rest in
+    ``rest_turn_pieces`` at least, ``refine`` factors applied."""
     turn = np.abs(np.diff(r.pose[:, 2]))
     need = np.maximum(np.ceil(r.dt / prm.max_step - 1e-9), np.ceil(turn / prm.max_turn_step - 1e-9))
     # A move from rest to rest needs two intervals at least: with one constant acceleration
@@ -234,6 +238,8 @@ def _piece_counts(r: _Reference, start_moving: bool, prm: OptimizerParams, refin
     from_rest = np.concatenate([[not start_moving], r.dwell[:-1]])
     to_rest = np.concatenate([r.dwell[1:], [True]])
     need = np.where(from_rest & to_rest, np.maximum(need, 2), need)
+    if rest_turn_pieces > 1:
+        need = np.where((from_rest | to_rest) & (turn > 1e-9), np.maximum(need, rest_turn_pieces), need)
     counts = np.where(r.dwell, 1, np.maximum(1, need)).astype(int)
     for k, factor in (refine or {}).items():
         if 0 <= k < r.n and not r.dwell[k]:
@@ -350,7 +356,7 @@ class Problem:
         # 1. the reference per interval: aligned yaw, dwells, D_w, rest dwells where D_w flips
         r = _read_reference(ref, vehicle, start, goal, start_moving, prm)
         # 2. the knot grid, padded up to the horizon bucket
-        counts = _piece_counts(r, start_moving, prm, refine)
+        counts = _piece_counts(r, start_moving, prm, refine, _rest_turn_pieces(vehicle, prm))
         H_out = int(counts.sum())
         H = bucket_horizon(H_out, prm.buckets)
         grid = _knot_grid(r, counts, H, vehicle.n_wheels, prm)
@@ -367,6 +373,22 @@ class Problem:
             direction=grid.direction, d_in=d_in, resume=resume, start_x=start_x, goal=r.goal, phase=grid.phase,
             start_moving=start_moving, source_knot=grid.source, guess_w=w0, guess_u=u0, guess_dt=dtg,
         )
+
+
+#: grid pieces at least of a turning reference step that starts or ends at rest, for a vehicle with
+#: fixed (locked) wheels. Within an interval that starts (ends) at rest the paper's model moves
+#: along one world direction, so a locked wheel rolls at the interval's far knot only if the body
+#: does not turn over it: that piece must be straight. Split in three, the straight piece is a
+#: short one and the warm start (which turns throughout) is close to it; in one piece the solver
+#: stalled in local infeasibility (the shipped bicycle on 4 of 20 car-park pairs).
+REST_TURN_PIECES = 3
+
+
+def _rest_turn_pieces(vehicle: Vehicle, prm: OptimizerParams) -> int:
+    """:data:`REST_TURN_PIECES` for a vehicle with a fixed wheel (range below
+    :attr:`ModelOptions.fixed_steer_range`), else 1 (no change to the grid)."""
+    fixed = any(not w.unlimited and w.steer_range < prm.model.fixed_steer_range for w in vehicle.wheels)
+    return REST_TURN_PIECES if fixed else 1
 
 
 def _rot(yaw: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -54,13 +54,25 @@ def _rear_locked(front_x: float, rear_x: float, rear_limit: float):
     (load_vehicle("bicycle"), 8, 30),
 ])
 def test_primitive_table_counts_match_the_authors(vehicle, icms: int, prims: int) -> None:
-    table = build_table(vehicle, **AUTHORS)
+    # axle_line=False: the authors' grid alone (this project also samples a locked rear axle line)
+    table = build_table(vehicle, **AUTHORS, axle_line=False)
     assert (table.icm_feasible, table.icm_total, table.size) == (icms, 81, prims)
     # The authors cap the control centre's arc, so every primitive moves it at most 0.707 m.
     arc = np.where(np.abs(table.zeta[:, 2]) > 1e-12, np.hypot(table.zeta[:, 0], table.zeta[:, 1]),
                    np.hypot(table.end[:, 0], table.end[:, 1]))
     assert np.all(arc <= math.sqrt(2) / 2 + 1e-9)
     assert np.all(np.abs(table.zeta[:, 2]) <= math.pi / 4 + 1e-12)
+
+
+def test_locked_rear_axle_line_adds_turns_only_where_the_grid_misses_the_line() -> None:
+    """The symmetric bicycle's grid keeps only straight driving; its rear axle line (x = −1.26 m)
+    adds turning primitives. Where the axle passes through the control centre the line is the
+    grid's y-axis ray and adds nothing (the authors' counts hold)."""
+    sym = _rear_locked(1.26, -1.26, 2e-4)
+    assert build_table(sym, **AUTHORS).size > build_table(sym, **AUTHORS, axle_line=False).size == 2
+    for vehicle in (_rear_locked(1.26, 0.0, 2e-4), load_vehicle("bicycle"), CARRIER):
+        ours, theirs = build_table(vehicle, **AUTHORS), build_table(vehicle, **AUTHORS, axle_line=False)
+        np.testing.assert_array_equal(ours.zeta, theirs.zeta)
 
 
 def test_table_primitives_are_realisable_by_every_wheel() -> None:
