@@ -378,10 +378,11 @@ class Problem:
 #: grid pieces at least of a turning reference step that starts or ends at rest, for a vehicle with
 #: fixed (locked) wheels. Within an interval that starts (ends) at rest the paper's model moves
 #: along one world direction, so a locked wheel rolls at the interval's far knot only if the body
-#: does not turn over it: that piece must be straight. Split in three, the straight piece is a
-#: short one and the warm start (which turns throughout) is close to it; in one piece the solver
-#: stalled in local infeasibility (the shipped bicycle on 4 of 20 car-park pairs).
-REST_TURN_PIECES = 3
+#: does not turn over it: that piece must be straight. Split, the straight piece is a short one
+#: and the warm start (which turns throughout) is close to it; unsplit the solver stalled in local
+#: infeasibility. Measured on 20 car-park pairs (plan(..., work_budget=True)), shipped bicycle /
+#: rear-symmetric layout: 15 / – verified unsplit, 19 / 18 in three pieces, 20 / 19 in four.
+REST_TURN_PIECES = 4
 
 
 def _rest_turn_pieces(vehicle: Vehicle, prm: OptimizerParams) -> int:
