@@ -70,9 +70,9 @@ log = logging.getLogger("paper_figures")
 #: The car-park pair of the ±90°/±75° figure: both change between forward and backward on it
 #: (2 phases each) and their paths differ (on s5-e7, for one, the two plans coincide).
 DEFAULT_PAIR = "s3-e6"
-#: The pair of the bicycle figure: the one pair of 24 tried (every third of the 100) on which the
-#: optimizer's result passes verification for both front-75°/rear-0.001° layouts that can search
-#: (the rear-forward variant failed verification on the other 23, the shipped preset on 16).
+#: The pair of the bicycle figure. Chosen when only it, of 24 tried, verified for the rear-locked
+#: layouts; since f808cff (per-wheel slip cones, locked-axle ICMs) all three layouts verify on
+#: 19–20 of 20 car-park pairs (``benchmarks/bicycle_verify.py``), and it stays for continuity.
 DEFAULT_BICYCLE_PAIR = "s5-e7"
 #: rad, the paper's locked rear wheels: ±0.001°.
 REAR_LOCK = math.radians(0.001)

@@ -9,6 +9,7 @@ zone. No test plans more than nothing: the instance figures get hand-made trajec
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 import sys
@@ -180,8 +181,10 @@ def test_manoeuvre_figure_draws_the_primitive_table(pf: ModuleType, base: Any) -
     assert np.allclose(_scatter(ax75, "trajectory-ends"), table.end[:, :2])
     icms = _scatter(ax75, "icms")
     assert 0 < len(icms) <= 46 and "122 primitives" in ax75.get_title() and "46 of 81" in ax75.get_title()
-    assert len(_scatter(axsym, "velocity-ends")) == 0 and "0 primitives" in axsym.get_title()
-    assert any("no manoeuvre" in t.get_text() for t in axsym.texts)
+    # the symmetric bicycle: no grid ICM, but the translations and its rear axle line's ICMs
+    sym_table = build_table(sym, **pf.table_kwargs(authors))
+    assert sym_table.size > 2 and len(_scatter(axsym, "velocity-ends")) == sym_table.size
+    assert f"{sym_table.size} primitives" in axsym.get_title()
 
 
 def _traj(twists: np.ndarray, dt: float = 0.5) -> Trajectory:
@@ -226,7 +229,12 @@ def test_instance_figure_counts_icms_outside_the_feasible_zone(pf: ModuleType, b
 
 
 def test_plan_case_without_primitives_plans_nothing(pf: ModuleType, base: Any) -> None:
-    sym = pf.bicycle_cases(base)[0][1]
+    # front wheels locked at 10°, rear at 0°: no common ICM, no translation, no primitive
+    sym = pf.rear_locked(base, "stuck")
+    ten = math.radians(10.0)
+    sym = dataclasses.replace(sym, wheels=tuple(
+        dataclasses.replace(w, steer_min=ten - pf.REAR_LOCK, steer_max=ten + pf.REAR_LOCK)
+        if w.name.startswith("F") else w for w in sym.wheels))
     lot = load_parking_lot()
     case = pf.plan_case("sym", sym, lot.map, lot.starts[0], lot.ends[0])
     assert case.initial is None and case.refined is None and case.primitives == 0

@@ -253,9 +253,10 @@ def test_start_equal_to_goal_is_a_trivial_trajectory(open_field: OccupancyMap) -
 
 
 def test_a_vehicle_with_no_feasible_manoeuvre_is_one_clear_error() -> None:
-    """Rear wheels locked at ±0.001° behind the centre, front ±75°: no ICM of the 81-point grid
-    suits both axles (the feasible ones lie on the rear axle line), so the search says so — it
-    used to end in ``max() arg is an empty sequence``."""
+    """Front wheels locked at 10° ± 0.001°, rear wheels at ±0.001°: three different axle lines,
+    no translation and no ICM on the grid or on a common axle line, so the search says so — it
+    used to end in ``max() arg is an empty sequence``. (Rear wheels alone locked now plan: their
+    axle line is sampled, planner.primitives.locked_axle_icms.)"""
     import dataclasses
     import math
 
@@ -266,7 +267,9 @@ def test_a_vehicle_with_no_feasible_manoeuvre_is_one_clear_error() -> None:
 
     carrier = load_vehicle("baggage_carrier")
     lock = math.radians(0.001)
-    wheels = tuple(w if w.x > 0 else dataclasses.replace(w, steer_min=-lock, steer_max=lock) for w in carrier.wheels)
+    ten = math.radians(10.0)
+    wheels = tuple(dataclasses.replace(w, steer_min=ten - lock, steer_max=ten + lock) if w.x > 0
+                   else dataclasses.replace(w, steer_min=-lock, steer_max=lock) for w in carrier.wheels)
     locked = dataclasses.replace(carrier, wheels=wheels, name="rear-locked")
     grid = load_map(parking_lot_map_path())
     with pytest.raises(ConfigError, match="no manoeuvre of the search's ICM grid"):
