@@ -168,7 +168,18 @@ def optimize_detailed(
                 goal=goal_pose, expansions=0, elapsed_s=time.perf_counter() - t_call,
             )
         status, ok_solver, sol_x = _solve_once(run, attempt, (sopts, scale, pb, bx), model, vehicle, prm)
-        traj = extract(pb, sol_x, run.ocp, vehicle, method)
+        try:
+            traj = extract(pb, sol_x, run.ocp, vehicle, method)
+        except ValueError as exc:
+            # A failed solve can leave intervals that are not all positive: no trajectory can be
+            # read back, so this attempt failed (it used to escape as a ValueError and end the plan:
+            # 28 of 400 authors'-settings bench trials at c177d5d).
+            run.failures.append(f"attempt {attempt + 1} ({sopts.solver}, H={pb.H}, margins ×{scale:g}): solver "
+                                f"{status or 'failed'}; no trajectory can be read back ({exc})")
+            log.info("optimizer %s", run.failures[-1])
+            run.guess = None
+            run.last = (id(pb), sopts)
+            continue
         report = verify(
             traj, vehicle, start=start, goal=tuple(goal_pose), distance_field=distance_field, params=prm.verify
         )

@@ -394,3 +394,22 @@ def test_omni_plans_as_a_mass_point_without_steering_rate(carrier, opt):
     # with the rate rows the plan either waits at the stop for the 90° re-steer (1.5 s at 60°/s,
     # plus the settle time) or rounds the corner turning the wheels while it rolls: slower both ways
     assert res.trajectory.duration < constrained.trajectory.duration - 0.5
+
+
+def test_a_solution_that_cannot_be_read_back_is_a_failed_attempt(carrier, opt, monkeypatch) -> None:
+    """A failed solve whose intervals are not all positive gives no trajectory: every attempt then
+    fails with its reason and the plan ends in SolverError, never in a ValueError from inside."""
+    import planner.optimizer as optimizer_module
+
+    real = optimizer_module._solve_once
+
+    def negative_intervals(run, attempt, plan, model, vehicle, prm):  # type: ignore[no-untyped-def]
+        _, _, sol_x = real(run, attempt, plan, model, vehicle, prm)
+        bad = np.array(sol_x, dtype=float)
+        bad[run.ocp.layout.iu[: plan[2].H, 3]] = -0.1
+        return "Garbage", False, bad
+
+    monkeypatch.setattr(optimizer_module, "_solve_once", negative_intervals)
+    ref = search_like(carrier, [(2.0, 0.0, 0.0, 4.0)])
+    with pytest.raises(SolverError, match="no trajectory can be read back"):
+        opt.optimize(ref, carrier)
