@@ -67,7 +67,7 @@ def test_the_committed_tables_are_the_committed_trials() -> None:
     """results.json's table is the aggregate of its own trials (nobody edited one without the other)."""
     from sim.bench_report import aggregate
 
-    for settings in ("default",):
+    for settings in ("default", "authors"):
         doc = _committed(settings)
         assert json.loads(json.dumps(aggregate(doc["trials"]))) == doc["table"]
 
