@@ -22,7 +22,7 @@ duplicated rows make the constraint Jacobian rank deficient.
 
 *Wheels* use the body-frame contact velocity of :func:`bridge.model.kinematics.wheel_velocity` on
 ``R(−θ)·(ẋ, ẏ), θ̇`` — the one vehicle model shared with the VCU and the verifier — and its
-contact acceleration :func:`bridge.model.kinematics.contact_acceleration` (eq. 7). Three kinds:
+contact acceleration :func:`bridge.model.kinematics.contact_acceleration` (eq. 7). Four kinds:
 
 - limited (range < π): paper G_δlim, ``limit_product(h, lo, hi)/sin(hi − lo) + δ·|h|² ≤ 0`` at the
   start, middle and λ samples. The scaling makes the row read ≈ −|h|²·(angle inside the limit) near
@@ -33,7 +33,11 @@ contact acceleration :func:`bridge.model.kinematics.contact_acceleration` (eq. 7
   that interior-point solvers crawl along) plus slip cones ``|h×u| ≤ σ·|h·u|`` at the quarter,
   middle and λ samples. Wheels giving identical equalities (both rear wheels) contribute them
   once; the cones stay per wheel (the same lateral velocity is a larger angle at the slower one).
-- unlimited (range ≥ π, OMNI): no limit rows.
+- unlimited (range ≥ 2π, OMNI): no limit rows; rate and dwell rows on rolling lines (the flip is free).
+- half_turn (π ≤ range < 2π, e.g. ±90°): every line is reachable, so no limit rows, but the servo
+  stops at its limits: a line crossing a limit while rolling would swing the wheel ~180°. Rate,
+  dwell and half-plane rows as for a limited wheel (signed headings, the search's D_w; the limit
+  product would divide by sin(hi − lo) = 0 at exactly ±90°).
 
 *G_δ̇lim* (paper, vector angle) between consecutive samples: ``D·D'·(a·b) ≥ cos(ω·dt/2)·S(|a|²|b|²)``
 with the smooth product norm ``S(q) = sqrt(q + ε⁴) − ε²`` — C^∞, equal to |a||b| up to ε², exactly 0
@@ -174,12 +178,15 @@ def n_global_params(n_wheels: int) -> int:
 
 
 def wheel_kinds(vehicle: Vehicle, opts: ModelOptions) -> list[str]:
-    """Per wheel: "unlimited" (range ≥ π: no limit rows), "fixed" (range below
+    """Per wheel: "unlimited" (range ≥ 2π: no limit rows, rolling lines), "half_turn" (π ≤ range
+    < 2π: every line reachable, but a flip only at rest), "fixed" (range below
     :attr:`ModelOptions.fixed_steer_range`: rolls along its middle) or "limited"."""
     out = []
     for w in vehicle.wheels:
-        if w.unlimited:
+        if w.continuous:
             out.append("unlimited")
+        elif w.unlimited:
+            out.append("half_turn")
         elif w.steer_range < opts.fixed_steer_range:
             out.append("fixed")
         else:

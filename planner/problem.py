@@ -16,6 +16,8 @@ How the search path is read
 - A *limited* wheel can only reverse its rolling direction at rest (rotating about one wheel of the
   baggage carrier would need another wheel at 90°): where D_w of a limited wheel flips between two
   moving intervals, a dwell is inserted (the search should have put a phase boundary there).
+  Every wheel whose servo stops counts as limited here, a ±90° one too
+  (:attr:`bridge.model.vehicle.Wheel.continuous`): its line can cross 90° only by a swing.
   For a moving start, D_w of the first interval comes from the start state itself.
 - The knot grid is the path's, with steps longer than ``max_step`` or turning more than
   ``max_turn_step`` split: between knots the paper's model (constant world-frame acceleration)
@@ -195,7 +197,7 @@ def _read_reference(
     dt = np.maximum(np.diff(np.asarray(ref.t, dtype=float)), 1e-9)
     direction = np.where(np.asarray(ref.direction, dtype=float) < 0.0, -1.0, 1.0)
     if start_moving:  # the measured start decides the rolling direction of the first interval
-        limited = np.array([not w.unlimited for w in vehicle.wheels])
+        limited = np.array([not w.continuous for w in vehicle.wheels])
         ws = wheel_states(vehicle, *start.body_velocity(), guard=False)
         direction[0] = np.where(limited & (ws.speed != 0.0), ws.direction, direction[0])
     out = _Reference(pose, g, dt, dwell, phase, direction)
@@ -206,7 +208,7 @@ def _insert_flip_dwells(r: _Reference, steer: np.ndarray, vehicle: Vehicle, prm:
     """A limited wheel reverses its rolling direction only at rest: where D_w flips between two
     moving intervals (the search should have put a phase boundary there), insert a dwell long
     enough to re-steer."""
-    limited = np.array([not w.unlimited for w in vehicle.wheels])
+    limited = np.array([not w.continuous for w in vehicle.wheels])
     flips = [
         k for k in range(1, r.n)
         if not r.dwell[k - 1] and not r.dwell[k] and np.any(limited & (r.direction[k - 1] != r.direction[k]))

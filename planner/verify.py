@@ -382,7 +382,8 @@ def _steering(
     lim = vehicle.steer_limits
     mid = 0.5 * (lim[:, 0] + lim[:, 1])
     half = 0.5 * (lim[:, 1] - lim[:, 0])
-    limited = np.array([not w.unlimited for w in vehicle.wheels])
+    # the heading chain of a wheel whose servo stops (range < 2π, ±90° too) is its in-range angle
+    limited = np.array([not w.continuous for w in vehicle.wheels])
     rel = angle_from_mid(bx, by, mid[None, :])  # direction relative to the range middle
     folded = np.where(rel > 0.5 * math.pi, rel - math.pi, np.where(rel < -0.5 * math.pi, rel + math.pi, rel))
     moving = spd > prm.still_speed
@@ -421,6 +422,8 @@ def _steer_rate(
             continue
         if limited[i]:
             head = mid[i] + folded[idx, i]
+            if vehicle.wheels[i].unlimited:
+                head = _keep_limit_side(head, mid[i], 0.5 * math.pi, prm.steer_tol)
         else:
             # the wheel takes the nearer of the two rolling directions: a continuous rolling *line*,
             # i.e. the unwrapped doubled angle, halved
@@ -435,6 +438,22 @@ def _steer_rate(
         return None
     ex, val, si, wi = rate_worst
     return Check("steer_rate", val, wmax_s, ex, float(smp.t[si]), int(smp.interval[si]), vehicle.wheel_names[wi])
+
+
+def _keep_limit_side(head: np.ndarray, mid: float, fold: float, tol: float) -> np.ndarray:
+    """A half-turn wheel's heading chain (π ≤ range < 2π) with the fold at ``mid ± fold`` made
+    sticky: a line within ``tol`` of the fold has an angle on either side of it (a ±90° wheel
+    crabbing at 90° is also at −90°), so such a sample takes the side of the sample before. Without
+    this, a crab held at the limit within the solver's tolerance reads as 180° jumps."""
+    out = head.copy()
+    near = np.flatnonzero(np.abs(np.abs(head - mid) - fold) <= tol)
+    for k in near:
+        if k == 0:
+            continue
+        other = out[k] - math.copysign(math.pi, out[k] - mid)
+        if abs(other - out[k - 1]) < abs(out[k] - out[k - 1]):
+            out[k] = other
+    return out
 
 
 def _lateral(traj: Trajectory, smp: Samples, prm: VerifyParams) -> dict[str, Check]:

@@ -193,3 +193,35 @@ def test_twist_feasible_and_s_aws() -> None:
     s_aws = load_vehicle("s_aws")
     assert twist_feasible(s_aws, 1.0, 0.0, 0.2)
     assert not twist_feasible(s_aws, 1.0, 0.3, 0.0)  # crab is not an S-AWS motion
+
+
+V90 = load_vehicle("baggage_carrier_90")
+
+
+def test_half_turn_wheel_holds_its_limit_within_the_flip_hysteresis() -> None:
+    prev = np.full(4, math.radians(89.6))
+    d = math.radians(91.0)
+    ws = wheel_states(V90, math.cos(d), math.sin(d), 0.0, prev_steer=prev)
+    assert np.allclose(ws.steer, 0.5 * math.pi) and np.allclose(ws.speed, math.cos(math.radians(1.0)))
+    assert not ws.feasible.any() and np.allclose(ws.angle_error, math.radians(1.0))
+    # without the hysteresis, or past it, the flip: −89° rolling backwards
+    for kw, deg in (({"flip_hysteresis": 0.0}, 91.0), ({}, 100.5)):
+        d = math.radians(deg)
+        ws = wheel_states(V90, math.cos(d), math.sin(d), 0.0, prev_steer=prev, **kw)
+        assert np.allclose(ws.steer, d - math.pi) and np.allclose(ws.speed, -1.0) and ws.feasible.all()
+    # from the other side the flipped angle is the near one: no hold
+    ws = wheel_states(V90, math.cos(math.radians(91.0)), math.sin(math.radians(91.0)), 0.0, prev_steer=-prev)
+    assert np.allclose(ws.steer, math.radians(-89.0)) and ws.feasible.all()
+
+
+@settings(max_examples=300, deadline=None)
+@given(speeds, speeds, rates, st.lists(st.floats(-math.pi, math.pi), min_size=4, max_size=4))
+def test_flip_hysteresis_changes_nothing_below_or_at_a_full_turn(vx, vy, wz, prev) -> None:
+    """Only wheels with π ≤ range < 2π have a limit that a line crosses while both sides are
+    reachable: ±75° and ±180° wheels are unaffected."""
+    for vehicle in (CARRIER, OMNI):
+        p = np.clip(np.array(prev), vehicle.steer_limits[:, 0], vehicle.steer_limits[:, 1])
+        a = wheel_states(vehicle, vx, vy, wz, prev_steer=p)
+        b = wheel_states(vehicle, vx, vy, wz, prev_steer=p, flip_hysteresis=0.0)
+        for f in ("steer", "speed", "feasible", "angle_error", "flipped"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f

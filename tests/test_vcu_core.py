@@ -897,3 +897,20 @@ def test_property_every_frame_within_limits(vehicle: str, ops: list) -> None:
             rig.step(dt=dt, fail=[args[0]], cyclic=dt > 0.01)
     rig.idle(3)
     rig.assert_clean()
+
+
+def test_half_turn_wheel_crossing_its_limit_stays_there_instead_of_swinging_round() -> None:
+    """A ±90° wheel crabbing at 89.6° whose wanted line crosses 90° by 1° stays at 90° (speed
+    ×cos 1°); told to flip it would swing 179° to −89° while the robot stands. 15° past the limit
+    (beyond the 10° hysteresis) it flips."""
+    rig = Rig("baggage_carrier_90")
+    a = math.radians(89.6)
+    rig.drive(math.cos(a), math.sin(a), 0.0, 150)  # 1 m/s crab: the wheels settle at 89.6°
+    b = math.radians(91.0)
+    outs = rig.drive(math.cos(b), math.sin(b), 0.0, 60)
+    angles = [ang for o in outs for ang, _ in raw(o)]
+    assert min(angles) >= 8960 and raw(outs[-1]) == [(9000, round(1000 * math.cos(math.radians(1.0))))] * 4
+    c = math.radians(105.0)
+    outs = rig.drive(math.cos(c), math.sin(c), 0.0, 250)
+    assert raw(outs[-1]) == [(-7500, -1000)] * 4  # the flip: −75° rolling backwards
+    rig.assert_clean()

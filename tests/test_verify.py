@@ -188,3 +188,23 @@ def test_skipped_checks_are_not_reported(carrier):
     assert "steer_rate" not in part.checks
     assert set(part.checks) == set(full.checks) - {"steer_rate"}
     assert {c.name for c in part.failed()} == {c.name for c in full.failed()} - {"steer_rate"}
+
+
+def test_half_turn_wheel_is_timed_by_its_servo_travel_not_by_its_rolling_line():
+    """A ±90° crab (wheels at 90°) that stops and leaves along 115°: the line is 25° away, but the
+    servo cannot pass 90°, so the wheels swing 155° to −65°, 2.6 s at 60°/s. A 1 s stop passes
+    for a full-turn (OMNI) wheel, which turns 25°, and fails for the ±90° one; 3 s passes both."""
+    v90, omni = load_vehicle("baggage_carrier_90"), load_vehicle("omni")
+    a = 0.5
+    d = math.radians(115.0)
+    go = (a * math.cos(d), a * math.sin(d), 0.0)
+    stop = tuple(-x for x in go)
+    for dwell, ok90 in ((1.0, False), (3.0, True)):
+        accs = [(0.0, a, 0.0), (0.0, -a, 0.0), (0.0, 0.0, 0.0), go, stop]
+        dts = [1.5, 1.5, dwell, 1.5, 1.5]
+        phase = [0, 0, 1, 2, 2, 2]
+        rep = verify(from_accels(v90, accs, dts, phase=phase), v90)
+        assert rep["steer_rate"].ok is ok90, rep.summary()
+        if not ok90:  # 155° over the stop and 0.1 s either side of it (below 0.05 m/s the heading is free)
+            assert rep["steer_rate"].value == pytest.approx(math.radians(155.0) / (dwell + 0.2), rel=0.03)
+        assert verify(from_accels(omni, accs, dts, phase=phase), omni)["steer_rate"].ok

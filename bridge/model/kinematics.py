@@ -39,6 +39,13 @@ T = TypeVar("T")
 ZERO_SPEED = 1e-3
 #: Tolerance (rad) of the steering-limit test: angles this close to a limit count as inside.
 LIMIT_TOL = 1e-9
+#: rad, how far past a limit a wheel of range ≥ π stays saturated at that limit (speed scaled by
+#: cos(excess)) before it takes the 180° flip. Without it a ±90° wheel crabbing at 89.6° whose
+#: wanted direction crosses 90° by a fraction of a degree (a follower correction) is told to swing
+#: to −89.6°: all wheels turn 180° together at the rate limit while the robot stands, ~3 s, and
+#: it leaves the follower's tube (9 of the 17 ±90° car-park failures at 62e734d). 10°: a scrub of
+#: at most sin 10° = 17 % of the wheel's speed for as long as the excess lasts, against a stall.
+FLIP_HYSTERESIS = math.radians(10.0)
 
 
 def wheel_velocity(vx: T, vy: T, wz: T, x: Any, y: Any) -> tuple[T, T]:
@@ -117,6 +124,7 @@ def wheel_states(
     *,
     zero_speed: float = ZERO_SPEED,
     guard: bool = True,
+    flip_hysteresis: float = FLIP_HYSTERESIS,
 ) -> WheelStates:
     """Body twist → per-wheel (steer, signed speed), with the 180° flip and the limit test.
 
@@ -131,6 +139,10 @@ def wheel_states(
     :param guard: for a wheel whose direction is unreachable, command the nearest limit angle and
         scale its speed by ``cos(angle_error)`` (the projection of the wanted velocity on the
         reachable direction). Without it the speed is left unscaled.
+    :param flip_hysteresis: rad, with ``prev_steer``, a wheel of range ≥ π whose direction is up
+        to this far past a limit may stay at that limit (not feasible, ``angle_error`` the
+        excess) when that is nearer its current angle than the flipped angle
+        (:data:`FLIP_HYSTERESIS`). 0: flip as soon as the direct angle leaves the range.
     """
     lim = vehicle.steer_limits
     lo, hi = lim[:, 0], lim[:, 1]
@@ -150,14 +162,18 @@ def wheel_states(
     feasible = np.where(unlimited, True, product <= (LIMIT_TOL * s) ** 2 + 0.0)
     if prev_steer is not None:
         prev = np.asarray(prev_steer, dtype=float)
-        # Unlimited wheels: both candidates may be reachable; take the one nearer the current angle.
-        ok_a = np.abs(rel_a) <= half + LIMIT_TOL
-        ok_b = np.abs(rel_b) <= half + LIMIT_TOL
-        dist_a = np.abs(wrap_angle(mid + rel_a - prev))
-        dist_b = np.abs(wrap_angle(mid + rel_b - prev))
+        # Unlimited wheels: both candidates may be reachable (one at least, up to the hysteresis
+        # past a limit); take the one whose limited angle is nearer the current angle.
+        reach = half + LIMIT_TOL + max(float(flip_hysteresis), 0.0)
+        ok_a = np.abs(rel_a) <= reach
+        ok_b = np.abs(rel_b) <= reach
+        dist_a = np.abs(wrap_angle(mid + np.clip(rel_a, -half, half) - prev))
+        dist_b = np.abs(wrap_angle(mid + np.clip(rel_b, -half, half) - prev))
         pick_b = np.where(ok_a & ok_b, dist_b < dist_a, ok_b & ~ok_a)
         use_b = np.where(unlimited, pick_b, use_b)
     rel = np.where(use_b, rel_b, rel_a)
+    # An unlimited wheel held at a limit inside the hysteresis is not where its direction points.
+    feasible = np.where(unlimited, np.abs(rel) <= half + LIMIT_TOL, feasible)
     err = np.where(feasible, 0.0, np.abs(rel) - half)
     err = np.maximum(err, 0.0)
     steer = mid + np.clip(rel, -half, half)

@@ -109,6 +109,18 @@ class Wheel:
         """True when, with the 180° flip, every rolling direction is reachable (range >= π)."""
         return self.steer_range >= math.pi - 1e-12
 
+    @property
+    def continuous(self) -> bool:
+        """True when the wheel can follow its rolling *line* all the way round (range >= 2π).
+
+        Only then is the flip free while rolling, so that only the angle between rolling lines
+        counts (the paper's OMNI). A wheel with π ≤ range < 2π (±90°) reaches every line, but its
+        servo stops at its limits: a line that crosses a limit while rolling needs the wheel to
+        swing ~180° to the flipped angle, which takes time at the steering rate. The planner
+        treats such a wheel like a limited one (a direction flag per interval, flips at rest).
+        """
+        return self.steer_range >= 2.0 * math.pi - 1e-9
+
 
 @dataclass(frozen=True, slots=True)
 class Dynamics:
