@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridge.model.maps import parking_lot_pairs
+from bridge.model.maps import load_parking_lot, parking_lot_pairs
 from bridge.model.messages import Outbox, validate
 from bridge.net.topics import Keys
 from planner.cache import BoundedLru, map_memo
@@ -36,6 +36,7 @@ pytestmark = pytest.mark.faults
 
 KEYS = Keys("robot0")
 PAIRS = parking_lot_pairs()
+STARTS = load_parking_lot().starts
 REQ = Outbox("caws.plan_request/1")
 CODES = {"bad_request", "busy", "deadline", "outside_map", "goal_occupied", "start_occupied", "invalid_pose",
          "no_path", "timeout", "cancelled", "optimization_failed", "internal_error", "unavailable"}
@@ -49,10 +50,17 @@ def nested(depth: int) -> bytes:
     return b'{"schema": "caws.plan_request/1", "start": ' + b"[" * depth + b"]" * depth + b"}"
 
 
+#: Car-park starts where the bicycle's U-turn on the spot has a search path that the optimizer
+#: cannot make feasible. Measured in-process at adae520, loaded 2-core machine: all four attempts
+#: fail in 6.2–7.2 s warm (19 s cold) from starts 1, 3 and 4; from the seven others the U-turn is
+#: planned in 1.3–3.2 s (since the bicycle fixes of f808cff), so they must not be used here.
+UNPLANNABLE_U_TURN_STARTS = (1, 3, 4)
+
+
 def u_turn(i: int, deadline_s: float | None = None) -> bytes:
-    """A U-turn on the spot for the bicycle preset: the search finds a path, the optimizer cannot make
-    it feasible (measured in-process: 8–27 s to optimization_failed), so it runs into any deadline."""
-    s = PAIRS[i * 11 % len(PAIRS)][2]
+    """A U-turn on the spot for the bicycle preset that runs into any deadline of a few seconds: the
+    search finds a path, the optimizer cannot make it feasible (:data:`UNPLANNABLE_U_TURN_STARTS`)."""
+    s = STARTS[UNPLANNABLE_U_TURN_STARTS[i % len(UNPLANNABLE_U_TURN_STARTS)]]
     extra = {} if deadline_s is None else {"deadline_s": deadline_s}
     return REQ.make(start=pose(s), goal=pose(s, math.pi), vehicle="bicycle", **extra)
 
@@ -199,11 +207,11 @@ def planner(request: pytest.FixtureRequest) -> Iterator[Any]:
 @pytest.mark.integration
 def test_concurrent_mixed_requests_all_get_a_coded_reply_within_their_deadline(planner: Any) -> None:
     """22 requests sent at once (in this order, without waiting) to 2 workers and a queue of 4,
-    default deadline 4 s: 6 U-turns the optimizer cannot make feasible, then valid pairs, bad and
+    default deadline 3 s: 6 U-turns the optimizer cannot make feasible, then valid pairs, bad and
     nested payloads and an unusable goal. Each gets exactly one reply, with a result or a coded
     reason, before zenoh's 10 s timeout; no more than workers + queue are admitted, the rest are
     answered busy at once; the service still plans afterwards."""
-    p = planner("--workers", "2", "--queue", "4", "--deadline", "4", "--cancel-grace", "1")
+    p = planner("--workers", "2", "--queue", "4", "--deadline", "3", "--cancel-grace", "1")
     reqs: list[tuple[str, bytes | None]] = [("infeasible", u_turn(i)) for i in range(6)]
     reqs += [("valid", valid(i)) for i in range(8)]
     reqs += [("bad", b"not json"), ("bad", b"{}"), ("bad", None), ("nested", nested(100_000)),
@@ -235,7 +243,7 @@ def test_concurrent_mixed_requests_all_get_a_coded_reply_within_their_deadline(p
         assert len(got[i]) == 1, f"request {i} ({kind}): {len(got[i])} replies"
         doc, dt = got[i][0]
         assert doc is not None, f"request {i} ({kind}): an error reply instead of a document"
-        assert dt < 9.0, f"request {i} ({kind}): reply after {dt:.1f} s (deadline 4 s, zenoh's timeout 10 s)"
+        assert dt < 9.0, f"request {i} ({kind}): reply after {dt:.1f} s (deadline 3 s, zenoh's timeout 10 s)"
         if not doc["ok"]:
             assert doc["error"]["code"] in CODES and doc["error"]["message"], doc
         code = "ok" if doc["ok"] else doc["error"]["code"]
@@ -248,7 +256,7 @@ def test_concurrent_mixed_requests_all_get_a_coded_reply_within_their_deadline(p
         if code == "busy":
             assert dt < 3.0, f"request {i}: busy only after {dt:.1f} s"
     summary = repr(list(zip([k for k, _ in reqs], codes, strict=True)))
-    # The first two U-turns hold both workers for their whole 4 s deadline, so at most 2 planning
+    # The first two U-turns hold both workers for their whole 3 s deadline, so at most 2 planning
     # + 4 waiting of the 16 requests that need a worker were admitted; the others were busy at once.
     admitted = [i for i, (k, _) in enumerate(reqs) if k not in ("bad", "nested") and codes[i] != "busy"]
     assert 4 <= len(admitted) <= 6, summary
