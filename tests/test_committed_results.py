@@ -21,12 +21,15 @@ from sim.bench_trials import Trial
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "carpark"
-#: (search settings, method, trial): three methods on three pairs, each a success in the committed
-#: run (checked below), one of them from the authors' search settings when that run is committed.
-RERUN = (("default", "c-aws", "s0-e1"), ("default", "omni", "s1-e4"), ("default", "s-aws", "s6-e8"))
+#: (committed run, method, trial): three methods on three pairs of the main run, each a success there
+#: (checked below), and on the ±90° vehicle a pair that failed before its wheels were planned as
+#: servos that stop at ±90° (s3-e4: a 155° rest turn given 1.6 s, 0.74 rad off the reference).
+RERUN = (("default", "c-aws", "s0-e1"), ("default", "omni", "s1-e4"), ("default", "s-aws", "s6-e8"),
+         ("c-aws-90deg", "c-aws", "s3-e4"))
 
 
 def _committed(settings: str) -> dict[str, Any]:
+    """The results.json of one committed run (a directory of benchmarks/results/carpark)."""
     path = RESULTS / settings / "results.json"
     if not path.exists():
         pytest.fail(f"{path.relative_to(ROOT)} is not committed (run `caws bench --search both --out "
@@ -55,7 +58,7 @@ def test_a_committed_trial_reruns_to_the_same_metrics(settings: str, method: str
     committed = next((r for r in doc["trials"] if r["trial"] == trial and r["method"] == method), None)
     assert committed is not None, f"{trial}/{method} is not in the committed {settings} results"
     assert committed.get("ok"), f"pick a successful committed trial, {trial}/{method} failed: {committed.get('error')}"
-    config = BenchConfig(None, None, meta["plant"], meta["search"])
+    config = BenchConfig(None, meta.get("vehicle"), meta["plant"], meta["search"])
     rerun = run_trial(Trial(trial, tuple(committed["start"]), tuple(committed["goal"])), method, config)
     rerun = json.loads(json.dumps(rerun))  # as committed: tuples become lists, floats round-trip exactly
     keys = ("ok", "stage", "follower", "knots", "search_knots", "followed_by", "bus_violations", "metrics")
@@ -67,7 +70,7 @@ def test_the_committed_tables_are_the_committed_trials() -> None:
     """results.json's table is the aggregate of its own trials (nobody edited one without the other)."""
     from sim.bench_report import aggregate
 
-    for settings in ("default", "authors"):
+    for settings in ("default", "authors", "c-aws-90deg"):
         doc = _committed(settings)
         assert json.loads(json.dumps(aggregate(doc["trials"]))) == doc["table"]
 

@@ -18,7 +18,10 @@ Decisions (why, not just what):
 * **Acceleration: one common fraction for all wheels**, so the twist keeps its shape while
   speeding up or ramping down (timeout, E-stop): the robot stops along its current arc. The wheel
   with the largest change sets the pace (:func:`vcu.stages.limit_accel`).
-* **Steering angles never wrap** (servos have stops); the flip picks the linearly nearer angle.
+* **Steering angles never wrap** (servos have stops); the flip picks the linearly nearer angle,
+  and a wheel of range ≥ 180° stays at its limit until the wanted line is 10° past it
+  (:data:`bridge.model.kinematics.FLIP_HYSTERESIS`): a ±90° crab whose line grazes 90° must not
+  swing every wheel round while the robot stands.
 * **Command validation**: non-finite, or beyond twice a vehicle limit (|v|, |wz|, any wheel's
   contact speed) → rejected, ``FAULT_CMD_INVALID`` until the next valid twist, the last good one
   kept (its age keeps growing, so a stream of garbage times out). Up to twice the limits a twist is
