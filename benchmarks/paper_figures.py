@@ -81,8 +81,9 @@ REAR_LOCK = math.radians(0.001)
 OUTSIDE_TOL = 1e-3
 #: s, the search's wall-clock budget here: large enough never to decide (its ``max_iterations``
 #: does), so the figures do not depend on the machine's speed or load. (A 10 s budget timed the
-#: bicycle_forward search out once on a loaded machine.) The optimizer's IPOPT fallback keeps its
-#: own wall-clock cap (``planner.ocp`` ``max_wall_time``), which this script cannot set.
+#: bicycle_forward search out once on a loaded machine.) The optimizer runs with the bench's
+#: work-counted budget too (``plan_detailed(..., work_budget=True)``: iteration limits only; its
+#: IPOPT fallback's 3 s wall cap made the ±75° authors'-settings instance differ between runs).
 SEARCH_WALL_S = 1e6
 #: rad, a wheel with a steering range narrower than this is "locked": its feasible ICMs are a line.
 LOCKED_RANGE = 1e-3
@@ -278,11 +279,12 @@ def plan_case(label: str, vehicle: Vehicle, grid: OccupancyMap, start: Sequence[
         return Case(label, vehicle, None, None, "no ICM of the search's grid is feasible: no primitives, no search",
                     0)
     try:
-        initial = plan_detailed(grid, start, goal, vehicle, "c-aws", params=settings, optimize=False).trajectory
+        initial = plan_detailed(grid, start, goal, vehicle, "c-aws", params=settings, optimize=False,
+                                work_budget=True).trajectory
     except StackError as exc:
         return Case(label, vehicle, None, None, f"search failed: {type(exc).__name__}: {_short(exc)}", size)
     try:
-        refined = plan_detailed(grid, start, goal, vehicle, "c-aws", params=settings).trajectory
+        refined = plan_detailed(grid, start, goal, vehicle, "c-aws", params=settings, work_budget=True).trajectory
     except StackError as exc:
         return Case(label, vehicle, initial, None, f"optimizer failed: {type(exc).__name__}: {_short(exc)}", size)
     return Case(label, vehicle, initial, refined, "", size)
