@@ -23,9 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "carpark"
 #: (committed run, method, trial): three methods on three pairs of the main run, each a success there
 #: (checked below), and on the ±90° vehicle a pair that failed before its wheels were planned as
-#: servos that stop at ±90° (s3-e4: a 155° rest turn given 1.6 s, 0.74 rad off the reference).
+#: servos that stop at ±90° (s3-e4: a 155° rest turn given 1.6 s, 0.74 rad off the reference), and
+#: one bicycle pair (locked rear wheels through the VCU and the plant).
 RERUN = (("default", "c-aws", "s0-e1"), ("default", "omni", "s1-e4"), ("default", "s-aws", "s6-e8"),
-         ("c-aws-90deg", "c-aws", "s3-e4"))
+         ("c-aws-90deg", "c-aws", "s3-e4"), ("c-aws-bicycle", "c-aws", "s2-e5"))
 
 
 def _committed(settings: str) -> dict[str, Any]:
@@ -70,7 +71,7 @@ def test_the_committed_tables_are_the_committed_trials() -> None:
     """results.json's table is the aggregate of its own trials (nobody edited one without the other)."""
     from sim.bench_report import aggregate
 
-    for settings in ("default", "authors", "c-aws-90deg"):
+    for settings in ("default", "authors", "c-aws-90deg", "c-aws-bicycle"):
         doc = _committed(settings)
         assert json.loads(json.dumps(aggregate(doc["trials"]))) == doc["table"]
 
