@@ -42,6 +42,7 @@ from bridge.model.se2 import compose, se2_exp
 from bridge.model.trajectory import Trajectory
 from bridge.model.vehicle import Vehicle, load_vehicle
 from planner.errors import SearchFailed
+from planner.heuristics import load_compiled_dijkstra
 from planner.methods import METHODS, vehicle_for_method
 from planner.search import SearchParams, search
 from sim.calibration import calibrate
@@ -153,6 +154,8 @@ def run(method: str, heuristic: str, vehicle_name: str, params: SearchParams, *,
     variant = vehicle_for_method(vehicle, method)  # the search alone: no optimizer after it
     meter = ClearanceMeter(lot.map, vehicle)
     params = params.replace(heuristic=heuristic)
+    # A warm process, as the planner service's workers are: scipy's compiled Dijkstra loaded.
+    load_compiled_dijkstra()
     # Warm-up on another map object's twin would not help: the caches live on this map.
     search(lot.map, variant, lot.starts[0], lot.starts[0] + [0.5, 0.0, 0.0], params, method=method)
     times, cpus, exps, durs, clear, clear_mid, failures = [], [], [], [], [], [], []

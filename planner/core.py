@@ -37,7 +37,7 @@ class PlannerCore:
 
         self.vehicles.setdefault(self.vehicle.name, self.vehicle)
         # tables, distance field and the search's lazily imported modules before "ready"
-        prepare(self.grid, self.vehicle, self.params)
+        prepare(self.grid, self.vehicle, self.params, repeated=True)
 
     def plan_document(self, start: Sequence[float], goal: Sequence[float], method: str | None = None,
                       vehicle: str | None = None, should_cancel: Callable[[], bool] | None = None,

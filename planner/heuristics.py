@@ -12,7 +12,10 @@
   (map, resolution, radius) and is cached on the map; the distances are cached per goal cell, so
   replanning to the same goal costs nothing (Nav2 Smac's ``cache_obstacle_heuristic``). Both live in
   the map's bounded LRU memo (:func:`planner.cache.map_memo`: a few grid-sized tables per goal cell,
-  evicted least recently used first), so a service meeting ever new goals stays bounded. A start
+  evicted least recently used first), so a service meeting ever new goals stays bounded. The
+  Dijkstra is scipy's compiled one in processes that plan many times (they load it once,
+  :func:`load_compiled_dijkstra`) and :mod:`planner.grid_dijkstra`'s NumPy solver in a one-shot
+  process, which thereby skips ~170 ms of imports; both give the same distances bit for bit. A start
   the goal's Dijkstra never reaches is proof that no path exists, which turns dead ends into an
   immediate :class:`~planner.errors.NoPathFound`.
 
@@ -36,8 +39,9 @@ Both are pure functions of their inputs; the weight ``k_h`` is applied by the se
 from __future__ import annotations
 
 import math
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,6 +49,7 @@ from bridge.model.maps import OccupancyMap
 from bridge.model.se2 import wrap_angle
 from bridge.model.vehicle import Vehicle
 from planner.cache import map_memo
+from planner.grid_dijkstra import GridWeights, shortest_distances
 
 _OCTILE_INV = 1.0 / math.sqrt(4.0 - 2.0 * math.sqrt(2.0))
 
@@ -85,14 +90,82 @@ class PaperHeuristic:
 
 @dataclass(frozen=True, eq=False)
 class _GridGraph:
-    """The 8-connected grid of cells the control centre can occupy, as a CSR graph."""
+    """The 8-connected grid of cells the control centre can occupy, and its edge weights in the form
+    each Dijkstra needs (built on first use: scipy's CSR matrix, or the NumPy solver's arrays)."""
 
     rows: int
     cols: int
     resolution: float
     traversable: np.ndarray  #: (rows, cols) bool
-    graph: object  #: scipy.sparse.csr_matrix, weights in m
-    cost_graph: object  #: the same with the clearance penalty (m of equivalent free driving); = graph if none
+    phi: np.ndarray | None  #: (rows, cols) per-cell clearance penalty φ; None: no clearance term
+    _built: dict[tuple[str, bool], object] = field(default_factory=dict, repr=False)
+
+    @property
+    def weighted(self) -> bool:
+        return self.phi is not None
+
+    def csr(self, weighted: bool) -> object:
+        """scipy.sparse.csr_matrix of the graph (weights in m; with the penalty if ``weighted``)."""
+        key = ("csr", weighted)
+        if key not in self._built:
+            from scipy.sparse import csr_matrix
+
+            rows, cols, trav = self.rows, self.cols, self.traversable
+            idx = np.arange(rows * cols).reshape(rows, cols)
+            src, dst, w = [], [], []
+            for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+                r0, r1 = max(0, -dr), rows - max(0, dr)
+                c0, c1 = max(0, -dc), cols - max(0, dc)
+                a = trav[r0:r1, c0:c1] & trav[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+                s = idx[r0:r1, c0:c1][a]
+                d = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc][a]
+                length = self.resolution * math.hypot(dr, dc)
+                src += [s, d]
+                dst += [d, s]
+                w += [np.full(s.size, length), np.full(s.size, length)]
+            n = rows * cols
+            src_a, dst_a, w_a = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+            if weighted and self.phi is not None:
+                phi = self.phi.ravel()
+                w_a = w_a * (1.0 + 0.5 * (phi[src_a] + phi[dst_a]))
+            self._built[key] = csr_matrix((w_a, (src_a, dst_a)), shape=(n, n))
+        return self._built[key]
+
+    def grid_weights(self, weighted: bool) -> GridWeights:
+        """The same graph for :func:`planner.grid_dijkstra.shortest_distances`."""
+        key = ("grid", weighted)
+        if key not in self._built:
+            self._built[key] = GridWeights.build(self.traversable, self.resolution, self.phi if weighted else None)
+        out = self._built[key]
+        assert isinstance(out, GridWeights)
+        return out
+
+    def distances_from(self, source: tuple[int, int], weighted: bool) -> np.ndarray:
+        """(rows, cols) m, shortest-path lengths from the cell ``source``; inf: unreachable.
+
+        scipy's compiled Dijkstra once ``scipy.sparse.csgraph`` is imported (:func:`load_compiled_dijkstra`:
+        ~4 ms on the car park), else the NumPy solver (~20–40 ms, bit-identical), which spares a
+        one-shot process the ~170 ms import of ``scipy.sparse.csgraph``.
+        """
+        r, c = source
+        if compiled_dijkstra_loaded():
+            from scipy.sparse.csgraph import dijkstra
+
+            d = dijkstra(self.csr(weighted), directed=False, indices=r * self.cols + c)
+            return np.asarray(d).reshape(self.rows, self.cols)
+        return shortest_distances(self.grid_weights(weighted), source)
+
+
+def compiled_dijkstra_loaded() -> bool:
+    """True once ``scipy.sparse.csgraph`` is imported: its Dijkstra is then the faster choice."""
+    return "scipy.sparse.csgraph" in sys.modules
+
+
+def load_compiled_dijkstra() -> None:
+    """Import ``scipy.sparse.csgraph`` so that every later heuristic uses its Dijkstra: for processes
+    that plan many times (the planner service's workers, the benchmarks), where its import (~170 ms)
+    is paid once and each new goal then costs ~4 ms instead of ~20–40 ms."""
+    import scipy.sparse.csgraph  # noqa: F401
 
 
 def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spacing: float,
@@ -103,8 +176,6 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
     cache = map_memo(grid)
     if key in cache:
         return cache[key]
-    from scipy.sparse import csr_matrix
-
     rows = max(1, math.ceil(grid.height / resolution - 1e-9))
     cols = max(1, math.ceil(grid.width / resolution - 1e-9))
     u = (np.arange(cols) + 0.5) * resolution
@@ -115,31 +186,14 @@ def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spac
     # Relaxation: a centre position p with clearance ≥ radius lies in some cell whose centre is
     # within resolution/√2 of p, and clearance is 1-Lipschitz.
     trav = clear >= radius - resolution / math.sqrt(2.0)
-    idx = np.arange(rows * cols).reshape(rows, cols)
+    phi = None
     if weighted:
         # The footprint contains the inscribed disc about the control centre: its clearance is never
         # larger than the disc's.
         clear_fp = grid.distance_field(field_spacing).clearance(x, y) - radius
         short = np.clip(1.0 - clear_fp / clearance_desired, 0.0, 1.0)
-        phi = (clearance_weight * short * short).ravel()
-    src, dst, w = [], [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        r0, r1 = max(0, -dr), rows - max(0, dr)
-        c0, c1 = max(0, -dc), cols - max(0, dc)
-        a = trav[r0:r1, c0:c1] & trav[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
-        s = idx[r0:r1, c0:c1][a]
-        d = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc][a]
-        length = resolution * math.hypot(dr, dc)
-        src += [s, d]
-        dst += [d, s]
-        w += [np.full(s.size, length), np.full(s.size, length)]
-    n = rows * cols
-    src_a, dst_a, w_a = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
-    graph = csr_matrix((w_a, (src_a, dst_a)), shape=(n, n))
-    cost_graph = graph
-    if weighted:
-        cost_graph = csr_matrix((w_a * (1.0 + 0.5 * (phi[src_a] + phi[dst_a])), (src_a, dst_a)), shape=(n, n))
-    out = _GridGraph(rows, cols, resolution, trav, graph, cost_graph)
+        phi = clearance_weight * short * short
+    out = _GridGraph(rows, cols, resolution, trav, phi)
     cache[key] = out
     return out
 
@@ -165,8 +219,6 @@ class ObstacleHeuristic:
               clearance_weight: float = 0.0) -> ObstacleHeuristic:
         """Dijkstra from the goal (cached per map, resolution, vehicle radius, clearance terms and
         goal cell)."""
-        from scipy.sparse.csgraph import dijkstra
-
         t0 = time.perf_counter()
         radius = centre_inscribed_radius(vehicle)
         gg = _grid_graph(grid, resolution, radius, field_spacing, clearance_desired, clearance_weight)
@@ -175,26 +227,25 @@ class ObstacleHeuristic:
         gc = int(min(max(math.floor(float(u) / resolution), 0), gg.cols - 1))
         cache = map_memo(grid)
 
-        def run(graph: object, tag: object) -> np.ndarray:
+        def run(weighted: bool, tag: object) -> np.ndarray:
             key = ("heuristic-dist", resolution, round(radius, 9), field_spacing, tag, gr, gc)
             if key not in cache:
                 if gg.traversable[gr, gc]:
-                    d = dijkstra(graph, directed=False, indices=gr * gg.cols + gc)
+                    d = gg.distances_from((gr, gc), weighted)
                 else:  # cannot happen for a valid goal; keep the heuristic defined anyway
-                    d = np.full(gg.rows * gg.cols, np.inf)
-                    d[gr * gg.cols + gc] = 0.0
-                d = d.reshape(gg.rows, gg.cols)
+                    d = np.full((gg.rows, gg.cols), np.inf)
+                    d[gr, gc] = 0.0
                 d.setflags(write=False)
                 cache[key] = d
             return cache[key]
 
-        dist = run(gg.graph, None)
+        dist = run(False, None)
         penalty = None
-        if gg.cost_graph is not gg.graph:
+        if gg.weighted:
             key = ("heuristic-penalty", resolution, round(radius, 9), field_spacing, clearance_desired,
                    clearance_weight, gr, gc)
             if key not in cache:
-                cost = run(gg.cost_graph, (clearance_desired, clearance_weight))
+                cost = run(True, (clearance_desired, clearance_weight))
                 with np.errstate(invalid="ignore"):
                     extra = np.where(np.isfinite(cost), np.maximum(cost - dist, 0.0) * _OCTILE_INV, 0.0)
                 extra.setflags(write=False)

@@ -28,6 +28,7 @@ from bridge.model.methods import DEFAULT_METHOD, NAMES, Method, get_method
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
 from planner.errors import is_bad_input
+from planner.heuristics import load_compiled_dijkstra
 from planner.search import SearchParams, SearchResult, search
 from planner.search import prepare as prepare_search
 
@@ -113,17 +114,22 @@ def named_search_params(settings: str = "default", *, work_budget: bool = False)
     return (base or SearchParams()).replace(max_time_s=_UNBOUNDED_WALL_S)
 
 
-def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = None) -> None:
-    """Everything a search needs before its clock starts: the modules it imports on first use and
-    the per-map data memoised on ``grid`` (distance field, primitive tables, footprint samples).
+def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = None, *,
+            repeated: bool = False) -> None:
+    """Everything a search needs before its clock starts: the per-map data memoised on ``grid``
+    (distance field, primitive tables, footprint samples), which is ``timing.setup_s``.
 
-    A cold process otherwise charged ~0.3 s of ``import scipy.sparse.csgraph`` (the obstacle
-    heuristic's Dijkstra) and the distance field to ``timing.search_s``; this is ``timing.setup_s``.
+    :param repeated: the process will plan again and again (the planner service's workers, the
+        bench): also import scipy's compiled Dijkstra for the obstacle heuristic
+        (:func:`planner.heuristics.load_compiled_dijkstra`: ~170 ms once, then ~5 ms per new goal
+        instead of the NumPy solver's ~45 ms; the distances are the same bit for bit). A one-shot
+        ``caws plan`` does not pay the import.
+
     Idempotent and cheap once done.
     """
     settings = params or SearchParams()
-    if settings.heuristic == "obstacle":
-        import scipy.sparse.csgraph  # noqa: F401  # imported here, outside the search's timed region
+    if repeated and settings.heuristic == "obstacle":
+        load_compiled_dijkstra()
     prepare_search(grid, vehicle, settings)
 
 

@@ -64,8 +64,12 @@ def _setup(map_path: str | None, vehicle_name: str | None) -> tuple[Any, Any]:
     if key not in _CACHE:
         from bridge.model.maps import load_map, parking_lot_map_path
         from bridge.model.vehicle import load_vehicle
+        from sim.closed_loop import core_module
 
-        _CACHE[key] = (load_map(map_path or parking_lot_map_path()), load_vehicle(vehicle_name))
+        grid, vehicle = load_map(map_path or parking_lot_map_path()), load_vehicle(vehicle_name)
+        # a bench process plans many times: the planner's set-up for that (the same plans, faster)
+        core_module("planner").prepare(grid, vehicle, repeated=True)
+        _CACHE[key] = (grid, vehicle)
     return _CACHE[key]
 
 

@@ -128,6 +128,7 @@ m.search = probe
 from bridge.cli import main
 rc = main(sys.argv[1:])
 seen["ndimage"] = "scipy.ndimage" in sys.modules
+seen["csgraph"] = "scipy.sparse.csgraph" in sys.modules
 print("PROBE " + json.dumps(seen))
 sys.exit(rc)
 """
@@ -147,14 +148,14 @@ def _probe_plan(tmp_path: Path, cache: Path) -> tuple[dict[str, bool], dict[str,
 
 
 def test_a_second_process_reads_the_distance_field_from_disk_and_times_no_imports(tmp_path: Path) -> None:
-    """Fresh processes: the search's lazily imported module is imported before its clock starts
-    (reported as setup_s, not search_s); the first process computes the distance field (importing
+    """Fresh processes: a one-shot plan never imports scipy.sparse.csgraph (~170 ms; the heuristic
+    uses the NumPy Dijkstra); the first process computes the distance field (importing
     scipy.ndimage) and stores it, the second reads it and never imports scipy.ndimage."""
     cache = tmp_path / "cache"
     first, timing = _probe_plan(tmp_path, cache)
-    assert first == {"csgraph_before_search": True, "ndimage": True}
+    assert first == {"csgraph_before_search": False, "ndimage": True, "csgraph": False}
     assert timing["setup_s"] > 0.0 and timing["search_s"] > 0.0
     assert len(list((cache / "maps").glob("field-*.npz"))) == 1
     second, timing = _probe_plan(tmp_path, cache)
-    assert second == {"csgraph_before_search": True, "ndimage": False}
+    assert second == {"csgraph_before_search": False, "ndimage": False, "csgraph": False}
     assert set(timing) >= {"search_s", "optimize_s", "headless_s", "setup_s"}

@@ -200,6 +200,10 @@ class PlanResultLike(Protocol):
 class PlannerModule(Protocol):
     """The module registered as core ``planner``: search + optimizer for a named method."""
 
+    def prepare(self, grid: OccupancyMap, vehicle: Vehicle, params: Any = ..., *, repeated: bool = ...) -> None:
+        """Per-map set-up before a search's clock starts; ``repeated``: the process plans many times."""
+        ...
+
     def plan(
         self,
         grid: OccupancyMap,
