@@ -12,7 +12,7 @@ changes nothing). With positive edge weights and IEEE rounding (``a ≤ b ⇒ fl
 ``fl(d + w) > d``) the fixpoint ``d(v) = min_u fl(d(u) + w(u, v))`` is unique, so the result is the
 same, bit for bit, as any correct Dijkstra on the same graph (the tests compare it with scipy's).
 Cost: one pass per grid step of the longest shortest path (on the car park at 0.5 m: see
-:func:`planner.heuristics._GridGraph.distances_from`), against scipy's ~4 ms plus its import: a
+:func:`planner.heuristics._GridGraph.distances_from`), against scipy's ~3 ms plus its import: a
 gain for a cold process only, so the heuristic prefers scipy once it is imported
 (:func:`planner.heuristics.compiled_dijkstra_loaded`).
 
@@ -72,6 +72,11 @@ class GridWeights:
 def shortest_distances(weights: GridWeights, source: tuple[int, int], max_passes: int | None = None) -> np.ndarray:
     """(rows, cols) shortest-path distances from ``source`` (row, col); inf where unreachable.
 
+    Each pass relaxes only the window of cells that can still change: the bounding box of the
+    cells the previous pass changed, grown by one cell (their neighbours). A cell outside it has no
+    changed neighbour, so its value is already that pass's; the fixpoint is the same, and while the
+    wave is small (the first passes) so is the work: ~25 → 12–15 ms on the car park at 0.5 m.
+
     :param max_passes: safety bound on relaxation passes (default rows · cols, which a positive-
         weight graph never needs: every pass settles at least one more grid step of every path).
     :raises ValueError: ``source`` outside the grid.
@@ -83,14 +88,19 @@ def shortest_distances(weights: GridWeights, source: tuple[int, int], max_passes
     padded = np.full((rows + 2, cols + 2), np.inf)
     dist = padded[1:-1, 1:-1]
     dist[r, c] = 0.0
-    views = [padded[1 + dr: rows + 1 + dr, 1 + dc: cols + 1 + dc] for dr, dc in DIRECTIONS]
-    tmp = np.empty((rows, cols))
-    before = np.empty((rows, cols))
+    r0, r1, c0, c1 = r, r + 1, c, c + 1  # the cells the last pass changed: (r0..r1) × (c0..c1)
     for _ in range(max_passes or rows * cols):
-        np.copyto(before, dist)
-        for view, w in zip(views, weights.weights, strict=True):
-            np.add(view, w, out=tmp)
-            np.minimum(dist, tmp, out=dist)
-        if np.array_equal(before, dist):
+        a0, a1, b0, b1 = max(r0 - 1, 0), min(r1 + 1, rows), max(c0 - 1, 0), min(c1 + 1, cols)
+        win = dist[a0:a1, b0:b1]
+        before = win.copy()
+        tmp = np.empty_like(win)
+        for (dr, dc), w in zip(DIRECTIONS, weights.weights, strict=True):
+            np.add(padded[1 + dr + a0: 1 + dr + a1, 1 + dc + b0: 1 + dc + b1], w[a0:a1, b0:b1], out=tmp)
+            np.minimum(win, tmp, out=win)
+        changed = before != win
+        rr = np.flatnonzero(changed.any(axis=1))
+        if rr.size == 0:
             break
+        cc = np.flatnonzero(changed.any(axis=0))
+        r0, r1, c0, c1 = a0 + int(rr[0]), a0 + int(rr[-1]) + 1, b0 + int(cc[0]), b0 + int(cc[-1]) + 1
     return dist.copy()

@@ -144,7 +144,7 @@ class _GridGraph:
         """(rows, cols) m, shortest-path lengths from the cell ``source``; inf: unreachable.
 
         scipy's compiled Dijkstra once ``scipy.sparse.csgraph`` is imported (:func:`load_compiled_dijkstra`:
-        ~4 ms on the car park), else the NumPy solver (~20–40 ms, bit-identical), which spares a
+        ~3 ms on the car park), else the NumPy solver (12–15 ms, bit-identical), which spares a
         one-shot process the ~170 ms import of ``scipy.sparse.csgraph``.
         """
         r, c = source
@@ -164,7 +164,7 @@ def compiled_dijkstra_loaded() -> bool:
 def load_compiled_dijkstra() -> None:
     """Import ``scipy.sparse.csgraph`` so that every later heuristic uses its Dijkstra: for processes
     that plan many times (the planner service's workers, the benchmarks), where its import (~170 ms)
-    is paid once and each new goal then costs ~4 ms instead of ~20–40 ms."""
+    is paid once and each new goal then costs ~6 ms (two runs) instead of ~27 ms."""
     import scipy.sparse.csgraph  # noqa: F401
 
 

@@ -122,7 +122,7 @@ def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = 
     :param repeated: the process will plan again and again (the planner service's workers, the
         bench): also import scipy's compiled Dijkstra for the obstacle heuristic
         (:func:`planner.heuristics.load_compiled_dijkstra`: ~170 ms once, then ~5 ms per new goal
-        instead of the NumPy solver's ~45 ms; the distances are the same bit for bit). A one-shot
+        instead of the NumPy solver's ~27 ms; the distances are the same bit for bit). A one-shot
         ``caws plan`` does not pay the import.
 
     Idempotent and cheap once done.
