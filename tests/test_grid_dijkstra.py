@@ -11,27 +11,11 @@ from planner.grid_dijkstra import DIRECTIONS, GridWeights, shortest_distances
 
 
 def _csr(trav: np.ndarray, resolution: float, phi: np.ndarray | None) -> object:
-    """The CSR graph as planner.heuristics builds it (4 directions, both ways), written out here."""
-    from scipy.sparse import csr_matrix
+    """The CSR graph the heuristic hands scipy's Dijkstra for the same cells and penalty."""
+    from planner.heuristics import _GridGraph
 
     rows, cols = trav.shape
-    idx = np.arange(rows * cols).reshape(rows, cols)
-    src, dst, w = [], [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        r0, r1 = max(0, -dr), rows - max(0, dr)
-        c0, c1 = max(0, -dc), cols - max(0, dc)
-        a = trav[r0:r1, c0:c1] & trav[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
-        s = idx[r0:r1, c0:c1][a]
-        d = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc][a]
-        length = resolution * math.hypot(dr, dc)
-        src += [s, d]
-        dst += [d, s]
-        w += [np.full(s.size, length), np.full(s.size, length)]
-    s_a, d_a, w_a = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
-    if phi is not None:
-        f = phi.ravel()
-        w_a = w_a * (1.0 + 0.5 * (f[s_a] + f[d_a]))
-    return csr_matrix((w_a, (s_a, d_a)), shape=(rows * cols, rows * cols))
+    return _GridGraph(rows, cols, resolution, trav, phi).csr(phi is not None)
 
 
 @pytest.mark.parametrize("seed", range(6))
