@@ -265,7 +265,27 @@ def run_meta(args: argparse.Namespace, config: BenchConfig, vehicle: Vehicle, tr
             "search": config.search, "commit": commit or "unknown",
             "command": "caws bench " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["bench"] else sys.argv[1:]),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-            "calibration": calibrate(), "vehicle": vehicle.name, "map": args.map or "car park (shipped)"}
+            "calibration": calibrate(), "vehicle": vehicle.name, "map": args.map or "car park (shipped)",
+            "packages": numerics_packages()}
+
+
+#: The installed packages whose versions decide a lockstep run's floating-point results: the same
+#: code on another MuJoCo, NumPy, CasADi or SciPy gives the same outcomes but not the same last bits
+#: (and a trial that amplifies round-off, e.g. a raw search path followed, can end elsewhere).
+NUMERICS_PACKAGES = ("numpy", "scipy", "casadi", "mujoco", "shapely")
+
+
+def numerics_packages() -> dict[str, str]:
+    """``{package: version}`` of :data:`NUMERICS_PACKAGES` as installed ("missing" if not)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in NUMERICS_PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "missing"
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
