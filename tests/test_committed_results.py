@@ -64,7 +64,13 @@ def test_a_committed_trial_reruns_to_the_same_metrics(settings: str, method: str
     rerun = json.loads(json.dumps(rerun))  # as committed: tuples become lists, floats round-trip exactly
     keys = ("ok", "stage", "follower", "knots", "search_knots", "followed_by", "bus_violations", "metrics")
     diffs = [d for k in keys for d in _same(committed.get(k), rerun.get(k), k)]
-    assert not diffs, "rerun differs from the committed results:\n" + "\n".join(diffs[:20])
+    from sim.bench import numerics_packages
+
+    installed, recorded = numerics_packages(), meta.get("packages")
+    versions = ("" if recorded in (None, installed) else
+                f"\n(the run used {recorded}, this environment has {installed}: other versions change the "
+                "last bits, regenerate the results with the command in results.json)")
+    assert not diffs, "rerun differs from the committed results:\n" + "\n".join(diffs[:20]) + versions
 
 
 def test_the_committed_tables_are_the_committed_trials() -> None:
