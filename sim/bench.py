@@ -218,6 +218,19 @@ def select_trials(args: argparse.Namespace, vehicle: Vehicle) -> list[Trial]:
 Series = dict[str, dict[str, dict[str, Any]]]
 
 
+def _worker_init(parent_pid: int) -> None:
+    """A bench worker ends with the bench: SIGTERM from the kernel when its parent dies (a killed
+    ``caws bench`` left two workers burning both cores for the rest of the run), and at once if the
+    parent is gone already (it died before the request took effect)."""
+    import signal
+
+    from bridge.shell.node import set_parent_death_signal
+
+    set_parent_death_signal(signal.SIGTERM)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def run_jobs(trials: Sequence[Trial], methods: Sequence[str], config: BenchConfig, n_jobs: int,
              ) -> tuple[list[dict[str, Any]], Series]:
     """Every (trial, method) in ``n_jobs`` spawned worker processes; results in report order, series by trial."""
@@ -229,7 +242,8 @@ def run_jobs(trials: Sequence[Trial], methods: Sequence[str], config: BenchConfi
     bar = tqdm(total=len(jobs), desc=f"caws bench ({config.search} search, {config.plant} plant)", unit="run",
                file=sys.stderr, dynamic_ncols=True)
     ctx = get_context("spawn")  # never fork a process that may hold zenoh/CasADi state
-    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
         futs = {pool.submit(run_trial, t, m, config, True): (t, m) for t, m in jobs}
         for fut in as_completed(futs):
             t, m = futs[fut]

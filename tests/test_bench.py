@@ -79,6 +79,50 @@ def test_bench_on_two_short_pairs_produces_all_outputs(tmp_path: Path) -> None:
     assert "(0.154)" in report  # the paper's C-AWS Δ|d| beside ours
 
 
+@pytest.mark.integration
+@pytest.mark.faults
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_killing_the_bench_ends_its_workers(sig: str, tmp_path: Path) -> None:
+    """kill (TERM or -9) of a running ``caws bench --jobs 2``: its two worker processes end too,
+    instead of running the rest of their trials on both cores."""
+    import signal
+
+    from sim.stack_probe import descendants, poll, stop_process
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "bench", "--pairs", "3", "--jobs", "2", "--out", str(tmp_path / "b")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    workers: list[int] = []
+    try:
+        def spawned() -> list[int]:
+            kids = [k for k in descendants(proc.pid) if "multiprocessing.spawn" in _cmdline(k)]
+            return kids if len(kids) >= 2 else []
+
+        workers = poll(spawned, 120.0, "the bench's two workers")
+        proc.send_signal(getattr(signal, sig))
+        proc.wait(timeout=30)
+        poll(lambda: not any(_alive(w) for w in workers), 30.0, "the workers to end after the bench")
+    finally:
+        stop_process(proc, grace_s=5.0, pids=workers)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
 def test_report_says_1_job_not_1_jobs() -> None:
     md = report_markdown({}, {"trials": 1, "machine": "m", "wall_s": 1.0, "jobs": 1, "vehicle": "v", "map": "m"})
     assert "with 1 job." in md
