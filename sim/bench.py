@@ -222,12 +222,9 @@ def _worker_init(parent_pid: int) -> None:
     """A bench worker ends with the bench: SIGTERM from the kernel when its parent dies (a killed
     ``caws bench`` left two workers burning both cores for the rest of the run), and at once if the
     parent is gone already (it died before the request took effect)."""
-    import signal
+    from bridge.shell.node import die_with_parent
 
-    from bridge.shell.node import set_parent_death_signal
-
-    set_parent_death_signal(signal.SIGTERM)
-    if os.getppid() != parent_pid:
+    if not die_with_parent(parent_pid):
         os._exit(1)
 
 

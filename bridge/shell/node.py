@@ -91,11 +91,19 @@ def guard_launcher(environ: dict[str, str] | None = None) -> bool:
         log.warning("ignoring %s=%r (not a pid)", LAUNCHER_PID_ENV, raw)
         return True
     _launched_by = launcher
-    if os.getppid() != launcher:  # the parent is not (any longer) the launcher: do not start
+    return die_with_parent(launcher)
+
+
+def die_with_parent(parent: int, sig: int = signal.SIGTERM) -> bool:
+    """Get ``sig`` from the kernel when the parent ``parent`` dies; False if it is gone already.
+
+    The parent may die between our start and the prctl call: we were then re-parented, which the
+    ``getppid()`` checks before and after see.
+    """
+    if os.getppid() != parent:  # the parent is not (any longer) ``parent``
         return False
-    set_parent_death_signal(signal.SIGTERM)
-    # The launcher may have died between fork and prctl; then we were re-parented already.
-    return os.getppid() == launcher
+    set_parent_death_signal(sig)
+    return os.getppid() == parent
 
 
 def _stop_self(why: str) -> None:
