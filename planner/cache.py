@@ -228,6 +228,32 @@ def release_memory() -> None:
         _libc.malloc_trim(0)
 
 
+#: Whether solvers built in this process are saved to the on-disk NLP cache (:func:`set_disk_saves`).
+_DISK_SAVES = True
+
+
+def set_disk_saves(enabled: bool) -> None:
+    """Save (True, the default) or do not save NLPs built in this process to the on-disk cache of
+    :mod:`planner.nlp_disk_cache`; they are loaded from there either way.
+
+    Why off for processes that plan again and again (:func:`planner.methods.prepare` with
+    ``repeated``: the planner service's workers, the bench): the save is on the plan's critical
+    path (``casadi.Function.save`` of ~9 MB at H ≈ 100, then the directory's pruning), and such a
+    process meets more horizons than the disk cache keeps, so its saves mostly evict each other.
+    Measured (``benchmarks/nlp_cache_bench.py``): 40 car-park C-AWS plans in one process,
+    ``optimize_s`` p50 357 → 249 ms, the same trajectories. A one-shot ``caws plan`` still saves:
+    that is how the next process skips the build. Kept here, a module without CasADi, so a
+    search-only process can set it without importing the solver.
+    """
+    global _DISK_SAVES
+    _DISK_SAVES = bool(enabled)
+
+
+def disk_saves() -> bool:
+    """True when NLPs built here are saved to the on-disk cache (:func:`set_disk_saves`)."""
+    return _DISK_SAVES
+
+
 _MEMO_LOCK = threading.Lock()
 
 

@@ -27,6 +27,7 @@ from bridge.model.maps import OccupancyMap
 from bridge.model.methods import DEFAULT_METHOD, NAMES, Method, get_method
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
+from planner.cache import set_disk_saves
 from planner.errors import is_bad_input
 from planner.heuristics import load_compiled_dijkstra
 from planner.search import SearchParams, SearchResult, search
@@ -122,14 +123,18 @@ def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = 
     :param repeated: the process will plan again and again (the planner service's workers, the
         bench): also import scipy's compiled Dijkstra for the obstacle heuristic
         (:func:`planner.heuristics.load_compiled_dijkstra`: ~170 ms once, then ~5 ms per new goal
-        instead of the NumPy solver's ~27 ms; the distances are the same bit for bit). A one-shot
-        ``caws plan`` does not pay the import.
+        instead of the NumPy solver's ~27 ms; the distances are the same bit for bit), and stop
+        saving the NLPs it builds to the on-disk cache (:func:`planner.cache.set_disk_saves`: the
+        save cost ~100 ms per new horizon on the plan's critical path). A one-shot ``caws plan``
+        does neither.
 
     Idempotent and cheap once done.
     """
     settings = params or SearchParams()
-    if repeated and settings.heuristic == "obstacle":
-        load_compiled_dijkstra()
+    if repeated:
+        set_disk_saves(False)
+        if settings.heuristic == "obstacle":
+            load_compiled_dijkstra()
     prepare_search(grid, vehicle, settings)
 
 

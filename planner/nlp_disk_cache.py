@@ -62,7 +62,7 @@ def load(key: str, *, root: Path | None = None) -> tuple[ca.Function, dict[str, 
     if not disk_cache.enabled():
         return None
     fn, meta = _paths(key, root)
-    if not fn.exists():
+    if not (fn.exists() and meta.exists()):  # absent, or still being written (the sidecar comes last)
         return None
     try:
         counts = json.loads(meta.read_text(encoding="utf-8"))["counts"]
@@ -75,13 +75,36 @@ def load(key: str, *, root: Path | None = None) -> tuple[ca.Function, dict[str, 
             disk_cache.discard(meta, "its solver was unloadable")
         return None
     disk_cache.touch(fn)
+    disk_cache.touch(meta)  # the pair ages together (the sidecars are pruned with their solvers)
     return solver, {str(k): int(v) for k, v in counts.items()}
 
 
 def store(key: str, solver: ca.Function, counts: dict[str, int], *, root: Path | None = None) -> bool:
-    """Save a built solver and its stage row counts under ``key`` (atomic; pruned to the bounds)."""
+    """Save a built solver and its stage row counts under ``key`` (atomic; pruned to the bounds).
+
+    The solvers are pruned to :data:`MAX_ENTRIES` / :data:`MAX_BYTES`; a sidecar goes with its
+    solver (:func:`_drop_orphans`). Pruned on their own, by count alone and by their own ages,
+    the sidecars of solvers still in use went first, and every such solver was then discarded as
+    unloadable and rebuilt (seen as "disk cache: ignoring … .json … FileNotFoundError")."""
     fn, meta = _paths(key, root)
-    ok = disk_cache.write_atomic(meta, lambda tmp: Path(tmp).write_text(json.dumps({"counts": counts})),
-                                 max_entries=MAX_ENTRIES, max_bytes=disk_cache.MB)
-    return ok and disk_cache.write_atomic(fn, lambda tmp: solver.save(tmp), max_entries=MAX_ENTRIES,
-                                          max_bytes=MAX_BYTES)
+    # The solver first, its sidecar second: a sidecar then always has its solver, and a solver
+    # without one (being written by another process, or orphaned) is only "absent" to load().
+    ok = disk_cache.write_atomic(fn, lambda tmp: solver.save(tmp), max_entries=MAX_ENTRIES, max_bytes=MAX_BYTES)
+    ok = ok and disk_cache.write_atomic(meta, lambda tmp: Path(tmp).write_text(json.dumps({"counts": counts})),
+                                        max_entries=4 * MAX_ENTRIES, max_bytes=disk_cache.MB)
+    _drop_orphans(fn.parent)
+    return ok
+
+
+def _drop_orphans(directory: Path) -> None:
+    """Remove the sidecars whose solver is gone (pruned or discarded)."""
+    try:
+        sidecars = [p for p in directory.iterdir() if p.suffix == ".json"]
+    except OSError:
+        return
+    for p in sidecars:
+        if not p.with_suffix(SUFFIX).exists():
+            try:
+                p.unlink()
+            except OSError:
+                pass

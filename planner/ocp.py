@@ -43,7 +43,7 @@ import numpy as np
 
 from bridge.model.vehicle import Vehicle
 from bridge.shell import disk_cache
-from planner.cache import MB, BoundedLru, release_memory
+from planner.cache import MB, BoundedLru, disk_saves, release_memory, set_disk_saves
 from planner.ocp_stage import (
     NM,
     NS,
@@ -585,9 +585,14 @@ def _horizon_of(key: object) -> int:
     return int(key[1]) if isinstance(key, tuple) else 0
 
 
-def configure_cache(max_entries: int | None = None, max_bytes: int | None = None) -> None:
-    """Set the NLP cache's bounds (count, estimated bytes), e.g. from a service's flags."""
+def configure_cache(max_entries: int | None = None, max_bytes: int | None = None, *,
+                    store_on_disk: bool | None = None) -> None:
+    """Set the NLP cache's bounds (count, estimated bytes), e.g. from a service's flags, and with
+    ``store_on_disk`` whether NLPs built here are saved for other processes
+    (:func:`planner.cache.set_disk_saves`)."""
     _CACHE.resize(max_entries, max_bytes)
+    if store_on_disk is not None:
+        set_disk_saves(store_on_disk)
 
 
 def cache_stats() -> dict[str, Any]:
@@ -620,7 +625,8 @@ def _load_or_build(vehicle: Vehicle, horizon: int, model: ModelOptions, options:
         solver, counts = hit
         return Ocp(solver, _layout(vehicle, horizon, counts), time.perf_counter() - t0, options, model, counts)
     ocp = build_ocp(vehicle, horizon, model, options)
-    nlp_disk_cache.store(key, ocp.solver, ocp.stage_counts)
+    if disk_saves():
+        nlp_disk_cache.store(key, ocp.solver, ocp.stage_counts)
     return ocp
 
 

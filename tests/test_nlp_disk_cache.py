@@ -57,7 +57,7 @@ def test_other_inputs_make_other_keys(built: Built) -> None:
     assert nd.solver_key(load_vehicle("bicycle"), H, params.model, params.solver) != key
 
 
-@pytest.mark.parametrize("damage", ["garbage", "truncated", "no_sidecar", "bad_sidecar"])
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "bad_sidecar"])
 def test_a_corrupt_entry_is_ignored_and_removed(built: Built, tmp_path: Path, caplog: pytest.LogCaptureFixture,
                                                 damage: str) -> None:
     _, o, key = built
@@ -68,11 +68,78 @@ def test_a_corrupt_entry_is_ignored_and_removed(built: Built, tmp_path: Path, ca
         fn.write_bytes(b"\x00not casadi")
     elif damage == "truncated":
         fn.write_bytes(fn.read_bytes()[:1000])
-    elif damage == "no_sidecar":
-        meta.unlink()
     else:
         meta.write_text('{"counts": {"speed": "eight"}}')
     with caplog.at_level("WARNING", logger="bridge.shell.disk_cache"):
         assert nd.load(key, root=tmp_path) is None
     assert any("recomputing" in r.getMessage() for r in caplog.records)
     assert not fn.exists()  # removed: the next process rebuilds and stores a good copy
+
+
+def test_a_solver_without_its_sidecar_is_absent_not_corrupt(built: Built, tmp_path: Path,
+                                                            caplog: pytest.LogCaptureFixture) -> None:
+    """The sidecar is written after the solver: a solver without one may be another process's
+    entry being written, so it is a miss (no warning, not removed); a new store completes it."""
+    _, o, key = built
+    assert nd.store(key, o.solver, o.stage_counts, root=tmp_path)
+    (fn,) = tmp_path.glob("*.casadi")
+    fn.with_suffix(".json").unlink()
+    with caplog.at_level("WARNING", logger="bridge.shell.disk_cache"):
+        assert nd.load(key, root=tmp_path) is None
+    assert not caplog.records and fn.exists()
+    assert nd.store(key, o.solver, o.stage_counts, root=tmp_path)
+    assert nd.load(key, root=tmp_path) is not None
+
+
+def test_pruning_keeps_each_solver_with_its_sidecar(built: Built, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """Two entries allowed; A stored, B stored, A used, C stored: B (least recently used) goes, whole.
+    Before, a hit touched only the solver and the sidecars were pruned on their own: A lost its
+    sidecar, was then discarded as unloadable, and B's sidecar stayed behind."""
+    _, o, _ = built
+    monkeypatch.setattr(nd, "MAX_ENTRIES", 2)
+    a, b, c = (d + "0" * 63 for d in "abc")
+    for k in (a, b):
+        assert nd.store(k, o.solver, o.stage_counts, root=tmp_path)
+    assert nd.load(a, root=tmp_path) is not None
+    assert nd.store(c, o.solver, o.stage_counts, root=tmp_path)
+    solvers = {p.stem for p in tmp_path.glob("*.casadi")}
+    sidecars = {p.stem for p in tmp_path.glob("*.json")}
+    assert solvers == sidecars and len(solvers) == 2
+    with caplog.at_level("WARNING", logger="bridge.shell.disk_cache"):
+        assert nd.load(a, root=tmp_path) is not None
+        assert nd.load(c, root=tmp_path) is not None
+        assert nd.load(b, root=tmp_path) is None
+    assert not caplog.records
+
+
+def test_a_repeated_planner_process_loads_solvers_but_does_not_save_them(
+        built: Built, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``prepare(repeated=True)`` (service workers, the bench) turns the saves off; solvers another
+    process saved are still loaded instead of built; a one-shot process saves."""
+    from bridge.model.maps import load_parking_lot
+    from planner import cache, methods
+
+    vehicle, _, _ = built
+    params = OptimizerParams()
+    monkeypatch.setattr(cache, "_DISK_SAVES", True)
+    methods.prepare(load_parking_lot().map, vehicle, repeated=True)
+    assert not cache.disk_saves()
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    ocp.clear_cache()
+    ocp.get_ocp(vehicle, H + 2, params.model, params.solver)
+    assert not list(tmp_path.rglob("*.casadi"))  # built, not saved
+    cache.set_disk_saves(True)  # a one-shot process
+    ocp.clear_cache()
+    ocp.get_ocp(vehicle, H + 2, params.model, params.solver)
+    assert len(list(tmp_path.rglob("*.casadi"))) == 1
+    cache.set_disk_saves(False)
+    ocp.clear_cache()
+
+    def no_build(*_: object) -> None:
+        raise AssertionError("built although a saved solver was on disk")
+
+    monkeypatch.setattr(ocp, "build_ocp", no_build)
+    loaded, _ = ocp.get_ocp(vehicle, H + 2, params.model, params.solver)
+    assert loaded.layout.horizon == H + 2
+    ocp.clear_cache()
