@@ -570,8 +570,12 @@ def nlp_bytes(horizon: int) -> int:
 
 
 #: Bounds of the NLP cache (one entry per vehicle, horizon, model variant and solver options).
-#: 16 entries / 160 MB estimated: ≈ 12 car-park NLPs of a typical 80–100 intervals. A miss costs a
-#: build of 25 ms (H = 40) to 240 ms (H = 150); :func:`configure_cache` changes the bounds.
+#: 16 entries / 160 MB estimated: 2–4 car-park NLPs of a typical 60–90 intervals (44–65 MB each by
+#: :func:`nlp_bytes`; measured: 32 built and solved NLPs of 40 car-park plans grew a process by
+#: 1.0 GB, 32 MB each). The bytes bind, not the count: a long-running planner meets a new horizon
+#: with most requests anyway (40 car-park plans: 37 distinct NLPs). A miss costs a disk load
+#: (40–120 ms) or a build (36 / 85 / 200 ms at H = 30 / 60 / 100, growing faster than H inside
+#: CasADi's fatrop interface); :func:`configure_cache` changes the bounds.
 NLP_CACHE_ENTRIES = 16
 NLP_CACHE_BYTES = 160 * MB
 
