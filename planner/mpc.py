@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -93,14 +94,60 @@ class _Rows:
         self.ub += [ub] * count
 
 
+@dataclass(frozen=True, eq=False)
+class _Built:
+    """The NLP of one (vehicle, params): its two solver instances, bounds and sizes. Shared by every
+    :class:`Mpc` of that shape in a process (:data:`_BUILT`); the warm-start state stays per Mpc."""
+
+    cold: ca.Function
+    warm: ca.Function
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    nx: int
+    n_s: int
+    rate_rows: int
+    #: a casadi Function's work memory is not shared safely across threads
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+#: Built NLPs by (vehicle, params). Why: building one costs ~0.15 s (the SX rows, then two IPOPT
+#: instances), and the lockstep bench starts a follower for every trial (400 per run); a follower
+#: node builds one per process either way. Few shapes exist per process (methods × rate rows).
+_BUILT: dict[tuple[Vehicle, MpcParams], _Built] = {}
+_BUILT_LOCK = threading.Lock()
+_BUILT_MAX = 16
+
+
 class Mpc:
     """Build once; :meth:`solve` each cycle with the measured state and the reference window."""
 
     def __init__(self, vehicle: Vehicle, params: MpcParams | None = None) -> None:
         self.vehicle = vehicle
         self.params = p = params or MpcParams()
-        n = p.horizon
-        self.n = n
+        self.n = p.horizon
+        key = (vehicle, p)
+        with _BUILT_LOCK:
+            built = _BUILT.get(key)
+        if built is None:
+            built = self._build()
+            with _BUILT_LOCK:
+                if len(_BUILT) >= _BUILT_MAX:
+                    _BUILT.pop(next(iter(_BUILT)))
+                built = _BUILT.setdefault(key, built)
+        self._built = built
+        self.rate_rows = built.rate_rows  #: steering-rate rows in the NLP (0 with ``steer_lead_s=None``)
+        self._nx, self._n_s = built.nx, built.n_s
+        self._lbx, self._ubx, self._lbg, self._ubg = built.lbx, built.ubx, built.lbg, built.ubg
+        self._cold, self._warm = built.cold, built.warm
+        self._last: MpcSolution | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def _build(self) -> _Built:
+        """The NLP with every reference and the commanded wheel angles as parameters."""
+        p, n = self.params, self.n
         s = ca.SX.sym("s", 6, n + 1)
         u = ca.SX.sym("u", 3, n)
         # per knot k ≥ 1: one slack per wheel-constraint family
@@ -108,10 +155,9 @@ class Mpc:
         s0 = ca.SX.sym("s0", 6)
         ref = ca.SX.sym("ref", 6, n + 1)
         # per wheel: the unit vector of the rolling line it was last commanded to (body frame)
-        line = ca.SX.sym("line", 2, vehicle.n_wheels)
+        line = ca.SX.sym("line", 2, self.vehicle.n_wheels)
         rows = _Rows()
-        #: steering-rate rows in the NLP (0 with ``steer_lead_s=None``)
-        self.rate_rows = 0
+        self.rate_rows = 0  # counted by _wheel_rows
         rows.add(s[:, 0] - s0, 0.0, 0.0, 6)
         cost = self._dynamics(rows, s, u)
         for k in range(1, n + 1):
@@ -119,15 +165,16 @@ class Mpc:
             cost += p.w_slack * ca.sum1(e[:, k - 1])
         cost = self._add_tracking_cost(cost, s, ref)
         x = ca.vertcat(ca.vec(s), ca.vec(u), ca.vec(e))
-        self._nx = int(x.shape[0])
-        self._n_s = 6 * (n + 1)
-        self._lbx, self._ubx = self._variable_bounds()
-        self._lbg, self._ubg = np.array(rows.lb), np.array(rows.ub)
+        nx, n_s = int(x.shape[0]), 6 * (n + 1)
+        lbx, ubx = self._variable_bounds(nx, n_s)
         nlp = {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*rows.g)}
-        self._cold, self._warm = self._solvers(nlp)
-        self._last: MpcSolution | None = None
-        self._lam_x: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
+        cold, warm = self._solvers(nlp)
+        for a in (lbx, ubx):
+            a.setflags(write=False)
+        lbg, ubg = np.array(rows.lb), np.array(rows.ub)
+        lbg.setflags(write=False)
+        ubg.setflags(write=False)
+        return _Built(cold, warm, lbx, ubx, lbg, ubg, nx, n_s, self.rate_rows)
 
     def _dynamics(self, rows: _Rows, s: Any, u: Any) -> Any:
         """The zero-order-hold double integrator as equality rows; returns the control cost."""
@@ -186,11 +233,11 @@ class Mpc:
             cost += wt * p.w_vel * (d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
         return cost
 
-    def _variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+    def _variable_bounds(self, nx: int, n_s: int) -> tuple[np.ndarray, np.ndarray]:
         """Yaw rate on the states, yaw acceleration on the controls, slack ≥ 0."""
-        p, vehicle, n, n_s = self.params, self.vehicle, self.n, self._n_s
-        lbx = np.full(self._nx, -np.inf)
-        ubx = np.full(self._nx, np.inf)
+        p, vehicle, n = self.params, self.vehicle, self.n
+        lbx = np.full(nx, -np.inf)
+        ubx = np.full(nx, np.inf)
         for k in range(1, n + 1):
             lbx[6 * k + 5] = -p.margin * vehicle.max_yaw_rate
             ubx[6 * k + 5] = p.margin * vehicle.max_yaw_rate
@@ -266,10 +313,11 @@ class Mpc:
         if self._lam_x is not None and self._lam_g is not None:
             args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
             solver = self._warm
-        t0 = time.perf_counter()
-        out = solver(**args)
-        solve_s = time.perf_counter() - t0
-        stats = solver.stats()
+        with self._built.lock:
+            t0 = time.perf_counter()
+            out = solver(**args)
+            solve_s = time.perf_counter() - t0
+            stats = solver.stats()
         status = str(stats.get("return_status", "?"))
         ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level",)
         x = np.asarray(out["x"]).reshape(-1)

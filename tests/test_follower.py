@@ -305,3 +305,42 @@ def test_align_aims_at_the_direction_the_plan_leaves_the_rest_with() -> None:
     leave = np.asarray(traj.steer[0])  # the optimizer's departure heading at the rest knot
     assert np.max(np.abs(aimed - leave)) < math.radians(0.5)
     assert np.max(np.abs(knot1 - leave)) > math.radians(2.0)  # the case tells the two apart
+
+
+def test_followers_of_one_shape_share_the_built_mpc_but_not_its_warm_start() -> None:
+    """Two followers of the same vehicle and parameters share one built NLP (the bench starts one
+    per trial); each keeps its own warm start, so running both interleaved gives each the very
+    same commands as running it alone."""
+    from planner import mpc as mpc_module
+
+    traj = crab_arc_trajectory()
+    alone, _ = run_ideal(FollowerCore(V, P), traj, (0.0, 0.0, 0.0), steps=12)
+    other_start = (0.05, -0.04, 0.02)
+    other_alone, _ = run_ideal(FollowerCore(V, P), traj, other_start, steps=12)
+    a, b = FollowerCore(V, P), FollowerCore(V, P)
+    assert a.mpc._built is b.mpc._built
+    assert FollowerCore(V, replace(P, mpc=replace(P.mpc, w_pos=61.0))).mpc._built is not a.mpc._built
+    # interleave: one step of a, one of b, each from its own state
+    outs: dict[str, list] = {"a": [], "b": []}
+    states = {"a": np.zeros(3), "b": np.array(other_start)}
+    cmds = {"a": (0.0, 0.0, 0.0), "b": (0.0, 0.0, 0.0)}
+    cores = {"a": a, "b": b}
+    for core in cores.values():
+        core.start(traj, 0.0)
+    now = 0.0
+    for _ in range(12):
+        for name, core in cores.items():
+            st = states[name]
+            out = core.step(now, PoseSample(st[0], st[1], st[2], *cmds[name], now))
+            outs[name].append(out)
+            cmds[name] = (0.0, 0.0, 0.0) if (out.align or out.twist is None) else out.twist
+            for _ in range(10):
+                c, s = math.cos(st[2]), math.sin(st[2])
+                cx, cy, cw = cmds[name]
+                st += np.array([c * cx - s * cy, s * cx + c * cy, cw]) * 0.01
+        now += 0.1  # accumulated as run_ideal does (0.1·k differs in the last bits)
+    assert len(mpc_module._BUILT) >= 2
+    for got, want in ((outs["a"], alone), (outs["b"], other_alone)):
+        n = min(len(got), len(want))
+        assert n >= 10
+        assert [o.twist for o in got[:n]] == [o.twist for o in want[:n]]
