@@ -241,7 +241,7 @@ def set_disk_saves(enabled: bool) -> None:
     path (``casadi.Function.save`` of ~9 MB at H ≈ 100, then the directory's pruning), and such a
     process meets more horizons than the disk cache keeps, so its saves mostly evict each other.
     Measured (``benchmarks/nlp_cache_bench.py``): 40 car-park C-AWS plans in one process,
-    ``optimize_s`` p50 357 → 249 ms, the same trajectories. A one-shot ``caws plan`` still saves:
+    ``optimize_s`` p50 404 → 260 ms, the same trajectories. A one-shot ``caws plan`` still saves:
     that is how the next process skips the build. Kept here, a module without CasADi, so a
     search-only process can set it without importing the solver.
     """

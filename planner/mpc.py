@@ -36,6 +36,7 @@ import numpy as np
 
 from bridge.model.kinematics import contact_acceleration, limit_product, wheel_velocity
 from bridge.model.vehicle import Vehicle
+from planner.cache import MB, BoundedLru
 
 log = logging.getLogger(__name__)
 
@@ -115,9 +116,7 @@ class _Built:
 #: Built NLPs by (vehicle, params). Why: building one costs ~0.15 s (the SX rows, then two IPOPT
 #: instances), and the lockstep bench starts a follower for every trial (400 per run); a follower
 #: node builds one per process either way. Few shapes exist per process (methods × rate rows).
-_BUILT: dict[tuple[Vehicle, MpcParams], _Built] = {}
-_BUILT_LOCK = threading.Lock()
-_BUILT_MAX = 16
+_BUILT = BoundedLru(16, 64 * MB, name="MPC cache")
 
 
 class Mpc:
@@ -128,14 +127,9 @@ class Mpc:
         self.params = p = params or MpcParams()
         self.n = p.horizon
         key = (vehicle, p)
-        with _BUILT_LOCK:
-            built = _BUILT.get(key)
+        built = _BUILT.get(key)
         if built is None:
-            built = self._build()
-            with _BUILT_LOCK:
-                if len(_BUILT) >= _BUILT_MAX:
-                    _BUILT.pop(next(iter(_BUILT)))
-                built = _BUILT.setdefault(key, built)
+            built = _BUILT.setdefault(key, self._build())
         self._built = built
         self.rate_rows = built.rate_rows  #: steering-rate rows in the NLP (0 with ``steer_lead_s=None``)
         self._nx, self._n_s = built.nx, built.n_s

@@ -43,7 +43,7 @@ import numpy as np
 
 from bridge.model.vehicle import Vehicle
 from bridge.shell import disk_cache
-from planner.cache import MB, BoundedLru, disk_saves, release_memory, set_disk_saves
+from planner.cache import MB, BoundedLru, disk_saves, release_memory
 from planner.ocp_stage import (
     NM,
     NS,
@@ -589,14 +589,9 @@ def _horizon_of(key: object) -> int:
     return int(key[1]) if isinstance(key, tuple) else 0
 
 
-def configure_cache(max_entries: int | None = None, max_bytes: int | None = None, *,
-                    store_on_disk: bool | None = None) -> None:
-    """Set the NLP cache's bounds (count, estimated bytes), e.g. from a service's flags, and with
-    ``store_on_disk`` whether NLPs built here are saved for other processes
-    (:func:`planner.cache.set_disk_saves`)."""
+def configure_cache(max_entries: int | None = None, max_bytes: int | None = None) -> None:
+    """Set the NLP cache's bounds (count, estimated bytes), e.g. from a service's flags."""
     _CACHE.resize(max_entries, max_bytes)
-    if store_on_disk is not None:
-        set_disk_saves(store_on_disk)
 
 
 def cache_stats() -> dict[str, Any]:
