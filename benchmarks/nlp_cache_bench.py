@@ -28,6 +28,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bridge.shell import disk_cache
 from sim.calibration import calibrate
 
 VARIANTS = ("saves-off", "saves-on")
@@ -55,16 +56,10 @@ print(json.dumps({"optimize_p50_ms": 1e3 * float(np.median(opt)), "optimize_mean
 """
 
 
-def _cache_root() -> Path:
-    root = os.environ.get("CAWS_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache"), "caws-stack")
-    return Path(root)
-
-
 def run_variant(variant: str, pairs: int) -> dict[str, object]:
     """One variant in a new process on a copy of the cache directory without saved NLPs."""
     with tempfile.TemporaryDirectory(prefix="caws-nlp-bench-") as tmp:
-        src = _cache_root()
+        src = disk_cache.cache_dir("")  # the user's cache root (its maps/ and ocp/ are copied)
         for sub in ("maps", "ocp"):
             if (src / sub).is_dir():
                 shutil.copytree(src / sub, Path(tmp) / sub)
