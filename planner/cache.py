@@ -240,9 +240,10 @@ def set_disk_saves(enabled: bool) -> None:
     ``repeated``: the planner service's workers, the bench): the save is on the plan's critical
     path (``casadi.Function.save`` of ~9 MB at H ≈ 100, then the directory's pruning), and such a
     process meets more horizons than the disk cache keeps, so its saves mostly evict each other.
-    Measured (``benchmarks/nlp_cache_bench.py``): 40 car-park C-AWS plans in one process,
-    ``optimize_s`` p50 404 → 260 ms, the same trajectories. A one-shot ``caws plan`` still saves:
-    that is how the next process skips the build. Kept here, a module without CasADi, so a
+    Measured: a save takes 46 ms at H = 40 and 100 ms at H = 100; ``benchmarks/nlp_cache_bench.py``
+    (40 car-park C-AWS plans in one process, the same trajectories) gains −5 to 36 % of ``optimize_s``
+    p50 without saves, run to run (a saving process also reloads horizons it evicted). A one-shot
+    ``caws plan`` still saves: that is how the next process skips the build. Kept here, a module without CasADi, so a
     search-only process can set it without importing the solver.
     """
     global _DISK_SAVES

@@ -124,8 +124,8 @@ def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = 
         bench): also import scipy's compiled Dijkstra for the obstacle heuristic
         (:func:`planner.heuristics.load_compiled_dijkstra`: ~170 ms once, then ~5 ms per new goal
         instead of the NumPy solver's ~27 ms; the distances are the same bit for bit), and stop
-        saving the NLPs it builds to the on-disk cache (:func:`planner.cache.set_disk_saves`: the
-        save cost ~100 ms per new horizon on the plan's critical path). A one-shot ``caws plan``
+        saving the NLPs it builds to the on-disk cache (:func:`planner.cache.set_disk_saves`: a
+        save costs 46–100 ms per new horizon on the plan's critical path). A one-shot ``caws plan``
         does neither.
 
     Idempotent and cheap once done.
