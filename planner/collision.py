@@ -37,6 +37,7 @@ import numpy as np
 
 from bridge.model.maps import DistanceField
 from bridge.model.se2 import compose, se2_exp
+from planner.clearance_kernel import kernel_for
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,15 +176,23 @@ class FootprintChecker:
         todo = ~(free | hit)
         if todo.any():
             idx = np.flatnonzero(todo)
-            ok = self._points_clear(p[idx], c[idx], s[idx], self.coarse_points, self.coarse_radii, m[idx])
+            ok = self._points_clear(p, c, s, False, m[idx], idx)
             free[idx[ok]] = True
             idx = idx[~ok]
             if idx.size:
-                free[idx] = self._points_clear(p[idx], c[idx], s[idx], self.points, self.radii, m[idx])
+                free[idx] = self._points_clear(p, c, s, True, m[idx], idx)
         return free
 
-    def _points_clear(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, pts: np.ndarray, radii: np.ndarray,
-                      m: np.ndarray) -> np.ndarray:
+    def _points_clear(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, fine: bool, m: np.ndarray,
+                      idx: np.ndarray | None = None) -> np.ndarray:
+        """(k,) True where every point of the fine (else the coarse) tier of the poses ``idx`` (all
+        when None) clears its radius + ``m`` (k,)."""
+        kernel = kernel_for(self)
+        if kernel is not None:
+            return kernel.points_clear(p, c, s, fine, m, idx)
+        if idx is not None:
+            p, c, s = p[idx], c[idx], s[idx]
+        pts, radii = (self.points, self.radii) if fine else (self.coarse_points, self.coarse_radii)
         ct, st = c[:, None], s[:, None]
         wx = p[:, 0, None] + ct * pts[None, :, 0] - st * pts[None, :, 1]
         wy = p[:, 1, None] + st * pts[None, :, 0] + ct * pts[None, :, 1]
@@ -192,6 +201,9 @@ class FootprintChecker:
 
     def _centre(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        kernel = kernel_for(self)
+        if kernel is not None:
+            return (c, s, *kernel.centre(p, c, s))
         val, off = self.field.lookup(p[:, 0] + c * self.centre[0] - s * self.centre[1],
                                      p[:, 1] + s * self.centre[0] + c * self.centre[1])
         return c, s, val, off
@@ -201,11 +213,11 @@ class FootprintChecker:
         todo = np.flatnonzero((val - off) < self.r_circ + m)
         if todo.size == 0:
             return todo
-        ok = self._points_clear(p[todo], c[todo], s[todo], self.coarse_points, self.coarse_radii, m[todo])
+        ok = self._points_clear(p, c, s, False, m[todo], todo)
         todo = todo[~ok]
         if todo.size == 0:
             return todo
-        ok = self._points_clear(p[todo], c[todo], s[todo], self.points, self.radii, m[todo])
+        ok = self._points_clear(p, c, s, True, m[todo], todo)
         return todo[~ok]
 
     def failing(self, poses: np.ndarray, margin: float | np.ndarray = 0.0) -> np.ndarray:
@@ -270,6 +282,9 @@ class FootprintChecker:
     def _clearance(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray, off: np.ndarray,
                    cap: float) -> tuple[np.ndarray, np.ndarray]:
         """Clearance estimates capped at ``cap`` and the indices the pre-checks did not settle."""
+        kernel = kernel_for(self)
+        if kernel is not None:
+            return kernel.clearance(p, c, s, val, off, cap)
         lb = val - off - self.r_circ
         out = np.minimum(lb, cap)
         todo = np.flatnonzero(lb < cap)
@@ -318,6 +333,9 @@ class FootprintChecker:
         same three tiers, with the check points placed by one scalar rotation of ``pose``."""
         px, py, th = float(pose[0]), float(pose[1]), float(pose[2])
         c, s = math.cos(th), math.sin(th)
+        kernel = kernel_for(self)
+        if kernel is not None:
+            return kernel.clearance_offsets(pose, c, s, offsets, rows, cap)
         bx, by = offsets.centre_x[rows], offsets.centre_y[rows]
         val, off = self.field.lookup(px + c * bx - s * by, py + s * bx + c * by)
         lb = val - off - self.r_circ
@@ -374,8 +392,8 @@ class FootprintChecker:
             return clr
         if cap < margin:  # the pre-checks proved less than the margin: the plain test
             return clr if self.sweep_free(start, z, sweep_step, samples=(rel, margin)) else None
-        proven = todo.size == 0 or bool(self._points_clear(poses[todo], c[todo], s[todo], self.points,
-                                                          self.radii, np.full(todo.size, margin)).all())
+        proven = todo.size == 0 or bool(self._points_clear(poses, c, s, True, np.full(todo.size, margin),
+                                                          todo).all())
         if not proven and not self.sweep_free(start, z, sweep_step, samples=(rel, margin)):
             return None  # (sweep_free refines the samples that failed only because of the margin)
         return clr

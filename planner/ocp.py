@@ -28,8 +28,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
-import subprocess
 import sys
 import tempfile
 import threading
@@ -42,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from bridge.model.vehicle import Vehicle
-from bridge.shell import disk_cache
+from bridge.shell import c_library, disk_cache
 from planner.cache import MB, BoundedLru, disk_saves, release_memory
 from planner.ocp_stage import (
     NM,
@@ -189,43 +187,23 @@ def _stage_derivatives(vehicle: Vehicle, model: ModelOptions) -> tuple[list[ca.F
 
 
 def _cache_dir() -> Path:
-    root = os.environ.get("CAWS_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache"), "caws-stack"
-    )
-    return Path(root) / "ocp"
+    return disk_cache.cache_dir("ocp")
 
 
 def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> tuple[list[ca.Function], Path] | None:
     """C code for the stage functions, compiled into a shared library cached on disk by the hash of
-    its source (so a changed model or vehicle never loads a stale library). None if no compiler."""
-    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if cc is None:
-        log.warning("no C compiler found: the NLP stage functions run in the CasADi VM (slower)")
-        return None
+    its source (:func:`bridge.shell.c_library.shared_library`: a changed model or vehicle never loads
+    a stale library). None if no compiler, or the compile failed (the CasADi VM runs them then)."""
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator("caws_stage.c", {"with_header": False})
         for fn in fns:
             gen.add(fn)
         gen.generate(tmp + os.sep)
         src = Path(tmp, "caws_stage.c").read_bytes()
-        salt = " ".join(flags) + str(getattr(ca, "__version__", ""))
-        digest = hashlib.sha256(src + salt.encode()).hexdigest()[:20]
-        out = _cache_dir() / f"caws_stage_{digest}.so"
-        if not out.exists():
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp_so = Path(tmp, "stage.so")
-            t0 = time.perf_counter()
-            res = subprocess.run(
-                [cc, *flags, "-shared", "-fPIC", "-o", str(tmp_so), str(Path(tmp, "caws_stage.c")), "-lm"],
-                capture_output=True, text=True, check=False,
-            )
-            if res.returncode != 0:
-                log.warning("compiling the NLP stage functions failed (%s); using the CasADi VM", res.stderr[-500:])
-                return None
-            part = out.with_suffix(f".{os.getpid()}.part")
-            shutil.copyfile(tmp_so, part)
-            os.replace(part, out)  # atomic: concurrent processes never load a half-written file
-            log.info("compiled NLP stage functions in %.1f s -> %s", time.perf_counter() - t0, out)
+    out = c_library.shared_library("caws_stage", src, flags, subdir="ocp", salt=str(getattr(ca, "__version__", "")),
+                                   what="the NLP stage functions (else the CasADi VM runs them)")
+    if out is None:
+        return None
     return [ca.external(fn.name(), str(out)) for fn in fns], out
 
 

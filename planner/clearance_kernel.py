@@ -1,0 +1,185 @@
+"""The compiled footprint tests (planner/clearance_kernel.c), bound with ``ctypes``.
+
+Why: about half of a search's time went to :class:`planner.collision.FootprintChecker`'s tests, as
+chains of small NumPy operations whose per-call overhead, not their arithmetic, was the cost. The C
+loops do the same operations in the same order, so every result is bit-identical to the NumPy code
+(tests/test_clearance_kernel.py checks it on the car park and on random fields): plans, committed
+results and their bit-for-bit reruns do not change, only the time.
+
+The library is compiled once per machine (:func:`bridge.shell.c_library.shared_library`, cached
+under ``$CAWS_CACHE_DIR/native``) the first time a process needs it. Without a C compiler, after a
+failed compile, with a rotated map frame, or with ``CAWS_NATIVE=0``, :func:`kernel_for` returns None
+and the checker runs its NumPy code, which computes the same.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import threading
+import weakref
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("clearance_kernel.c")
+#: No fused multiply-adds and no fast-math: the same IEEE operations as NumPy, hence the same bits.
+FLAGS = ("-O2", "-ffp-contract=off", "-fno-math-errno", "-std=c99")
+
+_D, _I, _P = ctypes.c_double, ctypes.c_int64, ctypes.c_void_p
+
+
+class _Footprint(ctypes.Structure):
+    _fields_ = [("flat", _P), ("n_a", _I), ("n_b", _I), ("ox", _D), ("oy", _D), ("inv", _D), ("spacing", _D),
+                ("cen_x", _D), ("cen_y", _D), ("r_circ", _D), ("r_in", _D),
+                ("crs", _P), ("crs_r", _P), ("n_c", _I), ("pts", _P), ("pts_r", _P), ("n_p", _I),
+                ("outl", _P), ("n_o", _I)]
+
+
+class _Offsets(ctypes.Structure):
+    _fields_ = [("cen_x", _P), ("cen_y", _P), ("crs_x", _P), ("crs_y", _P), ("out_x", _P), ("out_y", _P)]
+
+
+def enabled() -> bool:
+    """False when ``CAWS_NATIVE`` is ``0``/``off``/``no``/``false`` (the NumPy code runs)."""
+    return os.environ.get("CAWS_NATIVE", "1").strip().lower() not in ("0", "off", "no", "false")
+
+
+_LOCK = threading.Lock()
+_LIB: list[ctypes.CDLL | None] = []  # [] not tried yet, [None] unavailable, [lib]
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded library (compiled first if this machine has none yet); None when unavailable."""
+    if _LIB:
+        return _LIB[0]
+    with _LOCK:
+        if not _LIB:
+            _LIB.append(_load())
+    return _LIB[0]
+
+
+def _load() -> ctypes.CDLL | None:
+    from bridge.shell.c_library import shared_library
+
+    try:
+        source = SOURCE.read_bytes()
+    except OSError as exc:
+        log.warning("footprint kernel source %s unreadable (%s): the NumPy tests run", SOURCE, exc)
+        return None
+    path = shared_library("clearance_kernel", source, FLAGS, subdir="native",
+                          what="the search's footprint tests (else NumPy runs them)")
+    if path is None:
+        return None
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        log.warning("footprint kernel %s does not load (%s): the NumPy tests run", path, exc)
+        return None
+    lib.caws_centre.argtypes = [_P, _P, _P, _P, _I, _P, _P]
+    lib.caws_centre.restype = None
+    lib.caws_clearance.argtypes = [_P, _P, _P, _P, _P, _P, _I, _D, _P, _P]
+    lib.caws_clearance.restype = _I
+    lib.caws_points_clear.argtypes = [_P, _P, _P, _P, _P, _I, ctypes.c_int, _P, _P]
+    lib.caws_points_clear.restype = _I
+    lib.caws_clearance_offsets.argtypes = [_P, _P, _D, _D, _D, _D, _P, _I, _D, _P]
+    lib.caws_clearance_offsets.restype = None
+    return lib
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+class FootprintKernel:
+    """The C tests of one checker: its field and body points pinned in a C struct (the arrays are
+    kept alive here), so a call passes only what changes."""
+
+    def __init__(self, lib: ctypes.CDLL, checker: Any) -> None:
+        """``checker``: a :class:`planner.collision.FootprintChecker` (not imported: it imports this)."""
+        field = checker.field
+        flat = field._flat  # (set in DistanceField.__post_init__)
+        n_a, n_b = field._pshape
+        ox, oy, _ = field.grid.origin
+        self._keep = [_f64(flat), _f64(checker.coarse_points), _f64(checker.coarse_radii), _f64(checker.points),
+                      _f64(checker.radii), _f64(checker.outline)]
+        flat, crs, crs_r, pts, pts_r, outl = self._keep
+        self._struct = _Footprint(flat.ctypes.data, n_a, n_b, float(ox), float(oy), 1.0 / field.spacing,
+                                  float(field.spacing), float(checker.centre[0]), float(checker.centre[1]),
+                                  float(checker.r_circ), float(checker.r_in), crs.ctypes.data, crs_r.ctypes.data,
+                                  len(crs), pts.ctypes.data, pts_r.ctypes.data, len(pts), outl.ctypes.data, len(outl))
+        self._fp = ctypes.addressof(self._struct)
+        self._lib = lib
+        self._offsets: weakref.WeakKeyDictionary[Any, tuple[_Offsets, list[np.ndarray]]] = (
+            weakref.WeakKeyDictionary())
+        self.n_coarse, self.n_outline = len(crs), len(outl)
+
+    def centre(self, p: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(val, off) of the field look-up at each pose's footprint centre (``_centre``)."""
+        m = len(p)
+        val, off = np.empty(m), np.empty(m)
+        self._lib.caws_centre(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data, m,
+                              val.ctypes.data, off.ctypes.data)
+        return val, off
+
+    def clearance(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray, off: np.ndarray,
+                  cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """Capped clearance estimates and the indices whose outline tier ran (``_clearance``)."""
+        m = len(p)
+        out, todo = np.empty(m), np.empty(m, dtype=np.int64)
+        k = self._lib.caws_clearance(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data,
+                                     _f64(val).ctypes.data, _f64(off).ctypes.data, m, cap, out.ctypes.data,
+                                     todo.ctypes.data)
+        return out, todo[:k]
+
+    def points_clear(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, fine: bool, margin: np.ndarray,
+                     idx: np.ndarray | None) -> np.ndarray:
+        """(k,) True where every point of the fine (else the coarse) tier clears its radius + margin, for
+        the poses ``idx`` (all when None); ``margin`` is per tested pose (``_points_clear``)."""
+        k = len(p) if idx is None else len(idx)
+        ok = np.empty(k, dtype=np.uint8)
+        ip = None if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
+        m = _f64(np.broadcast_to(margin, (k,)))
+        self._lib.caws_points_clear(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data,
+                                    None if ip is None else ip.ctypes.data, k, 1 if fine else 0, m.ctypes.data,
+                                    ok.ctypes.data)
+        return ok.view(bool)
+
+    def clearance_offsets(self, pose: np.ndarray, c: float, s: float, offsets: Any, rows: np.ndarray,
+                          cap: float) -> np.ndarray:
+        """The capped clearance of the poses ``pose ∘ rel[rows]`` (``clearance_offsets``)."""
+        entry = self._offsets.get(offsets)
+        if entry is None:
+            keep = [_f64(a) for a in (offsets.centre_x, offsets.centre_y, offsets.coarse_x, offsets.coarse_y,
+                                      offsets.outline_x, offsets.outline_y)]
+            if keep[2].shape[1:] != (self.n_coarse,) or keep[4].shape[1:] != (self.n_outline,):
+                raise ValueError("BodyOffsets of another checker")  # pragma: no cover - a programming error
+            entry = (_Offsets(*(a.ctypes.data for a in keep)), keep)
+            self._offsets[offsets] = entry
+        r = np.ascontiguousarray(rows, dtype=np.int64)
+        out = np.empty(r.size)
+        self._lib.caws_clearance_offsets(self._fp, ctypes.addressof(entry[0]), float(pose[0]), float(pose[1]), c, s,
+                                         r.ctypes.data, r.size, cap, out.ctypes.data)
+        return out
+
+
+_KERNELS: weakref.WeakKeyDictionary[Any, FootprintKernel | None] = weakref.WeakKeyDictionary()
+
+
+def kernel_for(checker: Any) -> FootprintKernel | None:
+    """The compiled tests of ``checker`` (made once per checker), or None: the NumPy code runs."""
+    try:
+        return _KERNELS[checker]
+    except KeyError:
+        pass
+    kernel = None
+    if enabled() and checker.field.grid.origin[2] == 0.0:
+        lib = library()
+        if lib is not None:
+            kernel = FootprintKernel(lib, checker)
+    _KERNELS[checker] = kernel
+    return kernel

@@ -1,0 +1,247 @@
+"""The compiled footprint tests (planner/clearance_kernel.c) against the NumPy code they replace.
+
+The promise is bit-identity: the same operations in the same order, so every clearance, every
+free/blocked verdict and so every search result is the same bits with and without the kernel. The
+NumPy code is the second implementation here (``planner.collision`` runs it when ``kernel_for``
+gives None), on the car park and on random maps, footprints, origins and caps, with poses inside,
+on the rim of and outside the map. Then the whole search on car-park pairs, and the fallbacks: no
+compiler, a compile error, ``CAWS_NATIVE=0``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.model.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
+from bridge.model.vehicle import load_vehicle
+from bridge.shell import c_library
+from planner import clearance_kernel, collision
+from planner.collision import FootprintChecker
+from planner.methods import vehicle_for_method
+from planner.search import SearchParams, search
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@contextmanager
+def numpy_only() -> Iterator[None]:
+    """The checker's NumPy code (the reference) inside the block."""
+    saved = collision.kernel_for
+    collision.kernel_for = lambda checker: None  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        collision.kernel_for = saved
+
+
+def same_bits(a: object, b: object) -> bool:
+    """Equal as bits: floats compared by their IEEE representation (so -0.0 ≠ 0.0, NaN = NaN)."""
+    if a is None or b is None:
+        return a is b
+    x, y = np.asarray(a), np.asarray(b)
+    if x.shape != y.shape or x.dtype != y.dtype:
+        return False
+    if x.dtype == np.float64:
+        return bool(np.array_equal(x.view(np.int64), y.view(np.int64)))
+    return bool(np.array_equal(x, y))
+
+
+def both(fn: Callable[[], object]) -> tuple[object, object]:
+    """(with the kernel, NumPy only) results of ``fn``."""
+    fast = fn()
+    with numpy_only():
+        ref = fn()
+    return fast, ref
+
+
+def random_checker(rng: np.random.Generator) -> FootprintChecker:
+    """A random map (blocks on a random origin and resolution) and a random footprint (a rectangle
+    or an L) with random tile sizes."""
+    res = float(rng.choice([0.1, 0.2, 0.25]))
+    rows, cols = int(rng.integers(30, 90)), int(rng.integers(30, 90))
+    occ = np.zeros((rows, cols), dtype=bool)
+    for _ in range(int(rng.integers(3, 12))):
+        r, c = int(rng.integers(0, rows)), int(rng.integers(0, cols))
+        occ[r: r + int(rng.integers(1, 10)), c: c + int(rng.integers(1, 10))] = True
+    origin = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), 0.0)
+    grid = OccupancyMap.from_array(occ, res, origin)
+    length, width = float(rng.uniform(0.6, 4.0)), float(rng.uniform(0.4, 2.0))
+    if rng.random() < 0.5:
+        poly = [(-length / 2, -width / 2), (length / 2, -width / 2), (length / 2, width / 2), (-length / 2, width / 2)]
+    else:
+        poly = [(0, 0), (length, 0), (length, width / 2), (length / 2, width / 2), (length / 2, width), (0, width)]
+    field = grid.distance_field(float(rng.choice([res, res / 2])))
+    return FootprintChecker.build(field, poly, float(rng.uniform(0.2, 0.6)), float(rng.uniform(0.15, 0.4)))
+
+
+def random_poses(rng: np.random.Generator, checker: FootprintChecker, n: int) -> np.ndarray:
+    """Poses over the map and a margin around it (so the rim and the outside are read too); some on
+    exact lattice half-points (the look-up's rounding ties)."""
+    grid = checker.field.grid
+    ox, oy, _ = grid.origin
+    x = rng.uniform(ox - 2.0, ox + grid.width + 2.0, n)
+    y = rng.uniform(oy - 2.0, oy + grid.height + 2.0, n)
+    h = checker.field.spacing
+    ties = rng.random(n) < 0.2
+    x[ties] = ox + (np.round((x[ties] - ox) / h) + 0.5) * h
+    return np.column_stack([x, y, rng.uniform(-math.pi, math.pi, n)])
+
+
+@pytest.fixture(scope="module")
+def carpark_checker() -> FootprintChecker:
+    lot = load_parking_lot()
+    params = SearchParams()
+    footprint = load_vehicle("baggage_carrier").footprint
+    return FootprintChecker.build(lot.map.distance_field(params.field_spacing), footprint, params.footprint_spacing)
+
+
+def test_the_kernel_is_compiled_and_used_here(carpark_checker: FootprintChecker) -> None:
+    """Else every comparison below would compare NumPy with itself (the CI machines have gcc)."""
+    assert clearance_kernel.library() is not None
+    assert collision.kernel_for(carpark_checker) is not None
+
+
+def check_checker(checker: FootprintChecker, rng: np.random.Generator, n: int = 400) -> None:
+    p = random_poses(rng, checker, n)
+    margin = rng.uniform(0.0, 0.3, n)
+    for cap in (0.2, 1.0, math.inf):
+        fast, ref = both(lambda cap=cap: checker.clearance(p, cap))
+        assert same_bits(fast, ref), f"clearance, cap {cap}"
+    for m in (0.0, margin):
+        fast, ref = both(lambda m=m: checker.poses_free(p, m))
+        assert same_bits(fast, ref), "poses_free"
+        fast, ref = both(lambda m=m: checker.failing(p, m))
+        assert same_bits(fast, ref), "failing"
+    for k in range(0, n, 40):
+        fast, ref = both(lambda k=k: checker.all_free(p[k: k + 3], 0.1))
+        assert fast == ref, "all_free"
+    # Relative poses from one parent: the search's successor clearances.
+    rel = np.column_stack([rng.uniform(-1.0, 1.0, 60), rng.uniform(-1.0, 1.0, 60), rng.uniform(-0.8, 0.8, 60)])
+    offsets = checker.body_offsets(rel)
+    rows = rng.permutation(60)[:45]
+    for k in range(0, n, 25):
+        for cap in (0.2, 1.0, math.inf):
+            fast, ref = both(lambda k=k, cap=cap: checker.clearance_offsets(p[k], offsets, rows, cap))
+            assert same_bits(fast, ref), "clearance_offsets"
+    # Swept manoeuvres, with and without a floor.
+    def floor(poses: np.ndarray) -> np.ndarray:
+        return np.where(poses[:, 0] < poses[0, 0], -np.inf, 0.2)
+
+    for k in range(0, n, 10):
+        zeta = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-1.5, 1.5)])
+        fast, ref = both(lambda k=k, zeta=zeta: checker.sweep_free(p[k], zeta, 0.3))
+        assert fast == ref, "sweep_free"
+        for cap, fl, verified in ((0.2, floor, False), (1.0, None, False), (1.0, floor, True), (0.05, None, False)):
+            fast, ref = both(lambda k=k, zeta=zeta, cap=cap, fl=fl, v=verified: checker.sweep_clearance(
+                p[k], zeta, 0.3, cap=cap, floor=fl, verified=v))
+            assert same_bits(fast, ref), "sweep_clearance"
+
+
+def test_bit_identical_on_the_car_park(carpark_checker: FootprintChecker) -> None:
+    check_checker(carpark_checker, np.random.default_rng(1), n=1500)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_bit_identical_on_random_maps_and_footprints(seed: int) -> None:
+    check_checker(random_checker(np.random.default_rng(100 + seed)), np.random.default_rng(seed))
+
+
+def test_the_tests_agree_with_the_free_space_distance() -> None:
+    """An independent expectation, not only NumPy's: a 1 m × 2 m footprint in the middle of a map
+    whose only obstacle is its outside has the distance to the nearest map edge as its clearance,
+    within the field's lattice error (√2·h)."""
+    grid = OccupancyMap.from_array(np.zeros((100, 100), dtype=bool), 0.1)  # 10 m × 10 m
+    checker = FootprintChecker.build(grid.distance_field(0.05), [(-1, -0.5), (1, -0.5), (1, 0.5), (-1, 0.5)], 0.3)
+    assert collision.kernel_for(checker) is not None
+    for x, y in ((5.0, 5.0), (3.0, 4.0), (6.5, 2.0)):
+        got = float(checker.clearance(np.array([[x, y, 0.0]]))[0])
+        exact = min(x - 1.0, 10.0 - x - 1.0, y - 0.5, 10.0 - y - 0.5)
+        assert exact - math.sqrt(2) * 0.05 - 1e-9 <= got <= exact + 0.02, (x, y, got, exact)
+    assert not checker.pose_free(np.array([0.5, 5.0, 0.0]))  # over the edge
+    assert checker.pose_free(np.array([5.0, 5.0, 1.0]))
+
+
+@pytest.mark.parametrize("method", ["c-aws", "omni"])
+def test_searches_are_bit_identical_with_and_without_the_kernel(method: str) -> None:
+    lot = load_parking_lot()
+    vehicle = vehicle_for_method(load_vehicle("baggage_carrier"), method)
+    pairs = [p for k, p in enumerate(parking_lot_pairs(lot)) if k % 23 == 0]
+    for _, _, start, goal in pairs:
+        fast, ref = both(lambda s=start, g=goal: search(lot.map, vehicle, s, g, SearchParams(), method=method))
+        a, b = fast.trajectory, ref.trajectory  # type: ignore[attr-defined]
+        assert fast.expansions == ref.expansions  # type: ignore[attr-defined]
+        for name in ("t", "pose", "twist", "steer", "speed", "direction", "phase"):
+            assert same_bits(getattr(a, name), getattr(b, name)), name
+
+
+def test_a_rotated_map_frame_uses_numpy() -> None:
+    grid = OccupancyMap.from_array(np.zeros((20, 20), dtype=bool), 0.1, (1.0, 2.0, 0.3))
+    square = [(-0.2, -0.2), (0.2, -0.2), (0.2, 0.2), (-0.2, 0.2)]
+    checker = FootprintChecker.build(grid.distance_field(0.1), square, 0.2)
+    assert collision.kernel_for(checker) is None
+
+
+# --------------------------------------------------------------------------- fallbacks
+
+_PLAN_SNIPPET = """
+import hashlib, logging, sys
+logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelname)s %(message)s")
+from bridge.model.maps import load_parking_lot
+from bridge.model.vehicle import load_vehicle
+from planner import clearance_kernel
+from planner.search import SearchParams, search
+lot = load_parking_lot()
+r = search(lot.map, load_vehicle("baggage_carrier"), lot.starts[1], lot.ends[7], SearchParams(), method="c-aws")
+h = hashlib.sha256(r.trajectory.pose.tobytes() + r.trajectory.t.tobytes()).hexdigest()
+print("kernel", bool(clearance_kernel._LIB and clearance_kernel._LIB[0]), "digest", h)
+"""
+
+
+def _plan(env: dict[str, str]) -> str:
+    res = subprocess.run([sys.executable, "-c", _PLAN_SNIPPET], cwd=ROOT, env={**os.environ, **env},
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return res.stdout
+
+
+def test_without_a_compiler_or_with_caws_native_0_the_numpy_code_plans_the_same(tmp_path: Path) -> None:
+    with_kernel = _plan({"CAWS_CACHE_DIR": str(tmp_path / "a")})
+    assert "kernel True" in with_kernel
+    digest = with_kernel.split("digest ")[1].strip()
+    no_cc = _plan({"CAWS_CACHE_DIR": str(tmp_path / "b"), "CC": str(tmp_path / "no-such-compiler")})
+    assert "kernel False" in no_cc and "runs slower" in no_cc, no_cc
+    assert no_cc.split("digest ")[1].strip() == digest
+    off = _plan({"CAWS_CACHE_DIR": str(tmp_path / "c"), "CAWS_NATIVE": "0"})
+    assert off.split("digest ")[1].strip() == digest
+    assert not list((tmp_path / "c").glob("native/*.so")), "CAWS_NATIVE=0 must not even compile"
+
+
+def test_shared_library_compiles_once_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                           caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    src = b"int caws_answer(void) { return 42; }\n"
+    first = c_library.shared_library("t", src, ("-O1",), subdir="native")
+    assert first is not None and first.is_file() and first.parent == tmp_path / "native"
+    import ctypes
+    assert ctypes.CDLL(str(first)).caws_answer() == 42
+    stamp = first.stat().st_mtime_ns
+    monkeypatch.setattr(c_library.subprocess, "run", None)  # a hit runs no compiler
+    assert c_library.shared_library("t", src, ("-O1",), subdir="native") == first
+    assert first.stat().st_mtime_ns == stamp
+    monkeypatch.undo()
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    assert c_library.shared_library("t", src, ("-O2",), subdir="native") != first  # other flags: another library
+    with caplog.at_level(logging.WARNING, logger="bridge.shell.c_library"):
+        assert c_library.shared_library("bad", b"this is not C\n", ("-O1",), subdir="native", what="a test") is None
+    assert "compiling a test" in caplog.text and "failed" in caplog.text
+    assert not list((tmp_path / "native").glob("bad_*"))
