@@ -37,7 +37,7 @@ import numpy as np
 
 from bridge.model.maps import DistanceField
 from bridge.model.se2 import compose, se2_exp
-from planner.clearance_kernel import kernel_for
+from planner import search_kernel
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,7 +187,7 @@ class FootprintChecker:
                       idx: np.ndarray | None = None) -> np.ndarray:
         """(k,) True where every point of the fine (else the coarse) tier of the poses ``idx`` (all
         when None) clears its radius + ``m`` (k,)."""
-        kernel = kernel_for(self)
+        kernel = search_kernel.kernel_for(self)
         if kernel is not None:
             return kernel.points_clear(p, c, s, fine, m, idx)
         if idx is not None:
@@ -201,7 +201,7 @@ class FootprintChecker:
 
     def _centre(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        kernel = kernel_for(self)
+        kernel = search_kernel.kernel_for(self)
         if kernel is not None:
             return (c, s, *kernel.centre(p, c, s))
         val, off = self.field.lookup(p[:, 0] + c * self.centre[0] - s * self.centre[1],
@@ -282,7 +282,7 @@ class FootprintChecker:
     def _clearance(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray, off: np.ndarray,
                    cap: float) -> tuple[np.ndarray, np.ndarray]:
         """Clearance estimates capped at ``cap`` and the indices the pre-checks did not settle."""
-        kernel = kernel_for(self)
+        kernel = search_kernel.kernel_for(self)
         if kernel is not None:
             return kernel.clearance(p, c, s, val, off, cap)
         lb = val - off - self.r_circ
@@ -333,7 +333,7 @@ class FootprintChecker:
         same three tiers, with the check points placed by one scalar rotation of ``pose``."""
         px, py, th = float(pose[0]), float(pose[1]), float(pose[2])
         c, s = math.cos(th), math.sin(th)
-        kernel = kernel_for(self)
+        kernel = search_kernel.kernel_for(self)
         if kernel is not None:
             return kernel.clearance_offsets(pose, c, s, offsets, rows, cap)
         bx, by = offsets.centre_x[rows], offsets.centre_y[rows]

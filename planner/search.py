@@ -95,6 +95,7 @@ from bridge.model.maps import OccupancyMap
 from bridge.model.se2 import compose_terms, relative, wrap_angle
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
+from planner import search_kernel
 from planner.assembly import assemble, at_rest
 from planner.clearance import ClearancePolicy
 from planner.collision import BodyOffsets, FootprintChecker
@@ -365,6 +366,15 @@ class _Run:
         self.best_g = np.full(lattice.size, np.inf)
         self.expansions = 0
         self.generated = 0
+        #: the compiled expansion (planner/search_kernel.c, bit-identical to :meth:`_expand_numpy`), or
+        #: None: no compiler, CAWS_NATIVE=0, or a rotated map frame
+        self.expander: search_kernel.Expander | None = None
+        kernel = search_kernel.kernel_for(self.checker)
+        if kernel is not None and lattice.origin[2] == 0.0:
+            self.expander = search_kernel.Expander(
+                kernel, lattice=lattice, ends=self.ends, travel=ctx.travel, offsets=ctx.offsets, best_g=self.best_g,
+                closed=self.closed, h2d=h2d, goal_yaw=self.goal_yaw, inv_yaw_rate=self.inv_yaw_rate, k_h=self.k_h,
+                policy=policy)
 
     def add_start(self, start: np.ndarray, steer: np.ndarray, f: float) -> None:
         key = self.lattice.key_of(start)
@@ -401,6 +411,20 @@ class _Run:
 
     def expand(self, i: int) -> None:
         """Push node ``i``'s successors: every primitive, timed from its wheel state, one per cell."""
+        ex = self.expander
+        if ex is None:
+            self._expand_numpy(i)
+            return
+        n = self.nodes
+        eb = self.ctx.stepper.step(self.state_of(i))
+        m = ex.expand(n.pose[i], float(n.g[i]), float(n.clear[i]), eb.cost)
+        if m == 0:
+            return
+        self._store(i, ex.prim[:m], ex.key[:m], ex.g[:m], ex.clear[:m], eb, ex.x[:m], ex.y[:m], ex.th[:m])
+        self.open.push_batch(ex.f[:m].tolist(), self.nodes.count - m)
+
+    def _expand_numpy(self, i: int) -> None:
+        """:meth:`expand` in NumPy: the reference of the compiled one, and what runs without it."""
         n, policy, best_g = self.nodes, self.policy, self.best_g
         # 1. Where every primitive ends, and in which cell.
         sx, sy, sth = successor_poses(n.pose[i], self.ends)
@@ -441,20 +465,20 @@ class _Run:
         best_g[ks] = g_sel
         order = np.argsort(f, kind="stable")
         sel, ks, g_sel, f, c_sel = sel[order], ks[order], g_sel[order], f[order], c_sel[order]
-        self._store(i, sel, ks, g_sel, c_sel, eb, sx, sy, sth)
+        self._store(i, sel, ks, g_sel, c_sel, eb, sx[sel], sy[sel], sth[sel])
         self.open.push_batch(f.tolist(), self.nodes.count - sel.size)
 
     def _store(self, i: int, sel: np.ndarray, ks: np.ndarray, g_sel: np.ndarray, c_sel: np.ndarray,
-               eb: EdgeBatch, sx: np.ndarray, sy: np.ndarray, sth: np.ndarray) -> None:
-        """Append the successors ``sel`` of node ``i`` to the node store."""
+               eb: EdgeBatch, x: np.ndarray, y: np.ndarray, th: np.ndarray) -> None:
+        """Append the successors of node ``i`` by primitives ``sel`` (poses ``x, y, th``) to the node store."""
         n, ctx = self.nodes, self.ctx
         m = sel.size
         n.reserve(m)
         a0 = n.count
         sl = slice(a0, a0 + m)
-        n.pose[sl, 0] = sx[sel]
-        n.pose[sl, 1] = sy[sel]
-        n.pose[sl, 2] = sth[sel]
+        n.pose[sl, 0] = x
+        n.pose[sl, 1] = y
+        n.pose[sl, 2] = th
         n.steer[sl] = eb.steer[sel]
         n.dflag[sl] = eb.dflag[sel]
         n.rate[sl] = eb.rate[sel]

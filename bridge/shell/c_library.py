@@ -1,7 +1,7 @@
 """C source compiled into a shared library once per machine, cached on disk by the hash of its source.
 
 Why: two parts of the stack run C: the optimizer's stage functions (CasADi generates their code) and
-the search's footprint tests (planner/clearance_kernel.c). Both compile with the machine's C
+the search's footprint tests (planner/search_kernel.c). Both compile with the machine's C
 compiler on first use and load the library with ``ctypes`` or CasADi; a later process finds the
 library under the digest of its source, flags and compiler, and compiles nothing. A changed source is
 a new name, so a stale library is never loaded. Writes go to a temporary file renamed into place, so

@@ -1,4 +1,4 @@
-"""The compiled footprint tests (planner/clearance_kernel.c) against the NumPy code they replace.
+"""The compiled footprint tests (planner/search_kernel.c) against the NumPy code they replace.
 
 The promise is bit-identity: the same operations in the same order, so every clearance, every
 free/blocked verdict and so every search result is the same bits with and without the kernel. The
@@ -25,7 +25,7 @@ import pytest
 from bridge.model.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
 from bridge.model.vehicle import load_vehicle
 from bridge.shell import c_library
-from planner import clearance_kernel, collision
+from planner import search_kernel
 from planner.collision import FootprintChecker
 from planner.methods import vehicle_for_method
 from planner.search import SearchParams, search
@@ -36,12 +36,12 @@ ROOT = Path(__file__).resolve().parent.parent
 @contextmanager
 def numpy_only() -> Iterator[None]:
     """The checker's NumPy code (the reference) inside the block."""
-    saved = collision.kernel_for
-    collision.kernel_for = lambda checker: None  # type: ignore[assignment]
+    saved = search_kernel.kernel_for
+    search_kernel.kernel_for = lambda checker: None  # type: ignore[assignment]
     try:
         yield
     finally:
-        collision.kernel_for = saved
+        search_kernel.kernel_for = saved
 
 
 def same_bits(a: object, b: object) -> bool:
@@ -107,8 +107,8 @@ def carpark_checker() -> FootprintChecker:
 
 def test_the_kernel_is_compiled_and_used_here(carpark_checker: FootprintChecker) -> None:
     """Else every comparison below would compare NumPy with itself (the CI machines have gcc)."""
-    assert clearance_kernel.library() is not None
-    assert collision.kernel_for(carpark_checker) is not None
+    assert search_kernel.library() is not None
+    assert search_kernel.kernel_for(carpark_checker) is not None
 
 
 def check_checker(checker: FootprintChecker, rng: np.random.Generator, n: int = 400) -> None:
@@ -162,7 +162,7 @@ def test_the_tests_agree_with_the_free_space_distance() -> None:
     within the field's lattice error (√2·h)."""
     grid = OccupancyMap.from_array(np.zeros((100, 100), dtype=bool), 0.1)  # 10 m × 10 m
     checker = FootprintChecker.build(grid.distance_field(0.05), [(-1, -0.5), (1, -0.5), (1, 0.5), (-1, 0.5)], 0.3)
-    assert collision.kernel_for(checker) is not None
+    assert search_kernel.kernel_for(checker) is not None
     for x, y in ((5.0, 5.0), (3.0, 4.0), (6.5, 2.0)):
         got = float(checker.clearance(np.array([[x, y, 0.0]]))[0])
         exact = min(x - 1.0, 10.0 - x - 1.0, y - 0.5, 10.0 - y - 0.5)
@@ -188,7 +188,7 @@ def test_a_rotated_map_frame_uses_numpy() -> None:
     grid = OccupancyMap.from_array(np.zeros((20, 20), dtype=bool), 0.1, (1.0, 2.0, 0.3))
     square = [(-0.2, -0.2), (0.2, -0.2), (0.2, 0.2), (-0.2, 0.2)]
     checker = FootprintChecker.build(grid.distance_field(0.1), square, 0.2)
-    assert collision.kernel_for(checker) is None
+    assert search_kernel.kernel_for(checker) is None
 
 
 # --------------------------------------------------------------------------- fallbacks
@@ -198,12 +198,12 @@ import hashlib, logging, sys
 logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelname)s %(message)s")
 from bridge.model.maps import load_parking_lot
 from bridge.model.vehicle import load_vehicle
-from planner import clearance_kernel
+from planner import search_kernel
 from planner.search import SearchParams, search
 lot = load_parking_lot()
 r = search(lot.map, load_vehicle("baggage_carrier"), lot.starts[1], lot.ends[7], SearchParams(), method="c-aws")
 h = hashlib.sha256(r.trajectory.pose.tobytes() + r.trajectory.t.tobytes()).hexdigest()
-print("kernel", bool(clearance_kernel._LIB and clearance_kernel._LIB[0]), "digest", h)
+print("kernel", bool(search_kernel._LIB and search_kernel._LIB[0]), "digest", h)
 """
 
 

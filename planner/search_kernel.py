@@ -1,9 +1,9 @@
-"""The compiled footprint tests (planner/clearance_kernel.c), bound with ``ctypes``.
+"""The compiled footprint tests (planner/search_kernel.c), bound with ``ctypes``.
 
 Why: about half of a search's time went to :class:`planner.collision.FootprintChecker`'s tests, as
 chains of small NumPy operations whose per-call overhead, not their arithmetic, was the cost. The C
 loops do the same operations in the same order, so every result is bit-identical to the NumPy code
-(tests/test_clearance_kernel.py checks it on the car park and on random fields): plans, committed
+(tests/test_search_kernel.py checks it on the car park and on random fields): plans, committed
 results and their bit-for-bit reruns do not change, only the time.
 
 The library is compiled once per machine (:func:`bridge.shell.c_library.shared_library`, cached
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import math
 import os
 import threading
 import weakref
@@ -26,9 +27,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("clearance_kernel.c")
+SOURCE = Path(__file__).with_name("search_kernel.c")
 #: No fused multiply-adds and no fast-math: the same IEEE operations as NumPy, hence the same bits.
-FLAGS = ("-O2", "-ffp-contract=off", "-fno-math-errno", "-std=c99")
+FLAGS = ("-O2", "-ffp-contract=off", "-fno-math-errno", "-fno-strict-aliasing", "-std=c99")
 
 _D, _I, _P = ctypes.c_double, ctypes.c_int64, ctypes.c_void_p
 
@@ -42,6 +43,14 @@ class _Footprint(ctypes.Structure):
 
 class _Offsets(ctypes.Structure):
     _fields_ = [("cen_x", _P), ("cen_y", _P), ("crs_x", _P), ("crs_y", _P), ("out_x", _P), ("out_y", _P)]
+
+
+class _Expander(ctypes.Structure):
+    _fields_ = [("nx", _I), ("ny", _I), ("n_headings", _I), ("lox", _D), ("loy", _D), ("linv", _D), ("hb_scale", _D),
+                ("n_prim", _I), ("ex", _P), ("ey", _P), ("eth", _P), ("travel", _P),
+                ("best_g", _P), ("closed", _P), ("h2d", _P), ("goal_yaw", _D), ("inv_yaw_rate", _D), ("k_h", _D),
+                ("cap", _D), ("minimum", _D), ("zone2", _D), ("sx", _D), ("sy", _D), ("gx", _D), ("gy", _D),
+                ("half_ppm", _D), ("inv_desired", _D), ("use_penalty", _I), ("fp", _P), ("offsets", _P)]
 
 
 def enabled() -> bool:
@@ -71,7 +80,7 @@ def _load() -> ctypes.CDLL | None:
     except OSError as exc:
         log.warning("footprint kernel source %s unreadable (%s): the NumPy tests run", SOURCE, exc)
         return None
-    path = shared_library("clearance_kernel", source, FLAGS, subdir="native",
+    path = shared_library("search_kernel", source, FLAGS, subdir="native",
                           what="the search's footprint tests (else NumPy runs them)")
     if path is None:
         return None
@@ -88,6 +97,8 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_points_clear.restype = _I
     lib.caws_clearance_offsets.argtypes = [_P, _P, _D, _D, _D, _D, _P, _I, _D, _P]
     lib.caws_clearance_offsets.restype = None
+    lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P]
+    lib.caws_expand.restype = _I
     return lib
 
 
@@ -149,9 +160,9 @@ class FootprintKernel:
                                     ok.ctypes.data)
         return ok.view(bool)
 
-    def clearance_offsets(self, pose: np.ndarray, c: float, s: float, offsets: Any, rows: np.ndarray,
-                          cap: float) -> np.ndarray:
-        """The capped clearance of the poses ``pose ∘ rel[rows]`` (``clearance_offsets``)."""
+    def offsets_struct(self, offsets: Any) -> int:
+        """The address of the C view of ``offsets`` (a :class:`planner.collision.BodyOffsets` of this
+        checker), made once and kept as long as ``offsets`` lives."""
         entry = self._offsets.get(offsets)
         if entry is None:
             keep = [_f64(a) for a in (offsets.centre_x, offsets.centre_y, offsets.coarse_x, offsets.coarse_y,
@@ -160,11 +171,63 @@ class FootprintKernel:
                 raise ValueError("BodyOffsets of another checker")  # pragma: no cover - a programming error
             entry = (_Offsets(*(a.ctypes.data for a in keep)), keep)
             self._offsets[offsets] = entry
+        return ctypes.addressof(entry[0])
+
+    def clearance_offsets(self, pose: np.ndarray, c: float, s: float, offsets: Any, rows: np.ndarray,
+                          cap: float) -> np.ndarray:
+        """The capped clearance of the poses ``pose ∘ rel[rows]`` (``clearance_offsets``)."""
         r = np.ascontiguousarray(rows, dtype=np.int64)
         out = np.empty(r.size)
-        self._lib.caws_clearance_offsets(self._fp, ctypes.addressof(entry[0]), float(pose[0]), float(pose[1]), c, s,
-                                         r.ctypes.data, r.size, cap, out.ctypes.data)
+        self._lib.caws_clearance_offsets(self._fp, self.offsets_struct(offsets), float(pose[0]), float(pose[1]), c,
+                                         s, r.ctypes.data, r.size, cap, out.ctypes.data)
         return out
+
+
+class Expander:
+    """The compiled expansion of one search call (planner.search._Run.expand): the lattice, the
+    primitive table, this search's ``best_g`` / ``closed`` arrays (updated in place, shared with the
+    search), its heuristic table and clearance policy pinned in a C struct; the outputs live in
+    buffers reused by every call (valid until the next one)."""
+
+    def __init__(self, kernel: FootprintKernel, *, lattice: Any, ends: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 travel: np.ndarray, offsets: Any, best_g: np.ndarray, closed: np.ndarray, h2d: np.ndarray,
+                 goal_yaw: float, inv_yaw_rate: float, k_h: float, policy: Any) -> None:
+        """``lattice``: a :class:`planner.lattice.Lattice` with an unrotated origin; ``policy``: the
+        search's :class:`planner.clearance.ClearancePolicy`; ``best_g`` (float64) and ``closed`` (bool)
+        contiguous, written by this object and read by the search."""
+        if lattice.origin[2] != 0.0 or best_g.dtype != np.float64 or closed.dtype != np.bool_:
+            raise ValueError("Expander: an unrotated lattice and float64 / bool search arrays")
+        if not (best_g.flags.c_contiguous and closed.flags.c_contiguous):
+            raise ValueError("Expander: best_g and closed must be contiguous (they are updated in place)")
+        p = len(ends[0])
+        self._keep = [_f64(a) for a in (*ends, travel, h2d)]
+        ex, ey, eth, tr, h = self._keep
+        self._arrays = (best_g, closed)
+        self._struct = _Expander(
+            lattice.nx, lattice.ny, lattice.n_headings, float(lattice.origin[0]), float(lattice.origin[1]),
+            1.0 / lattice.resolution, lattice.n_headings / (2.0 * math.pi), p, ex.ctypes.data, ey.ctypes.data,
+            eth.ctypes.data, tr.ctypes.data, best_g.ctypes.data, closed.ctypes.data, h.ctypes.data, goal_yaw,
+            inv_yaw_rate, k_h, policy.cap, policy.minimum, policy.zone ** 2, policy.start_xy[0], policy.start_xy[1],
+            policy.goal_xy[0], policy.goal_xy[1], 0.5 * policy.penalty_per_m, 1.0 / policy.desired,
+            1 if policy.use_penalty else 0, kernel._fp, kernel.offsets_struct(offsets))
+        self._kernel = kernel  # (keeps the footprint struct alive)
+        self._addr = ctypes.addressof(self._struct)
+        self.prim = np.empty(p, dtype=np.int64)
+        self.key = np.empty(p, dtype=np.int64)
+        self.g, self.f, self.clear = np.empty(p), np.empty(p), np.empty(p)
+        self.x, self.y, self.th = np.empty(p), np.empty(p), np.empty(p)
+        self._work = np.empty(6 * p, dtype=np.int64)
+        self._out = tuple(a.ctypes.data for a in (self.prim, self.key, self.g, self.f, self.clear, self.x, self.y,
+                                                  self.th, self._work))
+        self._fn = kernel._lib.caws_expand
+
+    def expand(self, pose: np.ndarray, g: float, clear: float, cost: np.ndarray) -> int:
+        """The successors of a node at ``pose`` with cost ``g`` and clearance estimate ``clear``, the
+        edge costs ``cost`` (P,) from its wheel state: their number m; ``prim[:m]``, ``key[:m]``,
+        ``g[:m]``, ``f[:m]``, ``clear[:m]``, ``x[:m]``, ``y[:m]``, ``th[:m]`` hold them in ascending f."""
+        th = float(pose[2])
+        return int(self._fn(self._addr, float(pose[0]), float(pose[1]), th, math.cos(th), math.sin(th), g, clear,
+                            _f64(cost).ctypes.data, *self._out))
 
 
 _KERNELS: weakref.WeakKeyDictionary[Any, FootprintKernel | None] = weakref.WeakKeyDictionary()

@@ -1,0 +1,438 @@
+/* The footprint tests of the search (planner.collision.FootprintChecker), in C.
+ *
+ * Why: the search spends about half its time in these tests, as chains of small NumPy operations
+ * over a few hundred points each; their per-call overhead, not the arithmetic, is the cost. These
+ * loops do the same arithmetic, operation for operation and in the same order, so their results are
+ * bit-identical to the NumPy code (compiled with -ffp-contract=off and without -ffast-math: no fused
+ * multiply-adds, no reassociation, IEEE double, round-to-nearest). planner/search_kernel.py binds
+ * them; planner/collision.py keeps the NumPy code as the fallback of a machine without a compiler and
+ * as the reference that tests/test_search_kernel.py compares these with, bit for bit.
+ *
+ * The field (bridge.model.maps.DistanceField) is its value lattice padded with a ring of zeros and
+ * flattened: an index clipped into the ring reads 0 (occupied), as the NumPy look-up does. Sines and
+ * cosines come from the caller (NumPy's or Python's), so no libm difference can enter.
+ */
+#include <math.h>
+#include <stdint.h>
+
+/* A checker: its field and its body-frame points (each (n, 2), row-major). */
+typedef struct {
+    const double *flat; /* padded field values, n_a x n_b, row-major */
+    int64_t n_a, n_b;
+    double ox, oy;      /* map origin (its yaw is 0: the binding checks) */
+    double inv;         /* 1 / spacing */
+    double spacing;     /* m */
+    double cen_x, cen_y, r_circ, r_in;
+    const double *crs;  /* coarse tile centres (n_c, 2) */
+    const double *crs_r;
+    int64_t n_c;
+    const double *pts;  /* fine tile centres (n_p, 2) */
+    const double *pts_r;
+    int64_t n_p;
+    const double *outl; /* outline points (n_o, 2) */
+    int64_t n_o;
+} caws_footprint;
+
+/* The checker's points placed in the frames of P relative poses (planner.collision.BodyOffsets). */
+typedef struct {
+    const double *cen_x, *cen_y; /* (P,) */
+    const double *crs_x, *crs_y; /* (P, n_c) */
+    const double *out_x, *out_y; /* (P, n_o) */
+} caws_offsets;
+
+static inline double dmin(double a, double b) { return b < a ? b : a; }
+static inline double dmax(double a, double b) { return b > a ? b : a; }
+
+/* np.rint: round half to even. Adding and subtracting 1.5 * 2^52 rounds in the current (nearest-even)
+ * mode exactly as rint does, for |u| < 2^51; larger magnitudes are integers already. Inline, where
+ * libm's nearbyint may be a call. */
+static inline double rint_even(double u) {
+    const double big = 6755399441055744.0; /* 1.5 * 2^52 */
+    if (!(fabs(u) < 2251799813685248.0))   /* 2^51 (and NaN) */
+        return u;
+    double t = u + big; /* (no -ffast-math: the compiler keeps both roundings) */
+    return t - big;
+}
+
+/* DistanceField.lookup at one point: the value at the nearest lattice point and the distance to it. */
+static inline void lookup(const caws_footprint *f, double x, double y, double *val, double *off) {
+    double u = (x - f->ox) * f->inv;
+    double v = (y - f->oy) * f->inv;
+    double b = rint_even(u);
+    double a = rint_even(v);
+    double du = u - b;
+    double dv = v - a;
+    double amax = (double)f->n_a - 2.0, bmax = (double)f->n_b - 2.0;
+    /* np.minimum(np.maximum(a, -1), n - 2); a NaN coordinate reads as outside (occupied). */
+    a = a > -1.0 ? a : -1.0;
+    a = a < amax ? a : amax;
+    b = b > -1.0 ? b : -1.0;
+    b = b < bmax ? b : bmax;
+    int64_t ai = (int64_t)a, bi = (int64_t)b;
+    *val = f->flat[(ai + 1) * f->n_b + bi + 1];
+    *off = sqrt(du * du + dv * dv) * f->spacing;
+}
+
+static inline double clearance_at(const caws_footprint *f, double x, double y) {
+    double val, off;
+    lookup(f, x, y, &val, &off);
+    return val - off;
+}
+
+/* The smallest clearance − radius (radius NULL: 0) over body points q (n, 2) placed at (px, py, c, s). */
+static inline double points_min(const caws_footprint *f, double px, double py, double c, double s,
+                                const double *q, const double *radius, int64_t n) {
+    double lo = INFINITY;
+    for (int64_t j = 0; j < n; ++j) {
+        double qx = q[2 * j], qy = q[2 * j + 1];
+        double d = clearance_at(f, px + c * qx - s * qy, py + s * qx + c * qy);
+        if (radius)
+            d = d - radius[j];
+        lo = dmin(lo, d);
+    }
+    return lo;
+}
+
+/* FootprintChecker._centre: the field look-up at each pose's footprint centre. */
+void caws_centre(const caws_footprint *f, const double *poses, const double *c, const double *s, int64_t m,
+                 double *val, double *off) {
+    for (int64_t i = 0; i < m; ++i) {
+        const double *p = poses + 3 * i;
+        lookup(f, p[0] + c[i] * f->cen_x - s[i] * f->cen_y, p[1] + s[i] * f->cen_x + c[i] * f->cen_y,
+               val + i, off + i);
+    }
+}
+
+/* FootprintChecker._clearance: capped clearance estimates of the poses (M, 3) from their centre
+ * look-ups (val, off); the indices whose outline tier ran go to `todo`, their count is returned. */
+int64_t caws_clearance(const caws_footprint *f, const double *poses, const double *c, const double *s,
+                       const double *val, const double *off, int64_t m, double cap, double *out, int64_t *todo) {
+    int64_t n_todo = 0;
+    for (int64_t i = 0; i < m; ++i) {
+        double lb = val[i] - off[i] - f->r_circ;
+        double o = dmin(lb, cap);
+        out[i] = o;
+        if (!(lb < cap))
+            continue;
+        const double *p = poses + 3 * i;
+        double lb2 = points_min(f, p[0], p[1], c[i], s[i], f->crs, f->crs_r, f->n_c);
+        lb = dmax(o, lb2);
+        o = dmin(lb, cap);
+        out[i] = o;
+        if (!(lb < cap))
+            continue;
+        double est = points_min(f, p[0], p[1], c[i], s[i], f->outl, 0, f->n_o);
+        out[i] = dmin(dmax(o, est), cap);
+        todo[n_todo++] = i;
+    }
+    return n_todo;
+}
+
+/* FootprintChecker._points_clear over the poses idx[k] (all of them when idx is NULL): ok[k] = every
+ * point of tier `tier` (0 coarse, 1 fine) clears its radius + margin[k]. Returns how many are clear. */
+int64_t caws_points_clear(const caws_footprint *f, const double *poses, const double *c, const double *s,
+                          const int64_t *idx, int64_t k, int tier, const double *margin, uint8_t *ok) {
+    const double *q = tier ? f->pts : f->crs;
+    const double *radius = tier ? f->pts_r : f->crs_r;
+    int64_t n = tier ? f->n_p : f->n_c, n_ok = 0;
+    for (int64_t t = 0; t < k; ++t) {
+        int64_t i = idx ? idx[t] : t;
+        const double *p = poses + 3 * i;
+        double m = margin[t];
+        uint8_t clear = 1;
+        for (int64_t j = 0; j < n; ++j) {
+            double qx = q[2 * j], qy = q[2 * j + 1];
+            double d = clearance_at(f, p[0] + c[i] * qx - s[i] * qy, p[1] + s[i] * qx + c[i] * qy);
+            if (!(d >= radius[j] + m)) {
+                clear = 0;
+                break;
+            }
+        }
+        ok[t] = clear;
+        n_ok += clear;
+    }
+    return n_ok;
+}
+
+/* FootprintChecker.clearance_offsets: the capped clearance of the poses pose ∘ rel[rows[i]], the
+ * checker's points already placed in each relative pose's frame, the parent pose given by its
+ * position and the cosine and sine of its heading. */
+void caws_clearance_offsets(const caws_footprint *f, const caws_offsets *q, double px, double py, double c,
+                            double s, const int64_t *rows, int64_t m, double cap, double *out) {
+    for (int64_t i = 0; i < m; ++i) {
+        int64_t r = rows[i];
+        double bx = q->cen_x[r], by = q->cen_y[r];
+        double val, off;
+        lookup(f, px + c * bx - s * by, py + s * bx + c * by, &val, &off);
+        double lb = val - off - f->r_circ;
+        double o = dmin(lb, cap);
+        out[i] = o;
+        if (!(lb < cap))
+            continue;
+        const double *qx = q->crs_x + r * f->n_c, *qy = q->crs_y + r * f->n_c;
+        double lb2 = INFINITY;
+        for (int64_t j = 0; j < f->n_c; ++j) {
+            double d = clearance_at(f, px + c * qx[j] - s * qy[j], py + s * qx[j] + c * qy[j]) - f->crs_r[j];
+            lb2 = dmin(lb2, d);
+        }
+        lb = dmax(o, lb2);
+        o = dmin(lb, cap);
+        out[i] = o;
+        if (!(lb < cap))
+            continue;
+        qx = q->out_x + r * f->n_o;
+        qy = q->out_y + r * f->n_o;
+        double est = INFINITY;
+        for (int64_t j = 0; j < f->n_o; ++j)
+            est = dmin(est, clearance_at(f, px + c * qx[j] - s * qy[j], py + s * qx[j] + c * qy[j]));
+        out[i] = dmin(dmax(o, est), cap);
+    }
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * One expansion of the search (planner.search._Run.expand), steps 1 and 3-5: where every primitive
+ * ends and in which lattice cell (planner.lattice.Lattice.keys), which improve an open cell, their
+ * clearance terms (planner.clearance.ClearancePolicy.successors), f = g + k_h max(h, yaw term), one
+ * successor per cell (planner.open_list.one_per_cell) and the batch sorted by f (stable). Step 2, the
+ * edge timing, stays in Python (memoised per wheel state); its costs come in as `cost`.
+ */
+
+typedef struct {
+    /* the lattice (planner.lattice.Lattice; an unrotated map frame) */
+    int64_t nx, ny, n_headings;
+    double lox, loy, linv; /* origin, 1 / resolution */
+    double hb_scale;       /* n_headings / (2 pi) */
+    /* the primitive table: relative end poses, footprint travel */
+    int64_t n_prim;
+    const double *ex, *ey, *eth, *travel;
+    /* this search: per-key best g and closed flags (updated in place), per-cell heuristic (s) */
+    double *best_g;
+    const uint8_t *closed;
+    const double *h2d;
+    double goal_yaw, inv_yaw_rate, k_h;
+    /* the clearance policy (planner.clearance.ClearancePolicy) */
+    double cap, minimum, zone2, sx, sy, gx, gy, half_ppm, inv_desired;
+    int64_t use_penalty;
+    const caws_footprint *fp;
+    const caws_offsets *offsets;
+} caws_expander;
+
+/* Python's and NumPy's floored float modulo (the sign of the divisor). */
+static inline double pymod(double a, double b) {
+    double m = fmod(a, b);
+    if (m != 0.0) {
+        if ((b < 0.0) != (m < 0.0))
+            m += b;
+    } else {
+        m = copysign(0.0, b);
+    }
+    return m;
+}
+
+static inline double shortfall(double clr, double inv_desired) {
+    double s = dmin(dmax(1.0 - clr * inv_desired, 0.0), 1.0);
+    return s * s;
+}
+
+/* Stable merge sort of idx[0..n) by less(a, b); tmp has room for n. */
+typedef int (*less_fn)(const void *ctx, int64_t a, int64_t b);
+
+static void merge_sort(int64_t *idx, int64_t *tmp, int64_t n, less_fn less, const void *ctx) {
+    if (n < 2)
+        return;
+    if (n <= 16) { /* insertion sort: stable */
+        for (int64_t i = 1; i < n; ++i) {
+            int64_t v = idx[i], j = i;
+            while (j > 0 && less(ctx, v, idx[j - 1])) {
+                idx[j] = idx[j - 1];
+                --j;
+            }
+            idx[j] = v;
+        }
+        return;
+    }
+    int64_t h = n / 2;
+    merge_sort(idx, tmp, h, less, ctx);
+    merge_sort(idx + h, tmp, n - h, less, ctx);
+    int64_t i = 0, j = h, k = 0;
+    while (i < h && j < n)
+        tmp[k++] = less(ctx, idx[j], idx[i]) ? idx[j++] : idx[i++]; /* ties: the left one first */
+    while (i < h)
+        tmp[k++] = idx[i++];
+    while (j < n)
+        tmp[k++] = idx[j++];
+    for (k = 0; k < n; ++k)
+        idx[k] = tmp[k];
+}
+
+typedef struct {
+    const int64_t *key;
+    const uint8_t *blocked; /* NULL: no clearance estimates */
+    const double *g, *f;
+} batch_view;
+
+/* np.lexsort((g, blocked, key)): by key, then not-blocked first, then g. */
+static int less_cell(const void *ctx, int64_t a, int64_t b) {
+    const batch_view *v = ctx;
+    if (v->key[a] != v->key[b])
+        return v->key[a] < v->key[b];
+    if (v->blocked && v->blocked[a] != v->blocked[b])
+        return v->blocked[a] < v->blocked[b];
+    return v->g[a] < v->g[b];
+}
+
+static int less_f(const void *ctx, int64_t a, int64_t b) {
+    const batch_view *v = ctx;
+    return v->f[a] < v->f[b];
+}
+
+/* The successors of the node at (px, py, pth) (c, s: math.cos / math.sin of pth) with cost g_i and
+ * clearance estimate clear_i, given the edge costs `cost` (n_prim,). Writes the kept successors, in
+ * the order to store them (ascending f, stable), to out_prim, out_key, out_g, out_f, out_clr,
+ * out_x, out_y, out_th (each n_prim long), sets best_g of their keys, returns how many there are.
+ * `work` is scratch of 6 * n_prim int64. */
+int64_t caws_expand(const caws_expander *e, double px, double py, double pth, double c, double s, double g_i,
+                    double clear_i, const double *cost, int64_t *out_prim, int64_t *out_key, double *out_g,
+                    double *out_f, double *out_clr, double *out_x, double *out_y, double *out_th,
+                    int64_t *work) {
+    int64_t P = e->n_prim;
+    int64_t *sel = work, *cellv = work + P, *keyv = work + 2 * P, *order = work + 3 * P, *tmp = work + 4 * P;
+    uint8_t *blocked = (uint8_t *)(work + 5 * P);
+    double *gv = out_g, *fv = out_f, *cv = out_clr; /* per-candidate values, compacted as we go */
+    int64_t m = 0;
+    /* 1-2. Where every primitive ends, its cell, and whether it improves an open cell. */
+    for (int64_t r = 0; r < P; ++r) {
+        double x = px + c * e->ex[r] - s * e->ey[r];
+        double y = py + s * e->ex[r] + c * e->ey[r];
+        double th = pth + e->eth[r];
+        double fx = (x - e->lox) * e->linv, fy = (y - e->loy) * e->linv;
+        if (!(fx >= 0.0 && fx < (double)e->nx && fy >= 0.0 && fy < (double)e->ny))
+            continue;
+        int64_t cell = (int64_t)fy * e->nx + (int64_t)fx;
+        int64_t hb = (int64_t)floor(th * e->hb_scale) % e->n_headings;
+        if (hb < 0)
+            hb += e->n_headings;
+        int64_t key = cell * e->n_headings + hb;
+        double g = g_i + cost[r];
+        if (!(g < e->best_g[key]) || e->closed[key])
+            continue;
+        sel[m] = r;
+        cellv[m] = cell;
+        keyv[m] = key;
+        gv[m] = g;
+        out_x[m] = x;
+        out_y[m] = y;
+        out_th[m] = th;
+        ++m;
+    }
+    if (m == 0)
+        return 0;
+    /* 3. Clearance: the floor and the penalty. */
+    int aware = e->cap > 0.0;
+    if (aware) {
+        caws_clearance_offsets(e->fp, e->offsets, px, py, c, s, sel, m, e->cap, cv);
+        double sf_parent = e->use_penalty ? shortfall(clear_i, e->inv_desired) : 0.0;
+        int64_t k = 0;
+        for (int64_t t = 0; t < m; ++t) {
+            double clr = cv[t], g = gv[t];
+            int keep = 1;
+            if (e->minimum > 0.0 && !(clr >= e->minimum)) {
+                double dx = out_x[t] - e->sx, dy = out_y[t] - e->sy;
+                double hx = out_x[t] - e->gx, hy = out_y[t] - e->gy;
+                keep = (dx * dx + dy * dy <= e->zone2) || (hx * hx + hy * hy <= e->zone2);
+            }
+            if (e->use_penalty) {
+                g = g + (e->half_ppm * e->travel[sel[t]]) * (sf_parent + shortfall(clr, e->inv_desired));
+                keep = keep && (g < e->best_g[keyv[t]]);
+            }
+            if (!keep)
+                continue;
+            sel[k] = sel[t];
+            cellv[k] = cellv[t];
+            keyv[k] = keyv[t];
+            gv[k] = g;
+            cv[k] = clr;
+            out_x[k] = out_x[t];
+            out_y[k] = out_y[t];
+            out_th[k] = out_th[t];
+            ++k;
+        }
+        m = k;
+        if (m == 0)
+            return 0;
+    } else {
+        for (int64_t t = 0; t < m; ++t)
+            cv[t] = 0.0;
+    }
+    /* 4. f = g + k_h max(h, yaw term); unreachable cells (h = inf) dropped. */
+    const double pi = 3.141592653589793, two_pi = 6.283185307179586;
+    int64_t k = 0;
+    for (int64_t t = 0; t < m; ++t) {
+        double dyaw = fabs(pymod((e->goal_yaw - out_th[t]) + pi, two_pi) - pi) * e->inv_yaw_rate;
+        double f = gv[t] + e->k_h * dmax(e->h2d[cellv[t]], dyaw);
+        if (!isfinite(f))
+            continue;
+        sel[k] = sel[t];
+        keyv[k] = keyv[t];
+        gv[k] = gv[t];
+        fv[k] = f;
+        cv[k] = cv[t];
+        out_x[k] = out_x[t];
+        out_y[k] = out_y[t];
+        out_th[k] = out_th[t];
+        blocked[k] = cv[t] <= 0.0;
+        ++k;
+    }
+    m = k;
+    if (m == 0)
+        return 0;
+    /* 5. One successor per cell (the cheapest, not-likely-blocked first), in key order when any
+     * cell was claimed twice; then the batch sorted by f (stable). */
+    for (int64_t t = 0; t < m; ++t)
+        order[t] = t;
+    batch_view view = {keyv, aware ? blocked : 0, gv, fv};
+    int64_t n_keep = m;
+    if (m > 1) {
+        merge_sort(order, tmp, m, less_cell, &view);
+        int dup = 0;
+        for (int64_t t = 1; t < m && !dup; ++t)
+            dup = keyv[order[t]] == keyv[order[t - 1]];
+        if (dup) {
+            n_keep = 0;
+            for (int64_t t = 0; t < m; ++t)
+                if (t == 0 || keyv[order[t]] != keyv[order[t - 1]])
+                    order[n_keep++] = order[t];
+        } else {
+            for (int64_t t = 0; t < m; ++t)
+                order[t] = t;
+        }
+    }
+    for (int64_t t = 0; t < n_keep; ++t)
+        e->best_g[keyv[order[t]]] = gv[order[t]];
+    merge_sort(order, tmp, n_keep, less_f, &view);
+    /* Gather into the outputs (through tmp-space copies: the outputs hold the candidates now). */
+    double *scratch = (double *)tmp; /* n_prim doubles */
+    int64_t *iscratch = cellv;        /* n_prim int64, free now */
+#define GATHER(arr, buf)                   \
+    do {                                   \
+        for (int64_t t = 0; t < n_keep; ++t) \
+            buf[t] = arr[order[t]];        \
+        for (int64_t t = 0; t < n_keep; ++t) \
+            arr[t] = buf[t];               \
+    } while (0)
+    GATHER(gv, scratch);
+    GATHER(fv, scratch);
+    GATHER(cv, scratch);
+    GATHER(out_x, scratch);
+    GATHER(out_y, scratch);
+    GATHER(out_th, scratch);
+    GATHER(keyv, iscratch);
+    for (int64_t t = 0; t < n_keep; ++t) {
+        out_key[t] = keyv[t];
+        iscratch[t] = sel[order[t]];
+    }
+    for (int64_t t = 0; t < n_keep; ++t)
+        out_prim[t] = iscratch[t];
+#undef GATHER
+    return n_keep;
+}
