@@ -16,15 +16,13 @@ the checker it is given.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from bridge.model.se2 import compose, se2_exp
-from planner.collision import FootprintChecker
-
-Floor = Callable[[np.ndarray], np.ndarray]
+from planner.collision import FloorZones, FootprintChecker
 
 
 @dataclass(frozen=True)
@@ -53,21 +51,23 @@ class ClearancePolicy:
         """s per metre of footprint travel at zero clearance."""
         return self.weight / self.max_speed
 
+    @cached_property
+    def zones(self) -> FloorZones:
+        """The floor with its exempt zones (the checker's ``floor`` argument)."""
+        return FloorZones(self.minimum, self.zone, self.start_xy, self.goal_xy)
+
     def exempt(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """True where the floor does not apply (within ``zone`` of the start or the goal position)."""
-        zone2 = self.zone ** 2
-        sx, sy = self.start_xy
-        gx, gy = self.goal_xy
-        return ((x - sx) ** 2 + (y - sy) ** 2 <= zone2) | ((x - gx) ** 2 + (y - gy) ** 2 <= zone2)
+        return self.zones.exempt(x, y)
 
     def floor_at(self, poses: np.ndarray) -> np.ndarray:
         """(S,) m, the smallest clearance allowed at each pose (S, 3): −inf in the exempt zones."""
-        return np.where(self.exempt(poses[:, 0], poses[:, 1]), -np.inf, self.minimum)
+        return self.zones(poses)
 
     @property
-    def floor(self) -> Floor | None:
-        """:meth:`floor_at` for the checker's ``floor`` argument, None without a floor."""
-        return self.floor_at if self.minimum > 0.0 else None
+    def floor(self) -> FloorZones | None:
+        """The checker's ``floor`` argument (:attr:`zones`), None without a floor."""
+        return self.zones if self.minimum > 0.0 else None
 
     def shortfall(self, clr: np.ndarray | float) -> np.ndarray:
         """φ(c) = (1 − c/c_des)₊², elementwise."""

@@ -52,6 +52,33 @@ class BodyOffsets:
     outline_y: np.ndarray  #: (P, B)
 
 
+@dataclass(frozen=True)
+class FloorZones:
+    """A clearance floor: ``minimum`` (m) at every pose, except within ``zone`` (m) of the points ``a``
+    and ``b`` (the search's start and goal positions, whose slots may be tighter). Callable as the
+    ``floor`` of :meth:`FootprintChecker.sweep_clearance`; its fields let the compiled test apply it."""
+
+    minimum: float
+    zone: float
+    a: tuple[float, float]
+    b: tuple[float, float]
+
+    @property
+    def zone2(self) -> float:
+        return self.zone ** 2
+
+    def exempt(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True where the floor does not apply (within ``zone`` of ``a`` or ``b``)."""
+        zone2 = self.zone2
+        ax, ay = self.a
+        bx, by = self.b
+        return ((x - ax) ** 2 + (y - ay) ** 2 <= zone2) | ((x - bx) ** 2 + (y - by) ** 2 <= zone2)
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        """(S,) m, the smallest clearance allowed at each pose (S, 3): −inf in the exempt zones."""
+        return np.where(self.exempt(poses[:, 0], poses[:, 1]), -np.inf, self.minimum)
+
+
 @dataclass(frozen=True, eq=False)
 class FootprintChecker:
     """Collision checks of one footprint polygon against one distance field."""
@@ -372,7 +399,8 @@ class FootprintChecker:
 
         :returns: (S,) capped clearance estimates at the sweep samples (both ends included).
         :param floor: poses (S, 3) → (S,) m, the smallest clearance allowed at each sample (−inf:
-            none); a sample below it rejects the manoeuvre.
+            none); a sample below it rejects the manoeuvre. A :class:`FloorZones` is applied by the
+            compiled test; any other callable by the NumPy one.
         :param verified: the sweep is already known to be free: only estimate the clearance.
 
         The rigorous swept test is that of :meth:`sweep_free`; samples whose pre-check lower bounds
@@ -382,6 +410,13 @@ class FootprintChecker:
         start = np.asarray(start, dtype=float)
         rel, margin = samples if samples is not None else self.sweep_samples(z, sweep_step)
         poses = compose(start[None], rel)
+        kernel = search_kernel.kernel_for(self)
+        if kernel is not None and (floor is None or isinstance(floor, FloorZones)):
+            status, est = kernel.sweep_clearance(poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), cap, verified,
+                                                 floor, margin)
+            if status == 2:  # (the pre-checks proved less than the margin: the refining test decides)
+                return est if self.sweep_free(start, z, sweep_step, samples=(rel, margin)) else None
+            return est if status == 1 else None
         c, s, val, off = self._centre(poses)
         if not verified and ((val + off) < self.r_in).any():
             return None

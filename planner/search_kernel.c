@@ -154,6 +154,51 @@ int64_t caws_points_clear(const caws_footprint *f, const double *poses, const do
     return n_ok;
 }
 
+/* FootprintChecker.sweep_clearance after its sample poses (M, 3) are placed (c, s: NumPy's cos and sin
+ * of their headings): the centre pre-check (unless `verified`), the capped clearance estimates into
+ * `out`, the floor (`has_floor`: `minimum` except within sqrt(zone2) of (ax, ay) or (bx, by), at the
+ * poses' origins), then the proof that the samples clear the fine tiles by `margin`. Returns 0: not
+ * free or below the floor; 1: free, `out` holds the estimates; 2: the Python caller must run the
+ * refining swept test (planner.collision.FootprintChecker.sweep_free) to decide. `scratch`: 3 M. */
+int64_t caws_sweep_clearance(const caws_footprint *f, const double *poses, const double *c, const double *s,
+                             int64_t m, double cap, int64_t verified, int64_t has_floor, double minimum,
+                             double zone2, double ax, double ay, double bx, double by, double margin,
+                             double *out, double *scratch) {
+    double *val = scratch, *off = scratch + m;
+    int64_t *todo = (int64_t *)(scratch + 2 * m);
+    caws_centre(f, poses, c, s, m, val, off);
+    if (!verified)
+        for (int64_t i = 0; i < m; ++i)
+            if (val[i] + off[i] < f->r_in)
+                return 0;
+    int64_t n_todo = caws_clearance(f, poses, c, s, val, off, m, cap, out, todo);
+    if (has_floor)
+        for (int64_t i = 0; i < m; ++i) {
+            double dx = poses[3 * i] - ax, dy = poses[3 * i + 1] - ay;
+            double ex = poses[3 * i] - bx, ey = poses[3 * i + 1] - by;
+            int exempt = (dx * dx + dy * dy <= zone2) || (ex * ex + ey * ey <= zone2);
+            if (!exempt && out[i] < minimum)
+                return 0;
+        }
+    if (verified)
+        return 1;
+    if (cap < margin)
+        return 2;
+    if (n_todo == 0)
+        return 1;
+    for (int64_t t = 0; t < n_todo; ++t) {
+        int64_t i = todo[t];
+        const double *p = poses + 3 * i;
+        for (int64_t j = 0; j < f->n_p; ++j) {
+            double qx = f->pts[2 * j], qy = f->pts[2 * j + 1];
+            double d = clearance_at(f, p[0] + c[i] * qx - s[i] * qy, p[1] + s[i] * qx + c[i] * qy);
+            if (!(d >= f->pts_r[j] + margin))
+                return 2;
+        }
+    }
+    return 1;
+}
+
 /* FootprintChecker.clearance_offsets: the capped clearance of the poses pose ∘ rel[rows[i]], the
  * checker's points already placed in each relative pose's frame, the parent pose given by its
  * position and the cosine and sine of its heading. */

@@ -97,6 +97,8 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_points_clear.restype = _I
     lib.caws_clearance_offsets.argtypes = [_P, _P, _D, _D, _D, _D, _P, _I, _D, _P]
     lib.caws_clearance_offsets.restype = None
+    lib.caws_sweep_clearance.argtypes = [_P, _P, _P, _P, _I, _D, _I, _I, _D, _D, _D, _D, _D, _D, _D, _P, _P]
+    lib.caws_sweep_clearance.restype = _I
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
     return lib
@@ -160,6 +162,22 @@ class FootprintKernel:
                                     ok.ctypes.data)
         return ok.view(bool)
 
+    def sweep_clearance(self, poses: np.ndarray, c: np.ndarray, s: np.ndarray, cap: float, verified: bool,
+                        floor: Any, margin: float) -> tuple[int, np.ndarray]:
+        """(status, capped clearance estimates) of a sweep's sample poses (``sweep_clearance``):
+        status 0 not free or below ``floor`` (a :class:`planner.collision.FloorZones` or None), 1
+        free, 2 undecided without the refining swept test."""
+        m = len(poses)
+        out, scratch = np.empty(m), np.empty(3 * m)
+        if floor is None:
+            fl = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        else:
+            fl = (1, floor.minimum, floor.zone2, floor.a[0], floor.a[1], floor.b[0], floor.b[1])
+        status = self._lib.caws_sweep_clearance(self._fp, _f64(poses).ctypes.data, _f64(c).ctypes.data,
+                                                _f64(s).ctypes.data, m, cap, 1 if verified else 0, *fl, margin,
+                                                out.ctypes.data, scratch.ctypes.data)
+        return int(status), out
+
     def offsets_struct(self, offsets: Any) -> int:
         """The address of the C view of ``offsets`` (a :class:`planner.collision.BodyOffsets` of this
         checker), made once and kept as long as ``offsets`` lives."""
@@ -207,7 +225,7 @@ class Expander:
             lattice.nx, lattice.ny, lattice.n_headings, float(lattice.origin[0]), float(lattice.origin[1]),
             1.0 / lattice.resolution, lattice.n_headings / (2.0 * math.pi), p, ex.ctypes.data, ey.ctypes.data,
             eth.ctypes.data, tr.ctypes.data, best_g.ctypes.data, closed.ctypes.data, h.ctypes.data, goal_yaw,
-            inv_yaw_rate, k_h, policy.cap, policy.minimum, policy.zone ** 2, policy.start_xy[0], policy.start_xy[1],
+            inv_yaw_rate, k_h, policy.cap, policy.minimum, policy.zones.zone2, policy.start_xy[0], policy.start_xy[1],
             policy.goal_xy[0], policy.goal_xy[1], 0.5 * policy.penalty_per_m, 1.0 / policy.desired,
             1 if policy.use_penalty else 0, kernel._fp, kernel.offsets_struct(offsets))
         self._kernel = kernel  # (keeps the footprint struct alive)
