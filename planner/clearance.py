@@ -16,6 +16,7 @@ the checker it is given.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -120,9 +121,14 @@ class ClearancePolicy:
                                        floor=floor, verified=verified) is not None
 
     def path_penalty(self, checker: FootprintChecker, pose: np.ndarray, segments: tuple[np.ndarray, ...],
-                     sweep_step: float) -> float | None:
+                     sweep_step: float, limit: float = math.inf) -> float | None:
         """s, the penalty of a sequence of segments driven from ``pose``, segment by segment over its
-        sweep samples; None: not free, or below the floor."""
+        sweep samples; None: not free, or below the floor.
+
+        :param limit: s, a caller that rejects any penalty above this: once the sum of the segments so far
+            exceeds it (the terms are ≥ 0), that sum is returned without checking the rest, which
+            may also be blocked (the goal connector tries ~5 candidates per attempt, most rejected).
+        """
         total = 0.0
         floor = self.floor
         for z in segments:
@@ -131,5 +137,7 @@ class ClearancePolicy:
                 return None
             if self.use_penalty:
                 total += self.penalty_per_m * float(checker.travel(z)[0]) * float(np.mean(self.shortfall(clr)))
+                if total > limit:
+                    return total
             pose = compose(pose, se2_exp(z))
         return total

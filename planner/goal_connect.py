@@ -115,7 +115,7 @@ class GoalConnector:
             if not ends_at(pose, conn.segments, self.goal):  # pragma: no cover - a geometry bug, not input
                 log.warning("connection %s does not end on the goal; skipped", conn.kind)
                 continue
-            pen = self.policy.path_penalty(self.checker, pose, conn.segments, rules.sweep_step)
+            pen = self.policy.path_penalty(self.checker, pose, conn.segments, rules.sweep_step, bound_pen)
             if pen is None or pen > bound_pen:
                 continue
             timed = time_segments(self.model, vehicle, state, phase, conn.segments, rules.max_arc, rules.yaw_max)

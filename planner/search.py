@@ -372,9 +372,9 @@ class _Run:
         kernel = search_kernel.kernel_for(self.checker)
         if kernel is not None and lattice.origin[2] == 0.0:
             self.expander = search_kernel.Expander(
-                kernel, lattice=lattice, ends=self.ends, travel=ctx.travel, offsets=ctx.offsets, best_g=self.best_g,
-                closed=self.closed, h2d=h2d, goal_yaw=self.goal_yaw, inv_yaw_rate=self.inv_yaw_rate, k_h=self.k_h,
-                policy=policy)
+                kernel, lattice=lattice, ends=self.ends, travel=ctx.travel, sweep_radius=ctx.sweep_radius,
+                offsets=ctx.offsets, nodes=self.nodes, best_g=self.best_g, closed=self.closed, h2d=h2d,
+                goal_yaw=self.goal_yaw, inv_yaw_rate=self.inv_yaw_rate, k_h=self.k_h, policy=policy)
 
     def add_start(self, start: np.ndarray, steer: np.ndarray, f: float) -> None:
         key = self.lattice.key_of(start)
@@ -417,11 +417,13 @@ class _Run:
             return
         n = self.nodes
         eb = self.ctx.stepper.step(self.state_of(i))
-        m = ex.expand(n.pose[i], float(n.g[i]), float(n.clear[i]), eb.cost)
+        n.reserve(ex.n_prim)
+        m = ex.expand(i, eb)
         if m == 0:
             return
-        self._store(i, ex.prim[:m], ex.key[:m], ex.g[:m], ex.clear[:m], eb, ex.x[:m], ex.y[:m], ex.th[:m])
-        self.open.push_batch(ex.f[:m].tolist(), self.nodes.count - m)
+        n.count += m
+        self.generated += m
+        self.open.push_batch(ex.f[:m].tolist(), n.count - m)
 
     def _expand_numpy(self, i: int) -> None:
         """:meth:`expand` in NumPy: the reference of the compiled one, and what runs without it."""

@@ -331,19 +331,43 @@ static int less_f(const void *ctx, int64_t a, int64_t b) {
     return v->f[a] < v->f[b];
 }
 
-/* The successors of the node at (px, py, pth) (c, s: math.cos / math.sin of pth) with cost g_i and
- * clearance estimate clear_i, given the edge costs `cost` (n_prim,). Writes the kept successors, in
- * the order to store them (ascending f, stable), to out_prim, out_key, out_g, out_f, out_clr,
- * out_x, out_y, out_th (each n_prim long), sets best_g of their keys, returns how many there are.
- * `work` is scratch of 6 * n_prim int64. */
+/* The search's node store (planner.open_list.Nodes), struct of arrays; capacity checked by the caller. */
+typedef struct {
+    double *pose;      /* (cap, 3) */
+    double *steer;     /* (cap, N) */
+    int8_t *dflag;     /* (cap, N) */
+    double *rate;      /* (cap, N + 1) */
+    double *g, *dt, *wait;
+    int64_t *parent, *prim, *phase, *key;
+    uint8_t *verified, *floored;
+    double *clear;
+    int64_t n_wheels;
+} caws_nodes;
+
+/* The edges of every primitive from one wheel state (planner.expansion.EdgeBatch). */
+typedef struct {
+    const double *cost, *dt, *wait;
+    const uint8_t *stop;
+    const double *steer;   /* (P, N) */
+    const int8_t *dflag;   /* (P, N) */
+    const double *rate;    /* (P, N + 1) */
+} caws_edges;
+
+/* Expand node `parent` at (px, py, pth) (c, s: math.cos / math.sin of pth) with cost g_i, clearance
+ * estimate clear_i and phase phase_i, its edges `ed` timed from its wheel state: the kept successors
+ * are appended to the node store at index a0 (room for n_prim more is the caller's job), ascending in
+ * f (stable), their f values written to out_f; best_g of their keys set. Returns how many. `work`:
+ * scratch of 12 * n_prim eight-byte slots; `sweep_radius` (n_prim,): the parent's centre clearance
+ * above which a successor's sweep is proven free (verified) and, plus the floor, floored. */
 int64_t caws_expand(const caws_expander *e, double px, double py, double pth, double c, double s, double g_i,
-                    double clear_i, const double *cost, int64_t *out_prim, int64_t *out_key, double *out_g,
-                    double *out_f, double *out_clr, double *out_x, double *out_y, double *out_th,
-                    int64_t *work) {
+                    double clear_i, int64_t phase_i, int64_t parent, int64_t a0, const caws_nodes *nd,
+                    const caws_edges *ed, const double *sweep_radius, double *out_f, int64_t *work) {
     int64_t P = e->n_prim;
     int64_t *sel = work, *cellv = work + P, *keyv = work + 2 * P, *order = work + 3 * P, *tmp = work + 4 * P;
     uint8_t *blocked = (uint8_t *)(work + 5 * P);
-    double *gv = out_g, *fv = out_f, *cv = out_clr; /* per-candidate values, compacted as we go */
+    double *gv = (double *)(work + 6 * P), *fv = gv + P, *cv = gv + 2 * P;
+    double *xv = gv + 3 * P, *yv = gv + 4 * P, *thv = gv + 5 * P;
+    const double *cost = ed->cost;
     int64_t m = 0;
     /* 1-2. Where every primitive ends, its cell, and whether it improves an open cell. */
     for (int64_t r = 0; r < P; ++r) {
@@ -365,9 +389,9 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
         cellv[m] = cell;
         keyv[m] = key;
         gv[m] = g;
-        out_x[m] = x;
-        out_y[m] = y;
-        out_th[m] = th;
+        xv[m] = x;
+        yv[m] = y;
+        thv[m] = th;
         ++m;
     }
     if (m == 0)
@@ -382,8 +406,8 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
             double clr = cv[t], g = gv[t];
             int keep = 1;
             if (e->minimum > 0.0 && !(clr >= e->minimum)) {
-                double dx = out_x[t] - e->sx, dy = out_y[t] - e->sy;
-                double hx = out_x[t] - e->gx, hy = out_y[t] - e->gy;
+                double dx = xv[t] - e->sx, dy = yv[t] - e->sy;
+                double hx = xv[t] - e->gx, hy = yv[t] - e->gy;
                 keep = (dx * dx + dy * dy <= e->zone2) || (hx * hx + hy * hy <= e->zone2);
             }
             if (e->use_penalty) {
@@ -397,9 +421,9 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
             keyv[k] = keyv[t];
             gv[k] = g;
             cv[k] = clr;
-            out_x[k] = out_x[t];
-            out_y[k] = out_y[t];
-            out_th[k] = out_th[t];
+            xv[k] = xv[t];
+            yv[k] = yv[t];
+            thv[k] = thv[t];
             ++k;
         }
         m = k;
@@ -413,7 +437,7 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
     const double pi = 3.141592653589793, two_pi = 6.283185307179586;
     int64_t k = 0;
     for (int64_t t = 0; t < m; ++t) {
-        double dyaw = fabs(pymod((e->goal_yaw - out_th[t]) + pi, two_pi) - pi) * e->inv_yaw_rate;
+        double dyaw = fabs(pymod((e->goal_yaw - thv[t]) + pi, two_pi) - pi) * e->inv_yaw_rate;
         double f = gv[t] + e->k_h * dmax(e->h2d[cellv[t]], dyaw);
         if (!isfinite(f))
             continue;
@@ -422,9 +446,9 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
         gv[k] = gv[t];
         fv[k] = f;
         cv[k] = cv[t];
-        out_x[k] = out_x[t];
-        out_y[k] = out_y[t];
-        out_th[k] = out_th[t];
+        xv[k] = xv[t];
+        yv[k] = yv[t];
+        thv[k] = thv[t];
         blocked[k] = cv[t] <= 0.0;
         ++k;
     }
@@ -455,29 +479,32 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
     for (int64_t t = 0; t < n_keep; ++t)
         e->best_g[keyv[order[t]]] = gv[order[t]];
     merge_sort(order, tmp, n_keep, less_f, &view);
-    /* Gather into the outputs (through tmp-space copies: the outputs hold the candidates now). */
-    double *scratch = (double *)tmp; /* n_prim doubles */
-    int64_t *iscratch = cellv;        /* n_prim int64, free now */
-#define GATHER(arr, buf)                   \
-    do {                                   \
-        for (int64_t t = 0; t < n_keep; ++t) \
-            buf[t] = arr[order[t]];        \
-        for (int64_t t = 0; t < n_keep; ++t) \
-            arr[t] = buf[t];               \
-    } while (0)
-    GATHER(gv, scratch);
-    GATHER(fv, scratch);
-    GATHER(cv, scratch);
-    GATHER(out_x, scratch);
-    GATHER(out_y, scratch);
-    GATHER(out_th, scratch);
-    GATHER(keyv, iscratch);
+    /* 6. Append them to the node store (planner.search._Run._store). */
+    const caws_footprint *f = e->fp;
+    double clear_c = clearance_at(f, px + c * f->cen_x - s * f->cen_y, py + s * f->cen_x + c * f->cen_y);
+    int64_t n_w = nd->n_wheels;
     for (int64_t t = 0; t < n_keep; ++t) {
-        out_key[t] = keyv[t];
-        iscratch[t] = sel[order[t]];
+        int64_t j = order[t], r = sel[j], a = a0 + t;
+        nd->pose[3 * a] = xv[j];
+        nd->pose[3 * a + 1] = yv[j];
+        nd->pose[3 * a + 2] = thv[j];
+        for (int64_t w = 0; w < n_w; ++w) {
+            nd->steer[a * n_w + w] = ed->steer[r * n_w + w];
+            nd->dflag[a * n_w + w] = ed->dflag[r * n_w + w];
+        }
+        for (int64_t w = 0; w <= n_w; ++w)
+            nd->rate[a * (n_w + 1) + w] = ed->rate[r * (n_w + 1) + w];
+        nd->g[a] = gv[j];
+        nd->dt[a] = ed->dt[r];
+        nd->wait[a] = ed->wait[r];
+        nd->parent[a] = parent;
+        nd->prim[a] = r;
+        nd->phase[a] = phase_i + (ed->stop[r] ? 1 : 0);
+        nd->key[a] = keyv[j];
+        nd->verified[a] = clear_c >= sweep_radius[r];
+        nd->floored[a] = clear_c >= sweep_radius[r] + e->minimum;
+        nd->clear[a] = cv[j];
+        out_f[t] = fv[j];
     }
-    for (int64_t t = 0; t < n_keep; ++t)
-        out_prim[t] = iscratch[t];
-#undef GATHER
     return n_keep;
 }

@@ -53,6 +53,26 @@ class _Expander(ctypes.Structure):
                 ("half_ppm", _D), ("inv_desired", _D), ("use_penalty", _I), ("fp", _P), ("offsets", _P)]
 
 
+class _Nodes(ctypes.Structure):
+    _fields_ = [("pose", _P), ("steer", _P), ("dflag", _P), ("rate", _P), ("g", _P), ("dt", _P), ("wait", _P),
+                ("parent", _P), ("prim", _P), ("phase", _P), ("key", _P), ("verified", _P), ("floored", _P),
+                ("clear", _P), ("n_wheels", _I)]
+
+
+class _Edges(ctypes.Structure):
+    _fields_ = [("cost", _P), ("dt", _P), ("wait", _P), ("stop", _P), ("steer", _P), ("dflag", _P), ("rate", _P)]
+
+
+#: (Nodes field, dtype) in the order of the C struct caws_nodes.
+_NODE_FIELDS = (("pose", np.float64), ("steer", np.float64), ("dflag", np.int8), ("rate", np.float64),
+                ("g", np.float64), ("dt", np.float64), ("wait", np.float64), ("parent", np.int64),
+                ("prim", np.int64), ("phase", np.int64), ("key", np.int64), ("verified", np.bool_),
+                ("floored", np.bool_), ("clear", np.float64))
+#: (EdgeBatch field, dtype) in the order of the C struct caws_edges.
+_EDGE_FIELDS = (("cost", np.float64), ("dt", np.float64), ("wait", np.float64), ("stop", np.bool_),
+                ("steer", np.float64), ("dflag", np.int8), ("rate", np.float64))
+
+
 def enabled() -> bool:
     """False when ``CAWS_NATIVE`` is ``0``/``off``/``no``/``false`` (the NumPy code runs)."""
     return os.environ.get("CAWS_NATIVE", "1").strip().lower() not in ("0", "off", "no", "false")
@@ -99,7 +119,7 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_clearance_offsets.restype = None
     lib.caws_sweep_clearance.argtypes = [_P, _P, _P, _P, _I, _D, _I, _I, _D, _D, _D, _D, _D, _D, _D, _P, _P]
     lib.caws_sweep_clearance.restype = _I
-    lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P]
+    lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
     return lib
 
@@ -202,24 +222,27 @@ class FootprintKernel:
 
 
 class Expander:
-    """The compiled expansion of one search call (planner.search._Run.expand): the lattice, the
-    primitive table, this search's ``best_g`` / ``closed`` arrays (updated in place, shared with the
-    search), its heuristic table and clearance policy pinned in a C struct; the outputs live in
-    buffers reused by every call (valid until the next one)."""
+    """The compiled expansion of one search call (planner.search._Run.expand and _store): the lattice,
+    the primitive table, this search's ``best_g`` / ``closed`` arrays (updated in place, shared with
+    the search), its heuristic table and clearance policy pinned in a C struct. Successors go straight
+    into the search's node store; their f values into :attr:`f` (valid until the next call)."""
 
     def __init__(self, kernel: FootprintKernel, *, lattice: Any, ends: tuple[np.ndarray, np.ndarray, np.ndarray],
-                 travel: np.ndarray, offsets: Any, best_g: np.ndarray, closed: np.ndarray, h2d: np.ndarray,
-                 goal_yaw: float, inv_yaw_rate: float, k_h: float, policy: Any) -> None:
-        """``lattice``: a :class:`planner.lattice.Lattice` with an unrotated origin; ``policy``: the
-        search's :class:`planner.clearance.ClearancePolicy`; ``best_g`` (float64) and ``closed`` (bool)
+                 travel: np.ndarray, sweep_radius: np.ndarray, offsets: Any, nodes: Any, best_g: np.ndarray,
+                 closed: np.ndarray, h2d: np.ndarray, goal_yaw: float, inv_yaw_rate: float, k_h: float,
+                 policy: Any) -> None:
+        """``lattice``: a :class:`planner.lattice.Lattice` with an unrotated origin; ``nodes``: the
+        search's :class:`planner.open_list.Nodes`; ``policy``: its
+        :class:`planner.clearance.ClearancePolicy`; ``best_g`` (float64) and ``closed`` (bool)
         contiguous, written by this object and read by the search."""
         if lattice.origin[2] != 0.0 or best_g.dtype != np.float64 or closed.dtype != np.bool_:
             raise ValueError("Expander: an unrotated lattice and float64 / bool search arrays")
         if not (best_g.flags.c_contiguous and closed.flags.c_contiguous):
             raise ValueError("Expander: best_g and closed must be contiguous (they are updated in place)")
         p = len(ends[0])
-        self._keep = [_f64(a) for a in (*ends, travel, h2d)]
-        ex, ey, eth, tr, h = self._keep
+        self.n_prim = p
+        self._keep = [_f64(a) for a in (*ends, travel, h2d, sweep_radius)]
+        ex, ey, eth, tr, h, self._radius = self._keep
         self._arrays = (best_g, closed)
         self._struct = _Expander(
             lattice.nx, lattice.ny, lattice.n_headings, float(lattice.origin[0]), float(lattice.origin[1]),
@@ -230,22 +253,48 @@ class Expander:
             1 if policy.use_penalty else 0, kernel._fp, kernel.offsets_struct(offsets))
         self._kernel = kernel  # (keeps the footprint struct alive)
         self._addr = ctypes.addressof(self._struct)
-        self.prim = np.empty(p, dtype=np.int64)
-        self.key = np.empty(p, dtype=np.int64)
-        self.g, self.f, self.clear = np.empty(p), np.empty(p), np.empty(p)
-        self.x, self.y, self.th = np.empty(p), np.empty(p), np.empty(p)
-        self._work = np.empty(6 * p, dtype=np.int64)
-        self._out = tuple(a.ctypes.data for a in (self.prim, self.key, self.g, self.f, self.clear, self.x, self.y,
-                                                  self.th, self._work))
+        self._nodes = nodes
+        self._node_struct = _Nodes()
+        self._node_cap = -1
+        self.f = np.empty(p)
+        self._work = np.empty(12 * p, dtype=np.int64)
         self._fn = kernel._lib.caws_expand
 
-    def expand(self, pose: np.ndarray, g: float, clear: float, cost: np.ndarray) -> int:
-        """The successors of a node at ``pose`` with cost ``g`` and clearance estimate ``clear``, the
-        edge costs ``cost`` (P,) from its wheel state: their number m; ``prim[:m]``, ``key[:m]``,
-        ``g[:m]``, ``f[:m]``, ``clear[:m]``, ``x[:m]``, ``y[:m]``, ``th[:m]`` hold them in ascending f."""
-        th = float(pose[2])
-        return int(self._fn(self._addr, float(pose[0]), float(pose[1]), th, math.cos(th), math.sin(th), g, clear,
-                            _f64(cost).ctypes.data, *self._out))
+    def _node_addr(self) -> int:
+        """The node store's C view, refreshed when its arrays were reallocated (``Nodes.reserve``)."""
+        n = self._nodes
+        if n.g.shape[0] != self._node_cap:
+            ptrs = []
+            for name, dtype in _NODE_FIELDS:
+                arr = getattr(n, name)
+                if arr.dtype != dtype or not arr.flags.c_contiguous:
+                    raise ValueError(f"Nodes.{name}: contiguous {np.dtype(dtype)} expected")
+                ptrs.append(arr.ctypes.data)
+            self._node_struct = _Nodes(*ptrs, n.n)
+            self._node_cap = n.g.shape[0]
+        return ctypes.addressof(self._node_struct)
+
+    @staticmethod
+    def _edges_addr(eb: Any) -> int:
+        """The C view of an :class:`planner.expansion.EdgeBatch`, made once per batch and kept on it (the
+        stepper's memo shares batches across searches; they are read-only)."""
+        entry = eb.__dict__.get("_c_edges")
+        if entry is None:
+            keep = [np.ascontiguousarray(getattr(eb, name), dtype=dtype) for name, dtype in _EDGE_FIELDS]
+            entry = (_Edges(*(a.ctypes.data for a in keep)), keep)
+            object.__setattr__(eb, "_c_edges", entry)  # (a frozen dataclass: a cache, not a field)
+        return ctypes.addressof(entry[0])
+
+    def expand(self, i: int, eb: Any) -> int:
+        """Append the successors of node ``i`` of the store, its edges ``eb`` timed from its wheel
+        state, to the store (the caller reserved room for :attr:`n_prim` more and advances its count);
+        returns their number m, their f values ascending in ``f[:m]``."""
+        n = self._nodes
+        pose = n.pose[i]
+        px, py, th = float(pose[0]), float(pose[1]), float(pose[2])
+        return int(self._fn(self._addr, px, py, th, math.cos(th), math.sin(th), float(n.g[i]), float(n.clear[i]),
+                            int(n.phase[i]), i, n.count, self._node_addr(), self._edges_addr(eb),
+                            self._radius.ctypes.data, self.f.ctypes.data, self._work.ctypes.data))
 
 
 _KERNELS: weakref.WeakKeyDictionary[Any, FootprintKernel | None] = weakref.WeakKeyDictionary()
