@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from planner import search_kernel
 
 #: The 8 directions as (row step, column step); each undirected edge appears once in each sign.
 DIRECTIONS = ((0, 1), (1, 0), (1, 1), (1, -1), (0, -1), (-1, 0), (-1, -1), (-1, 1))
@@ -67,6 +70,19 @@ class GridWeights:
             w[here] = np.where(both, edge, np.inf)
             out.append(w)
         return cls(rows, cols, tuple(out))
+
+    @cached_property
+    def stacked(self) -> np.ndarray:
+        """(8, rows, cols) the weights in one contiguous array (what the C Dijkstra reads)."""
+        out = np.ascontiguousarray(np.stack(self.weights))
+        out.setflags(write=False)
+        return out
+
+
+def compiled_distances(weights: GridWeights, source: tuple[int, int]) -> np.ndarray | None:
+    """:func:`shortest_distances` by the C Dijkstra of :mod:`planner.search_kernel` (~1 ms on the car
+    park; the same bits: both compute the unique float fixpoint); None when it is unavailable."""
+    return search_kernel.grid_dijkstra(weights.stacked, source)
 
 
 def shortest_distances(weights: GridWeights, source: tuple[int, int], max_passes: int | None = None) -> np.ndarray:

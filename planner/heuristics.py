@@ -49,7 +49,7 @@ from bridge.model.maps import OccupancyMap
 from bridge.model.se2 import wrap_angle
 from bridge.model.vehicle import Vehicle
 from planner.cache import map_memo
-from planner.grid_dijkstra import GridWeights, shortest_distances
+from planner.grid_dijkstra import GridWeights, compiled_distances, shortest_distances
 
 _OCTILE_INV = 1.0 / math.sqrt(4.0 - 2.0 * math.sqrt(2.0))
 
@@ -143,11 +143,15 @@ class _GridGraph:
     def distances_from(self, source: tuple[int, int], weighted: bool) -> np.ndarray:
         """(rows, cols) m, shortest-path lengths from the cell ``source``; inf: unreachable.
 
-        scipy's compiled Dijkstra once ``scipy.sparse.csgraph`` is imported (:func:`load_compiled_dijkstra`:
-        ~3 ms on the car park), else the NumPy solver (12–15 ms, bit-identical), which spares a
-        one-shot process the ~170 ms import of ``scipy.sparse.csgraph``.
+        The C Dijkstra of :mod:`planner.search_kernel` (1–1.6 ms on the car park), else scipy's once
+        ``scipy.sparse.csgraph`` is imported (:func:`load_compiled_dijkstra`: ~3 ms), else the NumPy
+        solver (16–20 ms), which spares a one-shot process the ~170 ms import of
+        ``scipy.sparse.csgraph``. All three give the same bits (tests/test_grid_dijkstra.py).
         """
         r, c = source
+        d = compiled_distances(self.grid_weights(weighted), source)
+        if d is not None:
+            return d
         if compiled_dijkstra_loaded():
             from scipy.sparse.csgraph import dijkstra
 

@@ -508,3 +508,85 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
     }
     return n_keep;
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * Single-source shortest paths on the heuristic's 8-connected grid (planner.grid_dijkstra): Dijkstra
+ * with a binary heap (lazy deletion). `w` holds the 8 direction weight arrays (rows x cols each, in
+ * planner.grid_dijkstra.DIRECTIONS order, inf: no edge): w[k][v] is the weight between v and
+ * v + DIRECTIONS[k]. A cell v is relaxed from a settled neighbour u = v + DIRECTIONS[k] with
+ * fl(d(u) + w[k][v]), the same sum as the NumPy relaxation, so the fixpoint, the minimum over paths
+ * of their left-to-right float sums, is the same bits. `dist` (rows x cols) comes back with inf where
+ * unreachable; `heap` needs room for 8 * rows * cols + 1 (index, distance) entries.
+ */
+typedef struct {
+    double d;
+    int64_t v;
+} heap_item;
+
+static void heap_push(heap_item *h, int64_t *n, double d, int64_t v) {
+    int64_t i = (*n)++;
+    while (i > 0) {
+        int64_t p = (i - 1) / 2;
+        if (!(d < h[p].d))
+            break;
+        h[i] = h[p];
+        i = p;
+    }
+    h[i].d = d;
+    h[i].v = v;
+}
+
+static heap_item heap_pop(heap_item *h, int64_t *n) {
+    heap_item top = h[0], last = h[--(*n)];
+    int64_t i = 0, m = *n;
+    for (;;) {
+        int64_t l = 2 * i + 1, r = l + 1, k = i;
+        double dk = last.d;
+        if (l < m && h[l].d < dk) {
+            k = l;
+            dk = h[l].d;
+        }
+        if (r < m && h[r].d < dk)
+            k = r;
+        if (k == i)
+            break;
+        h[i] = h[k];
+        i = k;
+    }
+    if (m > 0)
+        h[i] = last;
+    return top;
+}
+
+void caws_grid_dijkstra(const double *w, int64_t rows, int64_t cols, int64_t src_r, int64_t src_c, double *dist,
+                        heap_item *heap) {
+    static const int dr[8] = {0, 1, 1, 1, 0, -1, -1, -1};
+    static const int dc[8] = {1, 0, 1, -1, -1, 0, -1, 1};
+    int64_t n_cells = rows * cols, n = 0;
+    for (int64_t i = 0; i < n_cells; ++i)
+        dist[i] = INFINITY;
+    dist[src_r * cols + src_c] = 0.0;
+    heap_push(heap, &n, 0.0, src_r * cols + src_c);
+    while (n > 0) {
+        heap_item it = heap_pop(heap, &n);
+        int64_t u = it.v;
+        if (it.d != dist[u])
+            continue; /* a stale entry */
+        int64_t ur = u / cols, uc = u % cols;
+        for (int k = 0; k < 8; ++k) {
+            /* v with v + DIRECTIONS[k] = u */
+            int64_t vr = ur - dr[k], vc = uc - dc[k];
+            if (vr < 0 || vr >= rows || vc < 0 || vc >= cols)
+                continue;
+            int64_t v = vr * cols + vc;
+            double wk = w[k * n_cells + v];
+            if (!(wk < INFINITY))
+                continue;
+            double nd = it.d + wk;
+            if (nd < dist[v]) {
+                dist[v] = nd;
+                heap_push(heap, &n, nd, v);
+            }
+        }
+    }
+}

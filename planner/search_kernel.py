@@ -119,9 +119,29 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_clearance_offsets.restype = None
     lib.caws_sweep_clearance.argtypes = [_P, _P, _P, _P, _I, _D, _I, _I, _D, _D, _D, _D, _D, _D, _D, _P, _P]
     lib.caws_sweep_clearance.restype = _I
+    lib.caws_grid_dijkstra.argtypes = [_P, _I, _I, _I, _I, _P, _P]
+    lib.caws_grid_dijkstra.restype = None
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
     return lib
+
+
+def grid_dijkstra(stacked: np.ndarray, source: tuple[int, int]) -> np.ndarray | None:
+    """(rows, cols) shortest-path lengths from ``source`` over the 8-connected grid whose direction
+    weights are ``stacked`` (8, rows, cols) (:class:`planner.grid_dijkstra.GridWeights`), by the C
+    Dijkstra: the same bits as the NumPy relaxation. None when the library is unavailable."""
+    lib = library() if enabled() else None
+    if lib is None:
+        return None
+    w = _f64(stacked)
+    _, rows, cols = w.shape
+    r, c = source
+    if not (0 <= r < rows and 0 <= c < cols):
+        raise ValueError(f"source {source} outside the {rows} × {cols} grid")
+    dist = np.empty((rows, cols))
+    heap = np.empty(2 * (8 * rows * cols + 1))  # (distance, index) pairs: 16 bytes each
+    lib.caws_grid_dijkstra(w.ctypes.data, rows, cols, int(r), int(c), dist.ctypes.data, heap.ctypes.data)
+    return dist
 
 
 def _f64(a: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The NumPy grid Dijkstra equals scipy's on the same graph, bit for bit (planner.grid_dijkstra)."""
+"""The NumPy grid Dijkstra and the C one (planner.search_kernel) equal scipy's on the same graph, bit for
+bit (planner.grid_dijkstra)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from planner.grid_dijkstra import DIRECTIONS, GridWeights, shortest_distances
+from planner.grid_dijkstra import DIRECTIONS, GridWeights, compiled_distances, shortest_distances
 
 
 def _csr(trav: np.ndarray, resolution: float, phi: np.ndarray | None) -> object:
@@ -31,9 +32,16 @@ def test_equals_scipy_dijkstra_bit_for_bit(seed: int, weighted: bool) -> None:
     res = float(rng.choice([0.25, 0.5, 1.0]))
     source = (0, 0)
     expected = dijkstra(_csr(trav, res, phi), directed=False, indices=0).reshape(rows, cols)
-    got = shortest_distances(GridWeights.build(trav, res, phi), source)
+    weights = GridWeights.build(trav, res, phi)
+    got = shortest_distances(weights, source)
     assert np.array_equal(np.isinf(got), np.isinf(expected))
     assert np.array_equal(got, expected)  # the same values, not merely close
+    compiled = compiled_distances(weights, source)
+    assert compiled is not None, "the C Dijkstra must be compiled on the test machines"
+    assert np.array_equal(compiled, expected)
+    inner = (int(rows) // 2, int(cols) // 3)
+    if trav[inner]:
+        assert np.array_equal(compiled_distances(weights, inner), shortest_distances(weights, inner))
 
 
 def test_hand_checked_distances_and_walls() -> None:
