@@ -48,6 +48,7 @@ import numpy as np
 from bridge.model.maps import OccupancyMap
 from bridge.model.se2 import wrap_angle
 from bridge.model.vehicle import Vehicle
+from planner import search_kernel
 from planner.cache import map_memo
 from planner.grid_dijkstra import GridWeights, compiled_distances, shortest_distances
 
@@ -170,6 +171,22 @@ def load_compiled_dijkstra() -> None:
     that plan many times (the planner service's workers, the benchmarks), where its import (~170 ms)
     is paid once and each new goal then costs ~6 ms (two runs) instead of ~27 ms."""
     import scipy.sparse.csgraph  # noqa: F401
+
+
+def prepare_obstacle_heuristic(grid: OccupancyMap, vehicle: Vehicle, *, resolution: float, field_spacing: float,
+                               clearance_desired: float = 0.0, clearance_weight: float = 0.0) -> None:
+    """Build (and memoise on ``grid``) the goal-independent part of :class:`ObstacleHeuristic`: its grid
+    graph and the graph's weights in the form the Dijkstra in use reads. A search's clock then
+    covers only the per-goal work (the Dijkstra runs); ``planner.search.prepare`` calls this."""
+    gg = _grid_graph(grid, resolution, centre_inscribed_radius(vehicle), field_spacing, clearance_desired,
+                     clearance_weight)
+    for weighted in (False, True) if gg.weighted else (False,):
+        if search_kernel.library() is not None and search_kernel.enabled():
+            _ = gg.grid_weights(weighted).stacked
+        elif compiled_dijkstra_loaded():
+            gg.csr(weighted)
+        else:
+            gg.grid_weights(weighted)
 
 
 def _grid_graph(grid: OccupancyMap, resolution: float, radius: float, field_spacing: float,

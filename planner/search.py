@@ -112,7 +112,7 @@ from planner.errors import (
 )
 from planner.expansion import Edge, EdgeBatch, EdgeModel, MemoStepper, WheelState, successor_poses
 from planner.goal_connect import GoalConnector, Heuristic, ShotRules
-from planner.heuristics import ObstacleHeuristic, PaperHeuristic, make_heuristic
+from planner.heuristics import ObstacleHeuristic, PaperHeuristic, make_heuristic, prepare_obstacle_heuristic
 from planner.lattice import Lattice
 from planner.open_list import Nodes, OpenList, one_per_cell
 from planner.primitives import PrimitiveTable, build_table, min_turn_radius
@@ -301,8 +301,16 @@ def _context(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams) -> _Con
 
 def prepare(grid: OccupancyMap, vehicle: Vehicle, params: SearchParams | None = None) -> None:
     """Build (and memoise on ``grid``) what every search on this map with this vehicle needs:
-    primitive table, distance field, footprint samples. A service calls it before declaring ready."""
-    _context(grid, vehicle, params or SearchParams())
+    primitive table, distance field, footprint samples, the compiled footprint tests (the library is
+    loaded, compiled first on a machine that has none yet) and the obstacle heuristic's grid graph.
+    A service calls it before declaring ready; ``timing.setup_s`` is this, ``search_s`` the rest."""
+    params = params or SearchParams()
+    ctx = _context(grid, vehicle, params)
+    search_kernel.kernel_for(ctx.checker)
+    if params.heuristic == "obstacle":
+        prepare_obstacle_heuristic(grid, vehicle, resolution=params.heuristic_resolution,
+                                   field_spacing=params.field_spacing, clearance_desired=params.clearance_desired,
+                                   clearance_weight=params.clearance_weight if params.clearance_heuristic else 0.0)
 
 
 # --------------------------------------------------------------------------- validation
