@@ -12,10 +12,16 @@ process, the usual case) and, with ``--first``, ``first`` (every run with an emp
 of its own: the very first process on a machine, which compiles the optimizer's stage functions
 and builds the distance field).
 
+Two bytecode states: ``pyc`` (Python's compiled-module cache in use, as on a user's machine after
+their first run: the processes get a private ``PYTHONPYCACHEPREFIX``, filled by the untimed run, and
+``PYTHONDONTWRITEBYTECODE`` unset) and, with ``--no-pyc`` too, ``no pyc`` (every process compiles the
+project's modules from source: what these sandbox machines do, whose environment sets
+``PYTHONDONTWRITEBYTECODE=1``; the site-packages are compiled at install either way).
+
 Then ``python -X importtime`` of ``import bridge.cli`` and of a whole ``caws plan --method search``
 run: total import time and the top importers by self and by cumulative time.
 
-Usage: ``.venv/bin/python benchmarks/cold_plan_bench.py [--runs 1] [--first] [--methods search,c-aws]``
+Usage: ``.venv/bin/python benchmarks/cold_plan_bench.py [--runs 1] [--first] [--no-pyc] [--methods search,c-aws]``
 """
 
 from __future__ import annotations
@@ -82,36 +88,57 @@ def summary(label: str, rows: list[dict[str, float]]) -> str:
     return "; ".join(parts)
 
 
-def bench(methods: list[str], runs: int, first: bool) -> None:
+def child_env(pycache: str | None) -> dict[str, str]:
+    """The environment of a timed process: with ``pycache`` a bytecode cache directory (Python's
+    default behaviour, here in a private place), else no bytecode writes at all."""
+    env = dict(os.environ)
+    if pycache is None:
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        env.pop("PYTHONPYCACHEPREFIX", None)
+    else:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = pycache
+    return env
+
+
+def bench(methods: list[str], runs: int, first: bool, no_pyc: bool) -> None:
     pairs = {(i, j): (s, g) for i, j, s, g in parking_lot_pairs()}
-    states = ["warm"] + (["first"] if first else [])
-    for state in states:
-        rows: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
-        if state == "warm":  # one untimed run per method fills the user's cache like any earlier process
-            s, g = pairs[PAIRS[0]]
-            for m in methods:
-                run_once(m, s, g, dict(os.environ))
-        for _ in range(runs):
-            for ij in PAIRS:
-                s, g = pairs[ij]
+    states = [("warm", True)] + ([("warm", False)] if no_pyc else []) + ([("first", True)] if first else [])
+    with tempfile.TemporaryDirectory(prefix="caws-pyc-") as pycache_dir:
+        for state, pyc in states:
+            rows: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
+            if state == "warm":  # one untimed run per method fills the caches like any earlier process
+                s, g = pairs[PAIRS[0]]
                 for m in methods:
-                    env = dict(os.environ)
-                    tmp = None
-                    if state == "first":
-                        tmp = tempfile.mkdtemp(prefix="caws-cold-")
-                        env["CAWS_CACHE_DIR"] = tmp
-                    try:
-                        rows[m].append(run_once(m, s, g, env))
-                    finally:
-                        if tmp:
-                            shutil.rmtree(tmp, ignore_errors=True)
-        for m in methods:
-            print(summary(f"cold caws plan --method {m} [{state} disk cache]", rows[m]), flush=True)
+                    run_once(m, s, g, child_env(pycache_dir if pyc else None))
+            for _ in range(runs):
+                for ij in PAIRS:
+                    s, g = pairs[ij]
+                    for m in methods:
+                        tmp = None
+                        if state == "first":  # a fresh machine: empty disk cache and bytecode cache
+                            tmp = tempfile.mkdtemp(prefix="caws-cold-")
+                            env = child_env(os.path.join(tmp, "pyc"))
+                            env["CAWS_CACHE_DIR"] = tmp
+                        else:
+                            env = child_env(pycache_dir if pyc else None)
+                        try:
+                            rows[m].append(run_once(m, s, g, env))
+                        finally:
+                            if tmp:
+                                shutil.rmtree(tmp, ignore_errors=True)
+            label = f"{state} disk cache, {'pyc' if pyc else 'no pyc'}"
+            for m in methods:
+                print(summary(f"cold caws plan --method {m} [{label}]", rows[m]), flush=True)
 
 
-def import_times(args: list[str], top: int = 8) -> str:
-    """``python -X importtime`` of ``args``: total, and the top importers by self and cumulative µs."""
-    done = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True, timeout=600)
+def import_times(args: list[str], pycache: str, top: int = 8) -> str:
+    """``python -X importtime`` of ``args`` with the bytecode cache ``pycache`` (filled by an untimed run
+    first): total, and the top importers by self and cumulative µs."""
+    env = child_env(pycache)
+    subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=600, env=env)
+    done = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True, timeout=600,
+                          env=env)
     rows = []
     for line in done.stderr.splitlines():
         if not line.startswith("import time:") or "self [us]" in line:
@@ -132,15 +159,20 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=1, help="passes over the 6 pairs (default 1)")
     ap.add_argument("--methods", default="search,c-aws", help="comma-separated methods (default search,c-aws)")
     ap.add_argument("--first", action="store_true", help="also run every process with an empty disk cache")
+    ap.add_argument("--no-pyc", action="store_true",
+                    help="also run with no bytecode cache (every process compiles the project's modules)")
     args = ap.parse_args()
     print(calibrate(), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs", flush=True)
-    bench([m.strip() for m in args.methods.split(",") if m.strip()], max(1, args.runs), args.first)
-    print("import bridge.cli: " + import_times(["-c", "import bridge.cli"]))
+    print(f"this environment: PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '(unset)')}",
+          flush=True)
+    bench([m.strip() for m in args.methods.split(",") if m.strip()], max(1, args.runs), args.first, args.no_pyc)
     s, g = parking_lot_pairs()[0][2:]
     plan = ["-c", "import sys; from bridge.cli import main; sys.exit(main())", "plan", "--method", "search",
             "--start", _pose(s), "--goal", _pose(g)]
-    print("caws plan --method search (all imports of the run): " + import_times(plan))
+    with tempfile.TemporaryDirectory(prefix="caws-pyc-") as pycache:
+        print("import bridge.cli (pyc): " + import_times(["-c", "import bridge.cli"], pycache))
+        print("caws plan --method search (all imports of the run, pyc): " + import_times(plan, pycache))
     return 0
 
 

@@ -41,6 +41,7 @@ import numpy as np
 
 from bridge.model.vehicle import Vehicle
 from bridge.shell import c_library, disk_cache
+from planner import nlp_disk_cache
 from planner.cache import MB, BoundedLru, disk_saves, release_memory
 from planner.ocp_stage import (
     NM,
@@ -593,8 +594,6 @@ def get_ocp(vehicle: Vehicle, horizon: int, model: ModelOptions, options: Solver
 def _load_or_build(vehicle: Vehicle, horizon: int, model: ModelOptions, options: SolverOptions) -> Ocp:
     """The NLP from the on-disk solver cache of :mod:`planner.nlp_disk_cache` (a new process skips
     the build), else built and stored there."""
-    from planner import nlp_disk_cache
-
     t0 = time.perf_counter()
     key = nlp_disk_cache.solver_key(vehicle, horizon, model, options)
     hit = nlp_disk_cache.load(key)
