@@ -27,6 +27,7 @@ from bridge.model.maps import OccupancyMap
 from bridge.model.methods import DEFAULT_METHOD, NAMES, Method, get_method
 from bridge.model.trajectory import Timing, Trajectory
 from bridge.model.vehicle import Vehicle
+from planner import search_kernel
 from planner.cache import set_disk_saves
 from planner.errors import is_bad_input
 from planner.heuristics import load_compiled_dijkstra
@@ -150,7 +151,7 @@ def _optimize(record: Method, grid: OccupancyMap, path: Trajectory, variant: Veh
     field = grid.distance_field()
     return run_optimizer(
         path, variant, start_state=start_state,
-        distance_field=lambda pts: field.clearance(pts[:, 0], pts[:, 1]), method=record.name,
+        distance_field=search_kernel.field_clearance(field) or field, method=record.name,
         params=optimizer_params(record.name, work_budget=work_budget), should_cancel=should_cancel,
     )
 

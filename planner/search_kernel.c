@@ -590,3 +590,9 @@ void caws_grid_dijkstra(const double *w, int64_t rows, int64_t cols, int64_t src
         }
     }
 }
+
+/* DistanceField.clearance of n points given as (n, 2) world coordinates: value − offset at each. */
+void caws_field_clearance(const caws_footprint *f, const double *xy, int64_t n, double *out) {
+    for (int64_t i = 0; i < n; ++i)
+        out[i] = clearance_at(f, xy[2 * i], xy[2 * i + 1]);
+}

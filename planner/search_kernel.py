@@ -119,11 +119,44 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_clearance_offsets.restype = None
     lib.caws_sweep_clearance.argtypes = [_P, _P, _P, _P, _I, _D, _I, _I, _D, _D, _D, _D, _D, _D, _D, _P, _P]
     lib.caws_sweep_clearance.restype = _I
+    lib.caws_field_clearance.argtypes = [_P, _P, _I, _P]
+    lib.caws_field_clearance.restype = None
     lib.caws_grid_dijkstra.argtypes = [_P, _I, _I, _I, _I, _P, _P]
     lib.caws_grid_dijkstra.restype = None
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
     return lib
+
+
+class FieldClearance:
+    """:meth:`bridge.model.maps.DistanceField.clearance` of ``(M, 2)`` world points in C (the
+    :class:`bridge.model.maps.ClearanceField` contract), bit-identical; the optimizer's corridor and
+    verifier read hundreds of thousands of points per plan through it."""
+
+    def __init__(self, lib: ctypes.CDLL, field: Any) -> None:
+        flat = _f64(field._flat)
+        n_a, n_b = field._pshape
+        ox, oy, _ = field.grid.origin
+        self._keep = flat
+        self._struct = _Footprint(flat.ctypes.data, n_a, n_b, float(ox), float(oy), 1.0 / field.spacing,
+                                  float(field.spacing), 0.0, 0.0, 0.0, 0.0, None, None, 0, None, None, 0, None, 0)
+        self._fp = ctypes.addressof(self._struct)
+        self._fn = lib.caws_field_clearance
+
+    def __call__(self, xy: np.ndarray, /) -> np.ndarray:
+        pts = _f64(np.asarray(xy, dtype=float).reshape(-1, 2))
+        out = np.empty(len(pts))
+        self._fn(self._fp, pts.ctypes.data, len(pts), out.ctypes.data)
+        return out
+
+
+def field_clearance(field: Any) -> FieldClearance | None:
+    """The compiled clearance of a :class:`bridge.model.maps.DistanceField` (an unrotated map frame),
+    or None: the caller uses the field itself, which computes the same."""
+    if field.grid.origin[2] != 0.0 or not enabled():
+        return None
+    lib = library()
+    return None if lib is None else FieldClearance(lib, field)
 
 
 def grid_dijkstra(stacked: np.ndarray, source: tuple[int, int]) -> np.ndarray | None:

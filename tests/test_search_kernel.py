@@ -114,6 +114,9 @@ def test_the_kernel_is_compiled_and_used_here(carpark_checker: FootprintChecker)
 def check_checker(checker: FootprintChecker, rng: np.random.Generator, n: int = 400) -> None:
     p = random_poses(rng, checker, n)
     margin = rng.uniform(0.0, 0.3, n)
+    compiled_field = search_kernel.field_clearance(checker.field)
+    assert compiled_field is not None
+    assert same_bits(compiled_field(p[:, :2]), checker.field(p[:, :2])), "DistanceField clearance"
     for cap in (0.2, 1.0, math.inf):
         fast, ref = both(lambda cap=cap: checker.clearance(p, cap))
         assert same_bits(fast, ref), f"clearance, cap {cap}"
@@ -224,6 +227,25 @@ def test_without_a_compiler_or_with_caws_native_0_the_numpy_code_plans_the_same(
     off = _plan({"CAWS_CACHE_DIR": str(tmp_path / "c"), "CAWS_NATIVE": "0"})
     assert off.split("digest ")[1].strip() == digest
     assert not list((tmp_path / "c").glob("native/*.so")), "CAWS_NATIVE=0 must not even compile"
+
+
+def test_a_corrupt_or_unwritable_cache_falls_back_to_numpy(tmp_path: Path) -> None:
+    """Fault injection: the cached library replaced by garbage (a crash, a disk error, another
+    machine's file on a shared home), or a cache directory that cannot be written: a warning, the
+    NumPy code, the same plan."""
+    ref = _plan({"CAWS_CACHE_DIR": str(tmp_path / "ok")})
+    digest = ref.split("digest ")[1].strip()
+    libs = list((tmp_path / "ok" / "native").glob("search_kernel_*.so"))
+    assert len(libs) == 1
+    libs[0].write_bytes(b"\x7fELF but not really a library")
+    broken = _plan({"CAWS_CACHE_DIR": str(tmp_path / "ok")})
+    assert "kernel False" in broken and "does not load" in broken, broken
+    assert broken.split("digest ")[1].strip() == digest
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    unwritable = _plan({"CAWS_CACHE_DIR": str(blocker)})
+    assert "kernel False" in unwritable and "CAWS_CACHE_DIR" in unwritable, unwritable
+    assert unwritable.split("digest ")[1].strip() == digest
 
 
 def test_shared_library_compiles_once_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

@@ -68,7 +68,8 @@ def shared_library(name: str, source: bytes, flags: tuple[str, ...], *, subdir: 
             shutil.copyfile(tmp_so, part)
             os.replace(part, out)  # atomic: concurrent processes never load a half-written file
     except (OSError, subprocess.SubprocessError) as exc:
-        log.warning("compiling %s failed (%s): it runs slower", what, exc)
+        log.warning("compiling %s failed (%s): it runs slower; is %s writable? (set CAWS_CACHE_DIR)", what, exc,
+                    out.parent)
         return None
     log.info("compiled %s in %.2f s -> %s", what, time.perf_counter() - t0, out)
     return out
