@@ -1,16 +1,18 @@
-/* The footprint tests of the search (planner.collision.FootprintChecker), in C.
+/* The search's inner loops in C: the footprint tests (planner.collision.FootprintChecker), one
+ * expansion of the search (planner.search._Run.expand), the obstacle heuristic's grid Dijkstra
+ * (planner.grid_dijkstra) and the distance-field look-up (bridge.model.maps.DistanceField).
  *
- * Why: the search spends about half its time in these tests, as chains of small NumPy operations
- * over a few hundred points each; their per-call overhead, not the arithmetic, is the cost. These
- * loops do the same arithmetic, operation for operation and in the same order, so their results are
- * bit-identical to the NumPy code (compiled with -ffp-contract=off and without -ffast-math: no fused
- * multiply-adds, no reassociation, IEEE double, round-to-nearest). planner/search_kernel.py binds
- * them; planner/collision.py keeps the NumPy code as the fallback of a machine without a compiler and
- * as the reference that tests/test_search_kernel.py compares these with, bit for bit.
+ * Why: these were chains of small NumPy operations over a few hundred values each; their per-call
+ * overhead, not the arithmetic, was the cost. These loops do the same arithmetic, operation for
+ * operation and in the same order, so their results are bit-identical to the NumPy code (compiled
+ * with -ffp-contract=off and without -ffast-math: no fused multiply-adds, no reassociation, IEEE
+ * double, round-to-nearest). planner/search_kernel.py binds them; the NumPy code stays as the
+ * fallback of a machine without a compiler and as the reference that tests/test_search_kernel.py
+ * compares these with, bit for bit.
  *
- * The field (bridge.model.maps.DistanceField) is its value lattice padded with a ring of zeros and
- * flattened: an index clipped into the ring reads 0 (occupied), as the NumPy look-up does. Sines and
- * cosines come from the caller (NumPy's or Python's), so no libm difference can enter.
+ * The field is its value lattice padded with a ring of zeros and flattened: an index clipped into the
+ * ring reads 0 (occupied), as the NumPy look-up does. Sines and cosines come from the caller (NumPy's
+ * or Python's math module), so no libm difference can enter.
  */
 #include <math.h>
 #include <stdint.h>

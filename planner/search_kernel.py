@@ -1,15 +1,23 @@
-"""The compiled footprint tests (planner/search_kernel.c), bound with ``ctypes``.
+"""The search's compiled inner loops (planner/search_kernel.c), bound with ``ctypes``.
 
-Why: about half of a search's time went to :class:`planner.collision.FootprintChecker`'s tests, as
-chains of small NumPy operations whose per-call overhead, not their arithmetic, was the cost. The C
-loops do the same operations in the same order, so every result is bit-identical to the NumPy code
-(tests/test_search_kernel.py checks it on the car park and on random fields): plans, committed
-results and their bit-for-bit reruns do not change, only the time.
+What is compiled: the footprint tests of :class:`planner.collision.FootprintChecker` (centre
+pre-checks, clearance tiers, point tiers, swept clearance), one whole expansion of the search
+(:class:`Expander`: successor poses, lattice keys, clearance floor and penalty, f, one successor
+per cell, the sort by f, the node store), the obstacle heuristic's grid Dijkstra
+(:func:`grid_dijkstra`) and the distance-field look-up the optimizer's corridor and verifier use
+(:class:`FieldClearance`).
+
+Why: these were chains of small NumPy operations whose per-call overhead, not their arithmetic, was
+the cost (a C-AWS car-park search: p50 ~50 → ~20 ms of CPU, interleaved A/B). The C loops do the
+same operations in the same order, so every result is bit-identical to the NumPy code, which stays
+as the reference and the fallback (tests/test_search_kernel.py and tests/test_grid_dijkstra.py
+compare them bit for bit; the committed benchmark trials rerun bit for bit): only the time changes.
 
 The library is compiled once per machine (:func:`bridge.shell.c_library.shared_library`, cached
-under ``$CAWS_CACHE_DIR/native``) the first time a process needs it. Without a C compiler, after a
-failed compile, with a rotated map frame, or with ``CAWS_NATIVE=0``, :func:`kernel_for` returns None
-and the checker runs its NumPy code, which computes the same.
+under ``$CAWS_CACHE_DIR/native``, ~0.5 s) by the first process that needs it, in ``prepare``
+(``timing.setup_s``), never inside a timed search. Without a C compiler, after a failed compile, with
+a broken cached library, with a rotated map frame, or with ``CAWS_NATIVE=0``, :func:`kernel_for`
+and the other entry points return None and the NumPy code runs, which computes the same.
 """
 
 from __future__ import annotations
@@ -101,7 +109,7 @@ def _load() -> ctypes.CDLL | None:
         log.warning("footprint kernel source %s unreadable (%s): the NumPy tests run", SOURCE, exc)
         return None
     path = shared_library("search_kernel", source, FLAGS, subdir="native",
-                          what="the search's footprint tests (else NumPy runs them)")
+                          what="the search's compiled loops (else NumPy runs them)")
     if path is None:
         return None
     try:
