@@ -27,6 +27,7 @@ from bridge.model.vehicle import load_vehicle
 from bridge.shell import c_library
 from planner import search_kernel
 from planner.collision import FootprintChecker
+from planner.errors import SearchFailed
 from planner.methods import vehicle_for_method
 from planner.search import SearchParams, search
 
@@ -174,13 +175,33 @@ def test_the_tests_agree_with_the_free_space_distance() -> None:
     assert checker.pose_free(np.array([5.0, 5.0, 1.0]))
 
 
-@pytest.mark.parametrize("method", ["c-aws", "omni"])
-def test_searches_are_bit_identical_with_and_without_the_kernel(method: str) -> None:
+#: Every branch of the compiled expansion: clearance-aware with floor and penalty (default), penalty
+#: only, floor only, neither (the plain time-cost search, no clearance estimates at all), and the
+#: authors' settings (paper heuristic, coarse lattice).
+SETTINGS = {
+    "default": SearchParams(),
+    "penalty-only": SearchParams(clearance_min=0.0),
+    "floor-only": SearchParams(clearance_weight=0.0),
+    "plain": SearchParams(clearance_weight=0.0, clearance_min=0.0),
+    "authors": SearchParams.authors(max_iterations=3000),
+}
+
+
+@pytest.mark.parametrize(("method", "settings"), [("c-aws", "default"), ("omni", "default"), ("s-aws", "default"),
+                                                  ("c-aws", "penalty-only"), ("c-aws", "floor-only"),
+                                                  ("c-aws", "plain"), ("c-aws", "authors")])
+def test_searches_are_bit_identical_with_and_without_the_kernel(method: str, settings: str) -> None:
     lot = load_parking_lot()
     vehicle = vehicle_for_method(load_vehicle("baggage_carrier"), method)
+    params = SETTINGS[settings]
     pairs = [p for k, p in enumerate(parking_lot_pairs(lot)) if k % 23 == 0]
     for _, _, start, goal in pairs:
-        fast, ref = both(lambda s=start, g=goal: search(lot.map, vehicle, s, g, SearchParams(), method=method))
+        try:
+            fast, ref = both(lambda s=start, g=goal: search(lot.map, vehicle, s, g, params, method=method))
+        except SearchFailed as exc:  # the same failure both ways (an iteration budget, say)
+            with numpy_only(), pytest.raises(type(exc)):
+                search(lot.map, vehicle, start, goal, params, method=method)
+            continue
         a, b = fast.trajectory, ref.trajectory  # type: ignore[attr-defined]
         assert fast.expansions == ref.expansions  # type: ignore[attr-defined]
         for name in ("t", "pose", "twist", "steer", "speed", "direction", "phase"):
@@ -267,3 +288,23 @@ def test_shared_library_compiles_once_and_reports_failures(tmp_path: Path, monke
         assert c_library.shared_library("bad", b"this is not C\n", ("-O1",), subdir="native", what="a test") is None
     assert "compiling a test" in caplog.text and "failed" in caplog.text
     assert not list((tmp_path / "native").glob("bad_*"))
+
+
+@pytest.mark.parametrize("vehicle_name", ["bicycle", "six-wheeler"])
+def test_other_vehicles_search_the_same_with_and_without_the_kernel(vehicle_name: str, tmp_path: Path) -> None:
+    """Other wheel counts (the node store's per-wheel columns) and a rear-locked layout."""
+    from tests.helpers.six_wheels import write_six_wheeler
+
+    lot = load_parking_lot()
+    vehicle = load_vehicle(str(write_six_wheeler(tmp_path)[1]) if vehicle_name == "six-wheeler" else vehicle_name)
+    pairs = [p for k, p in enumerate(parking_lot_pairs(lot)) if k % 31 == 0]
+    for _, _, start, goal in pairs:
+        try:
+            fast, ref = both(lambda s=start, g=goal: search(lot.map, vehicle, s, g, SearchParams(), method="c-aws"))
+        except SearchFailed as exc:
+            with numpy_only(), pytest.raises(type(exc)):
+                search(lot.map, vehicle, start, goal, SearchParams(), method="c-aws")
+            continue
+        assert fast.expansions == ref.expansions  # type: ignore[attr-defined]
+        for name in ("t", "pose", "twist", "steer", "speed", "direction", "phase"):
+            assert same_bits(getattr(fast.trajectory, name), getattr(ref.trajectory, name)), name  # type: ignore[attr-defined]
