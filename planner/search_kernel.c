@@ -16,6 +16,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 /* A checker: its field and its body-frame points (each (n, 2), row-major). */
 typedef struct {
@@ -45,27 +46,34 @@ typedef struct {
 static inline double dmin(double a, double b) { return b < a ? b : a; }
 static inline double dmax(double a, double b) { return b > a ? b : a; }
 
-/* np.rint: round half to even. Adding and subtracting 1.5 * 2^52 rounds in the current (nearest-even)
- * mode exactly as rint does, for |u| < 2^51; larger magnitudes are integers already. Inline, where
- * libm's nearbyint may be a call. */
+/* np.rint: round half to even. For |u| < 2^52, |u| + 2^52 lies in [2^52, 2^53), where the doubles are
+ * the integers, so the addition rounds |u| to an integer in the current (nearest-even) mode exactly
+ * as rint does; the sign goes back on (rint(-0.3) is -0.0). Larger magnitudes are integers already
+ * (and a NaN stays NaN). Inline, where libm's nearbyint may be a call. */
 static inline double rint_even(double u) {
-    const double big = 6755399441055744.0; /* 1.5 * 2^52 */
-    if (!(fabs(u) < 2251799813685248.0))   /* 2^51 (and NaN) */
+    const double two52 = 4503599627370496.0; /* 2^52 */
+    double a = fabs(u);
+    if (!(a < two52))
         return u;
-    double t = u + big; /* (no -ffast-math: the compiler keeps both roundings) */
-    return t - big;
+    double t = (a + two52) - two52; /* (no -ffast-math: the compiler keeps both roundings) */
+    return copysign(t, u);
 }
 
 /* DistanceField.lookup at one point: the value at the nearest lattice point and the distance to it. */
 static inline void lookup(const caws_footprint *f, double x, double y, double *val, double *off) {
     double u = (x - f->ox) * f->inv;
     double v = (y - f->oy) * f->inv;
+    if (isnan(u) || isnan(v)) { /* fail safe: an undefined point reads as occupied (NumPy would raise) */
+        *val = 0.0;
+        *off = 0.0;
+        return;
+    }
     double b = rint_even(u);
     double a = rint_even(v);
     double du = u - b;
     double dv = v - a;
     double amax = (double)f->n_a - 2.0, bmax = (double)f->n_b - 2.0;
-    /* np.minimum(np.maximum(a, -1), n - 2); a NaN coordinate reads as outside (occupied). */
+    /* np.minimum(np.maximum(a, -1), n - 2): beyond the lattice, the ring of zeros (occupied). */
     a = a > -1.0 ? a : -1.0;
     a = a < amax ? a : amax;
     b = b > -1.0 ? b : -1.0;
@@ -379,6 +387,8 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
         double fx = (x - e->lox) * e->linv, fy = (y - e->loy) * e->linv;
         if (!(fx >= 0.0 && fx < (double)e->nx && fy >= 0.0 && fy < (double)e->ny))
             continue;
+        if (!(fabs(th) < 1e15)) /* (a non-finite or absurd heading has no bin: never from a valid search) */
+            continue;
         int64_t cell = (int64_t)fy * e->nx + (int64_t)fx;
         int64_t hb = (int64_t)floor(th * e->hb_scale) % e->n_headings;
         if (hb < 0)
@@ -518,7 +528,7 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
  * v + DIRECTIONS[k]. A cell v is relaxed from a settled neighbour u = v + DIRECTIONS[k] with
  * fl(d(u) + w[k][v]), the same sum as the NumPy relaxation, so the fixpoint, the minimum over paths
  * of their left-to-right float sums, is the same bits. `dist` (rows x cols) comes back with inf where
- * unreachable; `heap` needs room for 8 * rows * cols + 1 (index, distance) entries.
+ * unreachable. Returns 0, or -1 when the heap cannot be allocated.
  */
 typedef struct {
     double d;
@@ -560,11 +570,15 @@ static heap_item heap_pop(heap_item *h, int64_t *n) {
     return top;
 }
 
-void caws_grid_dijkstra(const double *w, int64_t rows, int64_t cols, int64_t src_r, int64_t src_c, double *dist,
-                        heap_item *heap) {
+int64_t caws_grid_dijkstra(const double *w, int64_t rows, int64_t cols, int64_t src_r, int64_t src_c,
+                           double *dist) {
     static const int dr[8] = {0, 1, 1, 1, 0, -1, -1, -1};
     static const int dc[8] = {1, 0, 1, -1, -1, 0, -1, 1};
     int64_t n_cells = rows * cols, n = 0;
+    int64_t cap = n_cells + 64; /* grown on demand; the bound is 8 n_cells + 1 pushes */
+    heap_item *heap = malloc((size_t)cap * sizeof(heap_item));
+    if (!heap)
+        return -1;
     for (int64_t i = 0; i < n_cells; ++i)
         dist[i] = INFINITY;
     dist[src_r * cols + src_c] = 0.0;
@@ -587,10 +601,21 @@ void caws_grid_dijkstra(const double *w, int64_t rows, int64_t cols, int64_t src
             double nd = it.d + wk;
             if (nd < dist[v]) {
                 dist[v] = nd;
+                if (n == cap) {
+                    heap_item *bigger = realloc(heap, (size_t)(2 * cap) * sizeof(heap_item));
+                    if (!bigger) {
+                        free(heap);
+                        return -1;
+                    }
+                    heap = bigger;
+                    cap *= 2;
+                }
                 heap_push(heap, &n, nd, v);
             }
         }
     }
+    free(heap);
+    return 0;
 }
 
 /* DistanceField.clearance of n points given as (n, 2) world coordinates: value − offset at each. */

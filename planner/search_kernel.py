@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("search_kernel.c")
 #: No fused multiply-adds and no fast-math: the same IEEE operations as NumPy, hence the same bits.
-FLAGS = ("-O2", "-ffp-contract=off", "-fno-math-errno", "-fno-strict-aliasing", "-std=c99")
+FLAGS = ("-O2", "-fno-fast-math", "-ffp-contract=off", "-fno-math-errno", "-fno-strict-aliasing", "-std=c99")
 
 _D, _I, _P = ctypes.c_double, ctypes.c_int64, ctypes.c_void_p
 
@@ -129,8 +129,8 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_sweep_clearance.restype = _I
     lib.caws_field_clearance.argtypes = [_P, _P, _I, _P]
     lib.caws_field_clearance.restype = None
-    lib.caws_grid_dijkstra.argtypes = [_P, _I, _I, _I, _I, _P, _P]
-    lib.caws_grid_dijkstra.restype = None
+    lib.caws_grid_dijkstra.argtypes = [_P, _I, _I, _I, _I, _P]
+    lib.caws_grid_dijkstra.restype = _I
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
     return lib
@@ -174,18 +174,23 @@ def grid_dijkstra(stacked: np.ndarray, source: tuple[int, int]) -> np.ndarray | 
     lib = library() if enabled() else None
     if lib is None:
         return None
-    w = _f64(stacked)
+    w = _f64(stacked)  # (held: C reads it during the call)
+    if w.ndim != 3 or w.shape[0] != 8:
+        raise ValueError(f"grid weights must be (8, rows, cols), got {w.shape}")
     _, rows, cols = w.shape
     r, c = source
     if not (0 <= r < rows and 0 <= c < cols):
         raise ValueError(f"source {source} outside the {rows} × {cols} grid")
     dist = np.empty((rows, cols))
-    heap = np.empty(2 * (8 * rows * cols + 1))  # (distance, index) pairs: 16 bytes each
-    lib.caws_grid_dijkstra(w.ctypes.data, rows, cols, int(r), int(c), dist.ctypes.data, heap.ctypes.data)
+    if lib.caws_grid_dijkstra(w.ctypes.data, rows, cols, int(r), int(c), dist.ctypes.data) != 0:
+        raise MemoryError(f"grid Dijkstra: no memory for the heap of a {rows} × {cols} grid")
     return dist
 
 
 def _f64(a: np.ndarray) -> np.ndarray:
+    """``a`` as contiguous float64: ``a`` itself when it is already, else a copy. A caller that passes
+    the result's address to C must hold the result in a variable until the call returns (a copy used
+    only for its ``.ctypes.data`` is freed before C reads it)."""
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
@@ -208,37 +213,51 @@ class FootprintKernel:
                                   len(crs), pts.ctypes.data, pts_r.ctypes.data, len(pts), outl.ctypes.data, len(outl))
         self._fp = ctypes.addressof(self._struct)
         self._lib = lib
-        self._offsets: weakref.WeakKeyDictionary[Any, tuple[_Offsets, list[np.ndarray]]] = (
-            weakref.WeakKeyDictionary())
+        self._offsets: weakref.WeakKeyDictionary[Any, _OffsetsEntry] = weakref.WeakKeyDictionary()
+        self._offsets_lock = threading.Lock()
         self.n_coarse, self.n_outline = len(crs), len(outl)
+
+    @staticmethod
+    def _poses(p: np.ndarray, c: np.ndarray, s: np.ndarray, *more: np.ndarray) -> list[np.ndarray]:
+        """Poses (M, 3) and per-pose arrays (M,) as contiguous float64, checked against each other."""
+        arrays = [_f64(p), _f64(c), _f64(s), *(_f64(a) for a in more)]
+        m = len(arrays[0])
+        if arrays[0].shape != (m, 3) or any(a.shape != (m,) for a in arrays[1:]):
+            raise ValueError("footprint kernel: poses (M, 3) and per-pose arrays (M,) expected, got "
+                             + ", ".join(str(a.shape) for a in arrays))
+        return arrays
 
     def centre(self, p: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(val, off) of the field look-up at each pose's footprint centre (``_centre``)."""
-        m = len(p)
+        pa, ca, sa = self._poses(p, c, s)
+        m = len(pa)
         val, off = np.empty(m), np.empty(m)
-        self._lib.caws_centre(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data, m,
-                              val.ctypes.data, off.ctypes.data)
+        self._lib.caws_centre(self._fp, pa.ctypes.data, ca.ctypes.data, sa.ctypes.data, m, val.ctypes.data,
+                              off.ctypes.data)
         return val, off
 
     def clearance(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, val: np.ndarray, off: np.ndarray,
                   cap: float) -> tuple[np.ndarray, np.ndarray]:
         """Capped clearance estimates and the indices whose outline tier ran (``_clearance``)."""
-        m = len(p)
+        pa, ca, sa, va, oa = self._poses(p, c, s, val, off)
+        m = len(pa)
         out, todo = np.empty(m), np.empty(m, dtype=np.int64)
-        k = self._lib.caws_clearance(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data,
-                                     _f64(val).ctypes.data, _f64(off).ctypes.data, m, cap, out.ctypes.data,
-                                     todo.ctypes.data)
+        k = self._lib.caws_clearance(self._fp, pa.ctypes.data, ca.ctypes.data, sa.ctypes.data, va.ctypes.data,
+                                     oa.ctypes.data, m, cap, out.ctypes.data, todo.ctypes.data)
         return out, todo[:k]
 
     def points_clear(self, p: np.ndarray, c: np.ndarray, s: np.ndarray, fine: bool, margin: np.ndarray,
                      idx: np.ndarray | None) -> np.ndarray:
         """(k,) True where every point of the fine (else the coarse) tier clears its radius + margin, for
         the poses ``idx`` (all when None); ``margin`` is per tested pose (``_points_clear``)."""
-        k = len(p) if idx is None else len(idx)
+        pa, ca, sa = self._poses(p, c, s)
+        k = len(pa) if idx is None else len(idx)
         ok = np.empty(k, dtype=np.uint8)
         ip = None if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
+        if ip is not None and ip.size and not (int(ip.min()) >= 0 and int(ip.max()) < len(pa)):
+            raise IndexError("footprint kernel: pose index out of range")
         m = _f64(np.broadcast_to(margin, (k,)))
-        self._lib.caws_points_clear(self._fp, _f64(p).ctypes.data, _f64(c).ctypes.data, _f64(s).ctypes.data,
+        self._lib.caws_points_clear(self._fp, pa.ctypes.data, ca.ctypes.data, sa.ctypes.data,
                                     None if ip is None else ip.ctypes.data, k, 1 if fine else 0, m.ctypes.data,
                                     ok.ctypes.data)
         return ok.view(bool)
@@ -248,38 +267,56 @@ class FootprintKernel:
         """(status, capped clearance estimates) of a sweep's sample poses (``sweep_clearance``):
         status 0 not free or below ``floor`` (a :class:`planner.collision.FloorZones` or None), 1
         free, 2 undecided without the refining swept test."""
-        m = len(poses)
+        pa, ca, sa = self._poses(poses, c, s)
+        m = len(pa)
         out, scratch = np.empty(m), np.empty(3 * m)
         if floor is None:
             fl = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         else:
             fl = (1, floor.minimum, floor.zone2, floor.a[0], floor.a[1], floor.b[0], floor.b[1])
-        status = self._lib.caws_sweep_clearance(self._fp, _f64(poses).ctypes.data, _f64(c).ctypes.data,
-                                                _f64(s).ctypes.data, m, cap, 1 if verified else 0, *fl, margin,
-                                                out.ctypes.data, scratch.ctypes.data)
+        status = self._lib.caws_sweep_clearance(self._fp, pa.ctypes.data, ca.ctypes.data, sa.ctypes.data, m, cap,
+                                                1 if verified else 0, *fl, margin, out.ctypes.data,
+                                                scratch.ctypes.data)
         return int(status), out
 
-    def offsets_struct(self, offsets: Any) -> int:
-        """The address of the C view of ``offsets`` (a :class:`planner.collision.BodyOffsets` of this
-        checker), made once and kept as long as ``offsets`` lives."""
-        entry = self._offsets.get(offsets)
-        if entry is None:
-            keep = [_f64(a) for a in (offsets.centre_x, offsets.centre_y, offsets.coarse_x, offsets.coarse_y,
-                                      offsets.outline_x, offsets.outline_y)]
-            if keep[2].shape[1:] != (self.n_coarse,) or keep[4].shape[1:] != (self.n_outline,):
-                raise ValueError("BodyOffsets of another checker")  # pragma: no cover - a programming error
-            entry = (_Offsets(*(a.ctypes.data for a in keep)), keep)
-            self._offsets[offsets] = entry
-        return ctypes.addressof(entry[0])
+    def offsets_entry(self, offsets: Any) -> _OffsetsEntry:
+        """The C view of ``offsets`` (a :class:`planner.collision.BodyOffsets` of this checker), made
+        once (under a lock: threads may share a checker) and kept as long as ``offsets`` lives; a
+        caller holds the entry while C uses its address."""
+        with self._offsets_lock:
+            entry = self._offsets.get(offsets)
+            if entry is None:
+                entry = _OffsetsEntry(offsets, self.n_coarse, self.n_outline)
+                self._offsets[offsets] = entry
+            return entry
 
     def clearance_offsets(self, pose: np.ndarray, c: float, s: float, offsets: Any, rows: np.ndarray,
                           cap: float) -> np.ndarray:
         """The capped clearance of the poses ``pose ∘ rel[rows]`` (``clearance_offsets``)."""
+        entry = self.offsets_entry(offsets)
         r = np.ascontiguousarray(rows, dtype=np.int64)
+        if r.size and not (int(r.min()) >= 0 and int(r.max()) < entry.n_rows):
+            raise IndexError("footprint kernel: primitive row out of range")
         out = np.empty(r.size)
-        self._lib.caws_clearance_offsets(self._fp, self.offsets_struct(offsets), float(pose[0]), float(pose[1]), c,
-                                         s, r.ctypes.data, r.size, cap, out.ctypes.data)
+        self._lib.caws_clearance_offsets(self._fp, entry.address, float(pose[0]), float(pose[1]), c, s,
+                                         r.ctypes.data, r.size, cap, out.ctypes.data)
         return out
+
+
+class _OffsetsEntry:
+    """The C struct of one :class:`planner.collision.BodyOffsets` and the arrays it points into."""
+
+    def __init__(self, offsets: Any, n_coarse: int, n_outline: int) -> None:
+        self.arrays = [_f64(a) for a in (offsets.centre_x, offsets.centre_y, offsets.coarse_x, offsets.coarse_y,
+                                         offsets.outline_x, offsets.outline_y)]
+        cx, cy, kx, ky, ox, oy = self.arrays
+        p = len(cx)
+        if (cy.shape != (p,) or kx.shape != (p, n_coarse) or ky.shape != kx.shape or ox.shape != (p, n_outline)
+                or oy.shape != ox.shape):
+            raise ValueError("BodyOffsets of another checker")  # pragma: no cover - a programming error
+        self.n_rows = p
+        self.struct = _Offsets(*(a.ctypes.data for a in self.arrays))
+        self.address = ctypes.addressof(self.struct)
 
 
 class Expander:
@@ -304,6 +341,12 @@ class Expander:
         self.n_prim = p
         self._keep = [_f64(a) for a in (*ends, travel, h2d, sweep_radius)]
         ex, ey, eth, tr, h, self._radius = self._keep
+        n_keys = lattice.nx * lattice.ny * lattice.n_headings
+        self._offsets = kernel.offsets_entry(offsets)  # (held: the struct below points into it)
+        if (any(a.shape != (p,) for a in (ex, ey, eth, tr, self._radius)) or h.shape != (lattice.nx * lattice.ny,)
+                or best_g.shape != (n_keys,) or closed.shape != (n_keys,) or self._offsets.n_rows != p):
+            raise ValueError("Expander: the primitive arrays, the heuristic table and the search arrays do not "
+                             "match the table and the lattice")
         self._arrays = (best_g, closed)
         self._struct = _Expander(
             lattice.nx, lattice.ny, lattice.n_headings, float(lattice.origin[0]), float(lattice.origin[1]),
@@ -311,7 +354,7 @@ class Expander:
             eth.ctypes.data, tr.ctypes.data, best_g.ctypes.data, closed.ctypes.data, h.ctypes.data, goal_yaw,
             inv_yaw_rate, k_h, policy.cap, policy.minimum, policy.zones.zone2, policy.start_xy[0], policy.start_xy[1],
             policy.goal_xy[0], policy.goal_xy[1], 0.5 * policy.penalty_per_m, 1.0 / policy.desired,
-            1 if policy.use_penalty else 0, kernel._fp, kernel.offsets_struct(offsets))
+            1 if policy.use_penalty else 0, kernel._fp, self._offsets.address)
         self._kernel = kernel  # (keeps the footprint struct alive)
         self._addr = ctypes.addressof(self._struct)
         self._nodes = nodes
@@ -335,26 +378,33 @@ class Expander:
             self._node_cap = n.g.shape[0]
         return ctypes.addressof(self._node_struct)
 
-    @staticmethod
-    def _edges_addr(eb: Any) -> int:
-        """The C view of an :class:`planner.expansion.EdgeBatch`, made once per batch and kept on it (the
-        stepper's memo shares batches across searches; they are read-only)."""
+    def _edges(self, eb: Any) -> tuple[_Edges, list[np.ndarray]]:
+        """The C view of an :class:`planner.expansion.EdgeBatch` (its struct and the arrays it points
+        into), made once per batch and kept on it: the stepper's memo shares batches across searches
+        (they are read-only). ``setdefault`` on the batch's ``__dict__`` is atomic, so two threads
+        making one at once both get the same entry."""
         entry = eb.__dict__.get("_c_edges")
         if entry is None:
             keep = [np.ascontiguousarray(getattr(eb, name), dtype=dtype) for name, dtype in _EDGE_FIELDS]
-            entry = (_Edges(*(a.ctypes.data for a in keep)), keep)
-            object.__setattr__(eb, "_c_edges", entry)  # (a frozen dataclass: a cache, not a field)
-        return ctypes.addressof(entry[0])
+            p, n = self.n_prim, self._nodes.n
+            want = [(p,), (p,), (p,), (p,), (p, n), (p, n), (p, n + 1)]
+            if [a.shape for a in keep] != want:
+                raise ValueError(f"EdgeBatch shapes {[a.shape for a in keep]} do not match {want}")
+            entry = eb.__dict__.setdefault("_c_edges", (_Edges(*(a.ctypes.data for a in keep)), keep))
+        return entry  # type: ignore[no-any-return]
 
     def expand(self, i: int, eb: Any) -> int:
         """Append the successors of node ``i`` of the store, its edges ``eb`` timed from its wheel
         state, to the store (the caller reserved room for :attr:`n_prim` more and advances its count);
         returns their number m, their f values ascending in ``f[:m]``."""
         n = self._nodes
+        if n.count + self.n_prim > n.g.shape[0]:
+            raise ValueError("Expander.expand: reserve room for n_prim more nodes first")
         pose = n.pose[i]
         px, py, th = float(pose[0]), float(pose[1]), float(pose[2])
+        edges = self._edges(eb)  # (held during the call)
         return int(self._fn(self._addr, px, py, th, math.cos(th), math.sin(th), float(n.g[i]), float(n.clear[i]),
-                            int(n.phase[i]), i, n.count, self._node_addr(), self._edges_addr(eb),
+                            int(n.phase[i]), i, n.count, self._node_addr(), ctypes.addressof(edges[0]),
                             self._radius.ctypes.data, self.f.ctypes.data, self._work.ctypes.data))
 
 

@@ -26,7 +26,7 @@ from bridge.model.maps import OccupancyMap, load_parking_lot, parking_lot_pairs
 from bridge.model.vehicle import load_vehicle
 from bridge.shell import c_library
 from planner import search_kernel
-from planner.collision import FootprintChecker
+from planner.collision import FloorZones, FootprintChecker
 from planner.errors import SearchFailed
 from planner.methods import vehicle_for_method
 from planner.search import SearchParams, search
@@ -137,7 +137,10 @@ def check_checker(checker: FootprintChecker, rng: np.random.Generator, n: int = 
         for cap in (0.2, 1.0, math.inf):
             fast, ref = both(lambda k=k, cap=cap: checker.clearance_offsets(p[k], offsets, rows, cap))
             assert same_bits(fast, ref), "clearance_offsets"
-    # Swept manoeuvres, with and without a floor.
+    # Swept manoeuvres, with and without a floor: a floor as data (FloorZones: the compiled test
+    # applies it) and the same floor as a plain callable (the NumPy test applies it).
+    zones = FloorZones(0.2, 1.5, (float(p[0, 0]), float(p[0, 1])), (float(p[1, 0]), float(p[1, 1])))
+
     def floor(poses: np.ndarray) -> np.ndarray:
         return np.where(poses[:, 0] < poses[0, 0], -np.inf, 0.2)
 
@@ -145,7 +148,8 @@ def check_checker(checker: FootprintChecker, rng: np.random.Generator, n: int = 
         zeta = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-1.5, 1.5)])
         fast, ref = both(lambda k=k, zeta=zeta: checker.sweep_free(p[k], zeta, 0.3))
         assert fast == ref, "sweep_free"
-        for cap, fl, verified in ((0.2, floor, False), (1.0, None, False), (1.0, floor, True), (0.05, None, False)):
+        for cap, fl, verified in ((0.2, floor, False), (1.0, None, False), (1.0, floor, True), (0.05, None, False),
+                                  (0.2, zones, False), (1.0, zones, True), (1.0, zones, False)):
             fast, ref = both(lambda k=k, zeta=zeta, cap=cap, fl=fl, v=verified: checker.sweep_clearance(
                 p[k], zeta, 0.3, cap=cap, floor=fl, verified=v))
             assert same_bits(fast, ref), "sweep_clearance"
@@ -158,6 +162,39 @@ def test_bit_identical_on_the_car_park(carpark_checker: FootprintChecker) -> Non
 @pytest.mark.parametrize("seed", range(12))
 def test_bit_identical_on_random_maps_and_footprints(seed: int) -> None:
     check_checker(random_checker(np.random.default_rng(100 + seed)), np.random.default_rng(seed))
+
+
+def test_non_contiguous_inputs_give_the_same_bits(carpark_checker: FootprintChecker) -> None:
+    """Poses in column-major order and strided views (the kernel copies them; the copies must live
+    through the C call)."""
+    rng = np.random.default_rng(5)
+    p = random_poses(rng, carpark_checker, 2000)
+    fortran = np.asfortranarray(p)
+    strided = np.repeat(p, 2, axis=0)[::2]
+    for q in (fortran, strided):
+        assert not q.flags.c_contiguous
+        for fn in (lambda q: carpark_checker.poses_free(q, 0.05), lambda q: carpark_checker.failing(q, 0.05),
+                   lambda q: carpark_checker.clearance(q, 1.0)):
+            fast, ref = both(lambda fn=fn, q=q: fn(q))
+            assert same_bits(fast, ref)
+            assert same_bits(fast, fn(p))
+
+
+def test_undefined_and_far_points(carpark_checker: FootprintChecker) -> None:
+    """A NaN point reads as occupied (fail safe: the NumPy look-up would raise), and the rounding of
+    far points (up to 2^52 lattice steps, where doubles can still be half-integers) matches NumPy's."""
+    field = carpark_checker.field
+    compiled = search_kernel.field_clearance(field)
+    assert compiled is not None
+    assert compiled(np.array([[np.nan, 10.0], [10.0, np.nan]])).tolist() == [0.0, 0.0]
+    assert not carpark_checker.pose_free(np.array([np.nan, 10.0, 0.0]))
+    h = field.spacing
+    ox, oy, _ = field.grid.origin
+    steps = np.array([2.0**51 + 0.5, 2.0**51 + 1.5, 2.0**52 - 0.5, 2.0**52 + 1, 2.0**53, 1e6 + 0.5, -(2.0**51) - 0.5,
+                      -0.3, -2.5, 3.5, 1e300])
+    far = np.column_stack([ox + steps * h, np.full(steps.size, oy + 5.0)])
+    assert same_bits(compiled(far), field(far))
+    assert same_bits(compiled(far[:, ::-1].copy()), field(far[:, ::-1].copy()))
 
 
 def test_the_tests_agree_with_the_free_space_distance() -> None:

@@ -17,8 +17,11 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
+import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -31,9 +34,14 @@ log = logging.getLogger(__name__)
 COMPILE_TIMEOUT_S = 300.0
 
 
-def compiler() -> str | None:
-    """The C compiler to use: ``$CC``, ``gcc`` or ``cc`` on the PATH; None if there is none."""
-    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+def compiler() -> list[str] | None:
+    """The C compiler command to use: ``$CC`` (split like a shell word list, e.g. ``ccache gcc``),
+    else ``gcc`` or ``cc`` on the PATH; None if there is none."""
+    env = os.environ.get("CC", "").strip()
+    if env:
+        return shlex.split(env)
+    found = shutil.which("gcc") or shutil.which("cc")
+    return [found] if found else None
 
 
 def shared_library(name: str, source: bytes, flags: tuple[str, ...], *, subdir: str, salt: str = "",
@@ -48,28 +56,42 @@ def shared_library(name: str, source: bytes, flags: tuple[str, ...], *, subdir: 
     if cc is None:
         log.warning("no C compiler found (set CC or install gcc): %s runs slower", what)
         return None
-    digest = hashlib.sha256(source + f"\0{' '.join(flags)}\0{cc}\0{salt}".encode()).hexdigest()[:20]
-    out = cache_dir(subdir) / f"{name}_{digest}.so"
-    if out.is_file():
-        return out
-    t0 = time.perf_counter()
+    # The machine's architecture and OS are in the key: a home directory shared between an x86 and
+    # an ARM host holds one library for each, instead of one that the other cannot load.
+    ident = f"\0{' '.join(flags)}\0{' '.join(cc)}\0{platform.machine()}\0{sys.platform}\0{salt}"
+    digest = hashlib.sha256(source + ident.encode()).hexdigest()[:20]
+    where = "the cache directory"
+    part: Path | None = None
     try:
+        out = cache_dir(subdir) / f"{name}_{digest}.so"
+        where = str(out.parent)
+        if out.is_file():
+            return out
+        t0 = time.perf_counter()
         out.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory() as tmp:
             src, tmp_so = Path(tmp, f"{name}.c"), Path(tmp, f"{name}.so")
             src.write_bytes(source)
-            res = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(tmp_so), str(src), "-lm"],
+            res = subprocess.run([*cc, *flags, "-shared", "-fPIC", "-o", str(tmp_so), str(src), "-lm"],
                                  capture_output=True, text=True, check=False, timeout=COMPILE_TIMEOUT_S)
             if res.returncode != 0:
-                log.warning("compiling %s with %s failed (%s): it runs slower", what, cc,
+                log.warning("compiling %s with %s failed (%s): it runs slower", what, " ".join(cc),
                             (res.stderr or res.stdout).strip()[-500:])
                 return None
-            part = out.with_suffix(f".{os.getpid()}.part")
+            # A unique temporary name next to the target (threads and processes may compile at once),
+            # renamed into place: readers never load a half-written file.
+            fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=f".{name}_", suffix=".part")
+            os.close(fd)
+            part = Path(tmp_name)
             shutil.copyfile(tmp_so, part)
-            os.replace(part, out)  # atomic: concurrent processes never load a half-written file
-    except (OSError, subprocess.SubprocessError) as exc:
+            os.replace(part, out)
+            part = None
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         log.warning("compiling %s failed (%s): it runs slower; is %s writable? (set CAWS_CACHE_DIR)", what, exc,
-                    out.parent)
+                    where)
         return None
+    finally:
+        if part is not None:
+            part.unlink(missing_ok=True)
     log.info("compiled %s in %.2f s -> %s", what, time.perf_counter() - t0, out)
     return out
