@@ -391,7 +391,7 @@ class Expander:
             if [a.shape for a in keep] != want:
                 raise ValueError(f"EdgeBatch shapes {[a.shape for a in keep]} do not match {want}")
             entry = eb.__dict__.setdefault("_c_edges", (_Edges(*(a.ctypes.data for a in keep)), keep))
-        return entry  # type: ignore[no-any-return]
+        return entry
 
     def expand(self, i: int, eb: Any) -> int:
         """Append the successors of node ``i`` of the store, its edges ``eb`` timed from its wheel
