@@ -106,7 +106,7 @@ def _load() -> ctypes.CDLL | None:
     try:
         source = SOURCE.read_bytes()
     except OSError as exc:
-        log.warning("footprint kernel source %s unreadable (%s): the NumPy tests run", SOURCE, exc)
+        log.warning("search kernel source %s unreadable (%s): the NumPy code runs", SOURCE, exc)
         return None
     path = shared_library("search_kernel", source, FLAGS, subdir="native",
                           what="the search's compiled loops (else NumPy runs them)")
@@ -115,7 +115,7 @@ def _load() -> ctypes.CDLL | None:
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
-        log.warning("footprint kernel %s does not load (%s): the NumPy tests run", path, exc)
+        log.warning("search kernel %s does not load (%s): the NumPy code runs", path, exc)
         return None
     lib.caws_centre.argtypes = [_P, _P, _P, _P, _I, _P, _P]
     lib.caws_centre.restype = None
@@ -133,7 +133,30 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_grid_dijkstra.restype = _I
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
     lib.caws_expand.restype = _I
+    if not _same_bits_as_numpy(lib):
+        log.warning("search kernel %s does not compute NumPy's bits (a compiler whose floating-point model "
+                    "contracts or reorders operations? CC=%s): the NumPy code runs", path,
+                    os.environ.get("CC", "gcc"))
+        return None
     return lib
+
+
+def _same_bits_as_numpy(lib: ctypes.CDLL) -> bool:
+    """A self-test when the library loads: the distance-field look-up of 512 points (random, on
+    rounding ties, outside the map) against :meth:`bridge.model.maps.DistanceField.clearance`, bit for
+    bit. It fails for a compiler that fuses multiply-adds or reassociates by default."""
+    from bridge.model.maps import DistanceField, OccupancyMap
+
+    rng = np.random.default_rng(20261225)
+    grid = OccupancyMap.from_array(np.zeros((8, 12), dtype=bool), 0.25, (1.3, -2.1, 0.0))
+    field = DistanceField(rng.uniform(0.0, 2.0, (9, 13)), 0.25, grid)
+    x = rng.uniform(0.5, 5.0, 512)
+    y = rng.uniform(-3.0, 0.5, 512)
+    x[::4] = 1.3 + (np.floor((x[::4] - 1.3) / 0.25) + 0.5) * 0.25  # half-lattice ties
+    pts = np.column_stack([x, y])
+    got = FieldClearance(lib, field)(pts)
+    want = field(pts)
+    return bool(np.array_equal(got.view(np.int64), want.view(np.int64)))
 
 
 class FieldClearance:

@@ -345,3 +345,25 @@ def test_other_vehicles_search_the_same_with_and_without_the_kernel(vehicle_name
         assert fast.expansions == ref.expansions  # type: ignore[attr-defined]
         for name in ("t", "pose", "twist", "steer", "speed", "direction", "phase"):
             assert same_bits(getattr(fast.trajectory, name), getattr(ref.trajectory, name)), name  # type: ignore[attr-defined]
+
+
+def test_the_load_time_self_test_rejects_a_library_with_other_bits(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """A library whose look-up is off by one rounding (as a fused multiply-add would make it) is
+    refused when it loads; the real one passes."""
+    import ctypes
+
+    monkeypatch.setenv("CAWS_CACHE_DIR", str(tmp_path))
+    lib = search_kernel.library()
+    assert lib is not None and search_kernel._same_bits_as_numpy(lib)
+    source = (search_kernel.SOURCE.read_bytes()
+              + b"\nvoid caws_field_clearance_off(const caws_footprint *f, const double *xy, int64_t n, double *out) {"
+              b" caws_field_clearance(f, xy, n, out); for (int64_t i = 0; i < n; ++i) out[i] = nextafter(out[i], 9.0);"
+              b" }\n")
+    path = c_library.shared_library("off_by_one", source, search_kernel.FLAGS, subdir="native")
+    assert path is not None
+    off = ctypes.CDLL(str(path))
+    off.caws_field_clearance = off.caws_field_clearance_off
+    off.caws_field_clearance.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p]
+    off.caws_field_clearance.restype = None
+    assert not search_kernel._same_bits_as_numpy(off)
