@@ -181,7 +181,7 @@ def prepare_obstacle_heuristic(grid: OccupancyMap, vehicle: Vehicle, *, resoluti
     gg = _grid_graph(grid, resolution, centre_inscribed_radius(vehicle), field_spacing, clearance_desired,
                      clearance_weight)
     for weighted in (False, True) if gg.weighted else (False,):
-        if search_kernel.library() is not None and search_kernel.enabled():
+        if search_kernel.library() is not None:
             _ = gg.grid_weights(weighted).stacked
         elif compiled_dijkstra_loaded():
             gg.csr(weighted)

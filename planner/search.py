@@ -375,10 +375,10 @@ class _Run:
         self.expansions = 0
         self.generated = 0
         #: the compiled expansion (planner/search_kernel.c, bit-identical to :meth:`_expand_numpy`), or
-        #: None: no compiler, CAWS_NATIVE=0, or a rotated map frame
+        #: None where the checker has no compiled tests (no compiler, CAWS_NATIVE=0, a rotated map frame)
         self.expander: search_kernel.Expander | None = None
         kernel = search_kernel.kernel_for(self.checker)
-        if kernel is not None and lattice.origin[2] == 0.0:
+        if kernel is not None:
             self.expander = search_kernel.Expander(
                 kernel, lattice=lattice, ends=self.ends, travel=ctx.travel, sweep_radius=ctx.sweep_radius,
                 offsets=ctx.offsets, nodes=self.nodes, best_g=self.best_g, closed=self.closed, h2d=h2d,

@@ -91,7 +91,11 @@ _LIB: list[ctypes.CDLL | None] = []  # [] not tried yet, [None] unavailable, [li
 
 
 def library() -> ctypes.CDLL | None:
-    """The loaded library (compiled first if this machine has none yet); None when unavailable."""
+    """The loaded library (compiled first if this machine has none yet); None when unavailable or
+    turned off (``CAWS_NATIVE=0``: then nothing is compiled or loaded). Every entry point of this
+    module asks here, so the switch and the fallback live in one place."""
+    if not enabled():
+        return None
     if _LIB:
         return _LIB[0]
     with _LOCK:
@@ -184,7 +188,7 @@ class FieldClearance:
 def field_clearance(field: Any) -> FieldClearance | None:
     """The compiled clearance of a :class:`bridge.model.maps.DistanceField` (an unrotated map frame),
     or None: the caller uses the field itself, which computes the same."""
-    if field.grid.origin[2] != 0.0 or not enabled():
+    if field.grid.origin[2] != 0.0:
         return None
     lib = library()
     return None if lib is None else FieldClearance(lib, field)
@@ -194,7 +198,7 @@ def grid_dijkstra(stacked: np.ndarray, source: tuple[int, int]) -> np.ndarray | 
     """(rows, cols) shortest-path lengths from ``source`` over the 8-connected grid whose direction
     weights are ``stacked`` (8, rows, cols) (:class:`planner.grid_dijkstra.GridWeights`), by the C
     Dijkstra: the same bits as the NumPy relaxation. None when the library is unavailable."""
-    lib = library() if enabled() else None
+    lib = library()
     if lib is None:
         return None
     w = _f64(stacked)  # (held: C reads it during the call)
@@ -441,7 +445,7 @@ def kernel_for(checker: Any) -> FootprintKernel | None:
     except KeyError:
         pass
     kernel = None
-    if enabled() and checker.field.grid.origin[2] == 0.0:
+    if checker.field.grid.origin[2] == 0.0:
         lib = library()
         if lib is not None:
             kernel = FootprintKernel(lib, checker)

@@ -260,8 +260,9 @@ logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelnam
 from bridge.model.maps import load_parking_lot
 from bridge.model.vehicle import load_vehicle
 from planner import search_kernel
-from planner.search import SearchParams, search
+from planner.search import SearchParams, prepare, search
 lot = load_parking_lot()
+prepare(lot.map, load_vehicle("baggage_carrier"), SearchParams())  # (what `caws plan` runs first)
 r = search(lot.map, load_vehicle("baggage_carrier"), lot.starts[1], lot.ends[7], SearchParams(), method="c-aws")
 h = hashlib.sha256(r.trajectory.pose.tobytes() + r.trajectory.t.tobytes()).hexdigest()
 print("kernel", bool(search_kernel._LIB and search_kernel._LIB[0]), "digest", h)
