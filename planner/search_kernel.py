@@ -169,12 +169,7 @@ class FieldClearance:
     verifier read hundreds of thousands of points per plan through it."""
 
     def __init__(self, lib: ctypes.CDLL, field: Any) -> None:
-        flat = _f64(field._flat)
-        n_a, n_b = field._pshape
-        ox, oy, _ = field.grid.origin
-        self._keep = flat
-        self._struct = _Footprint(flat.ctypes.data, n_a, n_b, float(ox), float(oy), 1.0 / field.spacing,
-                                  float(field.spacing), 0.0, 0.0, 0.0, 0.0, None, None, 0, None, None, 0, None, 0)
+        self._struct, self._keep = _footprint_struct(field)
         self._fp = ctypes.addressof(self._struct)
         self._fn = lib.caws_field_clearance
 
@@ -183,6 +178,24 @@ class FieldClearance:
         out = np.empty(len(pts))
         self._fn(self._fp, pts.ctypes.data, len(pts), out.ctypes.data)
         return out
+
+
+def _footprint_struct(field: Any, checker: Any = None) -> tuple[_Footprint, list[np.ndarray]]:
+    """The C view of a :class:`bridge.model.maps.DistanceField` (its padded values) and, with
+    ``checker``, of that :class:`planner.collision.FootprintChecker`'s centre, radii and point tiers;
+    with the arrays it points into (the caller keeps them)."""
+    ox, oy, _ = field.grid.origin
+    n_a, n_b = field._pshape
+    keep = [_f64(field._flat)]  # (the padded values, set in DistanceField.__post_init__)
+    head = (keep[0].ctypes.data, n_a, n_b, float(ox), float(oy), 1.0 / field.spacing, float(field.spacing))
+    if checker is None:
+        return _Footprint(*head, 0.0, 0.0, 0.0, 0.0, None, None, 0, None, None, 0, None, 0), keep
+    keep += [_f64(checker.coarse_points), _f64(checker.coarse_radii), _f64(checker.points), _f64(checker.radii),
+             _f64(checker.outline)]
+    _, crs, crs_r, pts, pts_r, outl = keep
+    return _Footprint(*head, float(checker.centre[0]), float(checker.centre[1]), float(checker.r_circ),
+                      float(checker.r_in), crs.ctypes.data, crs_r.ctypes.data, len(crs), pts.ctypes.data,
+                      pts_r.ctypes.data, len(pts), outl.ctypes.data, len(outl)), keep
 
 
 def field_clearance(field: Any) -> FieldClearance | None:
@@ -227,22 +240,12 @@ class FootprintKernel:
 
     def __init__(self, lib: ctypes.CDLL, checker: Any) -> None:
         """``checker``: a :class:`planner.collision.FootprintChecker` (not imported: it imports this)."""
-        field = checker.field
-        flat = field._flat  # (set in DistanceField.__post_init__)
-        n_a, n_b = field._pshape
-        ox, oy, _ = field.grid.origin
-        self._keep = [_f64(flat), _f64(checker.coarse_points), _f64(checker.coarse_radii), _f64(checker.points),
-                      _f64(checker.radii), _f64(checker.outline)]
-        flat, crs, crs_r, pts, pts_r, outl = self._keep
-        self._struct = _Footprint(flat.ctypes.data, n_a, n_b, float(ox), float(oy), 1.0 / field.spacing,
-                                  float(field.spacing), float(checker.centre[0]), float(checker.centre[1]),
-                                  float(checker.r_circ), float(checker.r_in), crs.ctypes.data, crs_r.ctypes.data,
-                                  len(crs), pts.ctypes.data, pts_r.ctypes.data, len(pts), outl.ctypes.data, len(outl))
+        self._struct, self._keep = _footprint_struct(checker.field, checker)
         self._fp = ctypes.addressof(self._struct)
         self._lib = lib
         self._offsets: weakref.WeakKeyDictionary[Any, _OffsetsEntry] = weakref.WeakKeyDictionary()
         self._offsets_lock = threading.Lock()
-        self.n_coarse, self.n_outline = len(crs), len(outl)
+        self.n_coarse, self.n_outline = len(checker.coarse_points), len(checker.outline)
 
     @staticmethod
     def _poses(p: np.ndarray, c: np.ndarray, s: np.ndarray, *more: np.ndarray) -> list[np.ndarray]:
