@@ -140,26 +140,34 @@ int64_t caws_clearance(const caws_footprint *f, const double *poses, const doubl
 
 /* FootprintChecker._points_clear over the poses idx[k] (all of them when idx is NULL): ok[k] = every
  * point of tier `tier` (0 coarse, 1 fine) clears its radius + margin[k]. Returns how many are clear. */
-int64_t caws_points_clear(const caws_footprint *f, const double *poses, const double *c, const double *s,
-                          const int64_t *idx, int64_t k, int tier, const double *margin, uint8_t *ok) {
+/* True when every point of tier `tier` (0 coarse, 1 fine) of the footprint at pose p (c, s: its
+ * heading's cosine and sine) clears its radius + margin. */
+static inline int pose_clear(const caws_footprint *f, const double *p, double c, double s, int tier, double margin) {
     const double *q = tier ? f->pts : f->crs;
     const double *radius = tier ? f->pts_r : f->crs_r;
-    int64_t n = tier ? f->n_p : f->n_c, n_ok = 0;
+    int64_t n = tier ? f->n_p : f->n_c;
+    for (int64_t j = 0; j < n; ++j) {
+        double qx = q[2 * j], qy = q[2 * j + 1];
+        double d = clearance_at(f, p[0] + c * qx - s * qy, p[1] + s * qx + c * qy);
+        if (!(d >= radius[j] + margin))
+            return 0;
+    }
+    return 1;
+}
+
+/* ClearancePolicy's exempt zones (planner.collision.FloorZones.exempt): within sqrt(zone2) of a or b. */
+static inline int exempt(double x, double y, double zone2, double ax, double ay, double bx, double by) {
+    double dx = x - ax, dy = y - ay, ex = x - bx, ey = y - by;
+    return (dx * dx + dy * dy <= zone2) || (ex * ex + ey * ey <= zone2);
+}
+
+int64_t caws_points_clear(const caws_footprint *f, const double *poses, const double *c, const double *s,
+                          const int64_t *idx, int64_t k, int tier, const double *margin, uint8_t *ok) {
+    int64_t n_ok = 0;
     for (int64_t t = 0; t < k; ++t) {
         int64_t i = idx ? idx[t] : t;
-        const double *p = poses + 3 * i;
-        double m = margin[t];
-        uint8_t clear = 1;
-        for (int64_t j = 0; j < n; ++j) {
-            double qx = q[2 * j], qy = q[2 * j + 1];
-            double d = clearance_at(f, p[0] + c[i] * qx - s[i] * qy, p[1] + s[i] * qx + c[i] * qy);
-            if (!(d >= radius[j] + m)) {
-                clear = 0;
-                break;
-            }
-        }
-        ok[t] = clear;
-        n_ok += clear;
+        ok[t] = (uint8_t)pose_clear(f, poses + 3 * i, c[i], s[i], tier, margin[t]);
+        n_ok += ok[t];
     }
     return n_ok;
 }
@@ -183,29 +191,18 @@ int64_t caws_sweep_clearance(const caws_footprint *f, const double *poses, const
                 return 0;
     int64_t n_todo = caws_clearance(f, poses, c, s, val, off, m, cap, out, todo);
     if (has_floor)
-        for (int64_t i = 0; i < m; ++i) {
-            double dx = poses[3 * i] - ax, dy = poses[3 * i + 1] - ay;
-            double ex = poses[3 * i] - bx, ey = poses[3 * i + 1] - by;
-            int exempt = (dx * dx + dy * dy <= zone2) || (ex * ex + ey * ey <= zone2);
-            if (!exempt && out[i] < minimum)
+        for (int64_t i = 0; i < m; ++i)
+            if (out[i] < minimum && !exempt(poses[3 * i], poses[3 * i + 1], zone2, ax, ay, bx, by))
                 return 0;
-        }
     if (verified)
         return 1;
     if (cap < margin)
         return 2;
     if (n_todo == 0)
         return 1;
-    for (int64_t t = 0; t < n_todo; ++t) {
-        int64_t i = todo[t];
-        const double *p = poses + 3 * i;
-        for (int64_t j = 0; j < f->n_p; ++j) {
-            double qx = f->pts[2 * j], qy = f->pts[2 * j + 1];
-            double d = clearance_at(f, p[0] + c[i] * qx - s[i] * qy, p[1] + s[i] * qx + c[i] * qy);
-            if (!(d >= f->pts_r[j] + margin))
-                return 2;
-        }
-    }
+    for (int64_t t = 0; t < n_todo; ++t)
+        if (!pose_clear(f, poses + 3 * todo[t], c[todo[t]], s[todo[t]], 1, margin))
+            return 2;
     return 1;
 }
 
@@ -417,11 +414,8 @@ int64_t caws_expand(const caws_expander *e, double px, double py, double pth, do
         for (int64_t t = 0; t < m; ++t) {
             double clr = cv[t], g = gv[t];
             int keep = 1;
-            if (e->minimum > 0.0 && !(clr >= e->minimum)) {
-                double dx = xv[t] - e->sx, dy = yv[t] - e->sy;
-                double hx = xv[t] - e->gx, hy = yv[t] - e->gy;
-                keep = (dx * dx + dy * dy <= e->zone2) || (hx * hx + hy * hy <= e->zone2);
-            }
+            if (e->minimum > 0.0 && !(clr >= e->minimum))
+                keep = exempt(xv[t], yv[t], e->zone2, e->sx, e->sy, e->gx, e->gy);
             if (e->use_penalty) {
                 g = g + (e->half_ppm * e->travel[sel[t]]) * (sf_parent + shortfall(clr, e->inv_desired));
                 keep = keep && (g < e->best_g[keyv[t]]);
