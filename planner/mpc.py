@@ -243,6 +243,12 @@ class Mpc:
 
     def _solvers(self, nlp: dict[str, Any]) -> tuple[ca.Function, ca.Function]:
         """(cold, warm) IPOPT instances of the one NLP."""
+        cold, warm = self.solver_options()
+        return ca.nlpsol("follower_mpc_cold", "ipopt", nlp, cold), ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
+
+    def solver_options(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The IPOPT options of the (cold, warm) instances (``benchmarks/mpc_replay_bench.py``
+        replays recorded problems with variants of them)."""
         p = self.params
         opts: dict[str, Any] = {
             "ipopt.print_level": 0,
@@ -261,14 +267,13 @@ class Mpc:
             "ipopt.mumps_scaling": 0,
             "ipopt.mumps_permuting_scaling": 0,
         }
-        #: from scratch (a new trajectory, after a rest): a moderate barrier
-        cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, opts)
+        #: from scratch (a new trajectory, after a rest): a moderate barrier (``opts``).
         # Warm-started from the shifted previous solution and its multipliers: start the barrier
         # near the previous one's end and keep the iterate where it was (far fewer iterations
         # than a cold start, tracking unchanged); from scratch this barrier struggles.
         warm: dict[str, Any] = {**opts, "ipopt.mu_init": 1e-5, "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6}
-        return cold, ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
+        return opts, warm
 
     def initial_guess(self, s0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """Warm start: the previous solution shifted by one interval, else the reference."""
