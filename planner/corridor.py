@@ -92,8 +92,7 @@ def _grid_points(
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Cell centres covering each rectangle (padded with NaN), world frame (H, M, 2), validity mask
     and the certification radius (half the largest cell diagonal)."""
-    nu = np.maximum(1, np.ceil((u1 - u0) / spacing - 1e-9)).astype(int)
-    nv = np.maximum(1, np.ceil((v1 - v0) / spacing - 1e-9)).astype(int)
+    nu, nv, radius = _cell_counts(u0, u1, v0, v1, spacing)
     mu, mv = int(nu.max()), int(nv.max())
     iu = (np.arange(mu)[None, :] + 0.5) / nu[:, None]  # (H, mu) fractions
     iv = (np.arange(mv)[None, :] + 0.5) / nv[:, None]
@@ -104,10 +103,19 @@ def _grid_points(
     V = np.broadcast_to(vv[:, None, :], ok.shape)
     c, s = np.cos(phi)[:, None, None], np.sin(phi)[:, None, None]
     pts = np.stack([c * U - s * V, s * U + c * V], axis=-1).reshape(len(phi), -1, 2)
+    return pts, ok.reshape(len(phi), -1), radius
+
+
+def _cell_counts(
+    u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Covering cells per rectangle along u and v (at most ``spacing`` wide, at least one) and the
+    certification radius (half the largest cell diagonal)."""
+    nu = np.maximum(1, np.ceil((u1 - u0) / spacing - 1e-9)).astype(int)
+    nv = np.maximum(1, np.ceil((v1 - v0) / spacing - 1e-9)).astype(int)
     du = (u1 - u0) / nu
     dv = (v1 - v0) / nv
-    radius = float(np.max(0.5 * np.hypot(du, dv)))
-    return pts, ok.reshape(len(phi), -1), radius
+    return nu, nv, float(np.max(0.5 * np.hypot(du, dv)))
 
 
 def _free(
@@ -117,6 +125,11 @@ def _free(
     """Per rectangle: certified obstacle-free (every covering disc inside the free space)."""
     if len(phi) == 0:
         return np.zeros(0, dtype=bool)
+    compiled = getattr(field, "boxes_free", None)
+    if compiled is not None:
+        # the same cells and verdicts in C, without building the centres (~5 ms of a car-park plan)
+        nu, nv, radius = _cell_counts(u0, u1, v0, v1, spacing)
+        return np.asarray(compiled(u0, u1, v0, v1, phi, nu, nv, radius + clearance), dtype=bool)
     pts, ok, radius = _grid_points(u0, u1, v0, v1, phi, spacing)
     d = np.asarray(field(pts.reshape(-1, 2)), dtype=float).reshape(ok.shape)
     d = np.where(ok, d, np.inf)

@@ -617,3 +617,35 @@ void caws_field_clearance(const caws_footprint *f, const double *xy, int64_t n, 
     for (int64_t i = 0; i < n; ++i)
         out[i] = clearance_at(f, xy[2 * i], xy[2 * i + 1]);
 }
+
+/* planner.verify._clearance: per pose (m, 3) the smallest clearance over body points q (n, 2)
+ * placed at it (c, s: the poses' cos and sin, from NumPy), in the order NumPy transforms them. */
+void caws_field_pose_min(const caws_footprint *f, const double *poses, const double *c, const double *s, int64_t m,
+                         const double *q, int64_t n, double *out) {
+    for (int64_t i = 0; i < m; ++i)
+        out[i] = points_min(f, poses[3 * i], poses[3 * i + 1], c[i], s[i], q, NULL, n);
+}
+
+/* planner.corridor._free: per box (u0..u1 × v0..v1 in its frame at angle phi, c and s its cos and
+ * sin), whether every centre of its nu × nv covering cells has clearance ≥ need; the cell centres
+ * are computed as corridor._grid_points computes them. Stops at a box's first failing centre. */
+void caws_boxes_free(const caws_footprint *f, const double *u0, const double *u1, const double *v0, const double *v1,
+                     const double *c, const double *s, const int64_t *nu, const int64_t *nv, int64_t m, double need,
+                     uint8_t *out) {
+    for (int64_t i = 0; i < m; ++i) {
+        double du = u1[i] - u0[i], dv = v1[i] - v0[i];
+        double fu = (double)nu[i], fv = (double)nv[i];
+        uint8_t ok = 1;
+        for (int64_t a = 0; a < nu[i] && ok; ++a) {
+            double uu = u0[i] + (((double)a + 0.5) / fu) * du;
+            for (int64_t b = 0; b < nv[i]; ++b) {
+                double vv = v0[i] + (((double)b + 0.5) / fv) * dv;
+                if (!(clearance_at(f, c[i] * uu - s[i] * vv, s[i] * uu + c[i] * vv) >= need)) {
+                    ok = 0;
+                    break;
+                }
+            }
+        }
+        out[i] = ok;
+    }
+}

@@ -133,6 +133,10 @@ def _load() -> ctypes.CDLL | None:
     lib.caws_sweep_clearance.restype = _I
     lib.caws_field_clearance.argtypes = [_P, _P, _I, _P]
     lib.caws_field_clearance.restype = None
+    lib.caws_field_pose_min.argtypes = [_P, _P, _P, _P, _I, _P, _I, _P]
+    lib.caws_field_pose_min.restype = None
+    lib.caws_boxes_free.argtypes = [_P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _D, _P]
+    lib.caws_boxes_free.restype = None
     lib.caws_grid_dijkstra.argtypes = [_P, _I, _I, _I, _I, _P]
     lib.caws_grid_dijkstra.restype = _I
     lib.caws_expand.argtypes = [_P, _D, _D, _D, _D, _D, _D, _D, _I, _I, _I, _P, _P, _P, _P, _P]
@@ -172,12 +176,45 @@ class FieldClearance:
         self._struct, self._keep = _footprint_struct(field)
         self._fp = ctypes.addressof(self._struct)
         self._fn = lib.caws_field_clearance
+        self._pose_min = lib.caws_field_pose_min
+        self._boxes_free = lib.caws_boxes_free
 
     def __call__(self, xy: np.ndarray, /) -> np.ndarray:
         pts = _f64(np.asarray(xy, dtype=float).reshape(-1, 2))
         out = np.empty(len(pts))
         self._fn(self._fp, pts.ctypes.data, len(pts), out.ctypes.data)
         return out
+
+    def pose_min(self, points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Per pose ``(M, 3)`` the smallest clearance of body ``points`` ``(P, 2)`` placed at it
+        (the verifier's footprint test): the clearance of ``M × P`` world points without building
+        them, bit-identical to transforming them with NumPy (:func:`planner.verify._transform`) and
+        taking the minimum. ``inf`` for no points."""
+        q = _f64(np.asarray(points, dtype=float).reshape(-1, 2))
+        pose = _f64(np.asarray(poses, dtype=float).reshape(-1, 3))
+        c, s = _f64(np.cos(pose[:, 2])), _f64(np.sin(pose[:, 2]))
+        out = np.empty(len(pose))
+        self._pose_min(self._fp, pose.ctypes.data, c.ctypes.data, s.ctypes.data, len(pose), q.ctypes.data, len(q),
+                       out.ctypes.data)
+        return out
+
+    def boxes_free(self, u0: np.ndarray, u1: np.ndarray, v0: np.ndarray, v1: np.ndarray, phi: np.ndarray,
+                   nu: np.ndarray, nv: np.ndarray, need: float) -> np.ndarray:
+        """Per oriented box (``u0..u1 × v0..v1`` in the frame at angle ``phi``) whether every
+        centre of its ``nu × nv`` covering cells has clearance ≥ ``need`` (the corridor's
+        certification, :func:`planner.corridor._free`), stopping at a box's first failing centre:
+        bit-identical verdicts, without building the centres."""
+        arrs = [_f64(np.asarray(a, dtype=float).ravel()) for a in (u0, u1, v0, v1)]
+        ang = np.asarray(phi, dtype=float).ravel()
+        c, s = _f64(np.cos(ang)), _f64(np.sin(ang))
+        ni = [np.ascontiguousarray(np.asarray(n, dtype=np.int64).ravel()) for n in (nu, nv)]
+        m = len(ang)
+        if any(len(a) != m for a in (*arrs, *ni)):
+            raise ValueError("boxes_free: every per-box array needs one entry per box")
+        out = np.zeros(m, dtype=np.uint8)
+        self._boxes_free(self._fp, *(a.ctypes.data for a in arrs), c.ctypes.data, s.ctypes.data,
+                         *(n.ctypes.data for n in ni), m, float(need), out.ctypes.data)
+        return out.astype(bool)
 
 
 def _footprint_struct(field: Any, checker: Any = None) -> tuple[_Footprint, list[np.ndarray]]:

@@ -212,6 +212,17 @@ def _footprint_points_cached(footprint: tuple[tuple[float, ...], ...], spacing: 
     return boundary, grid
 
 
+def _pose_min(distance_field: ClearanceField, points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Per pose (S, 3) the smallest clearance of the body ``points`` (P, 2) placed there; in C when
+    the field offers it (:meth:`planner.search_kernel.FieldClearance.pose_min`: the same bits, no
+    S × P temporaries: ~5 ms of a car-park plan in NumPy)."""
+    compiled = getattr(distance_field, "pose_min", None)
+    if compiled is not None:
+        return np.asarray(compiled(points, pose), dtype=float)
+    world = _transform(points, pose)
+    return np.asarray(distance_field(world.reshape(-1, 2)), dtype=float).reshape(world.shape[:2]).min(axis=1)
+
+
 def _transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Body points (P, 2) at poses (S, 3) → world (S, P, 2)."""
     c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
@@ -479,12 +490,8 @@ def _clearance(
     only enter a moving footprint through its boundary)."""
     boundary, grid = _footprint_points(vehicle, prm.footprint_spacing)
     full = np.vstack([boundary, grid])
-    knots = _transform(full, traj.pose)
-    d_knots = np.asarray(distance_field(knots.reshape(-1, 2)), dtype=float).reshape(knots.shape[:2])
-    dense = _transform(boundary, smp.pose)
-    d_dense = np.asarray(distance_field(dense.reshape(-1, 2)), dtype=float).reshape(dense.shape[:2])
-    mk = d_knots.min(axis=1)
-    md = d_dense.min(axis=1)
+    mk = _pose_min(distance_field, full, traj.pose)
+    md = _pose_min(distance_field, boundary, smp.pose)
     if float(mk.min()) <= float(md.min()):
         j = int(np.argmin(mk))
         worst, tt, kk = float(mk[j]), float(traj.t[j]), j

@@ -368,3 +368,52 @@ def test_the_load_time_self_test_rejects_a_library_with_other_bits(tmp_path: Pat
     off.caws_field_clearance.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p]
     off.caws_field_clearance.restype = None
     assert not search_kernel._same_bits_as_numpy(off)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_verifier_and_corridor_tests_are_bit_identical_in_c(seed: int, carpark_checker: FootprintChecker) -> None:
+    """``FieldClearance.pose_min`` against the verifier's NumPy transform and minimum, and
+    ``FieldClearance.boxes_free`` against the corridor's NumPy cell centres and test, on the car park
+    (seed 0) and random maps: poses on and off the map, lattice ties, boxes from one cell to many,
+    a clearance need at the boxes' median smallest centre clearance (both verdicts, the ≥ boundary)."""
+    from planner import corridor, verify
+
+    rng = np.random.default_rng(700 + seed)
+    checker = carpark_checker if seed == 0 else random_checker(rng)
+    field = checker.field
+    compiled = search_kernel.field_clearance(field)
+    assert compiled is not None
+    poses = random_poses(rng, checker, 300)
+    body = np.vstack([checker.points, rng.uniform(-1.5, 1.5, (17, 2))])
+    ref = np.asarray(field(verify._transform(body, poses).reshape(-1, 2))).reshape(len(poses), -1).min(axis=1)
+    assert same_bits(compiled.pose_min(body, poses), ref)
+    assert same_bits(verify._pose_min(compiled, body, poses), verify._pose_min(field, body, poses))
+    # strided (non-contiguous) inputs read the same
+    assert same_bits(compiled.pose_min(np.asfortranarray(body), np.asfortranarray(poses)), ref)
+    m = 200
+    u0, v0 = rng.uniform(-3.0, 0.0, m), rng.uniform(-2.0, 0.0, m)
+    u1, v1 = u0 + rng.uniform(0.01, 4.0, m), v0 + rng.uniform(0.01, 3.0, m)
+    shift = random_poses(rng, checker, m)
+    u0, u1 = u0 + shift[:, 0], u1 + shift[:, 0]
+    v0, v1 = v0 + shift[:, 1], v1 + shift[:, 1]
+    phi = rng.uniform(-math.pi, math.pi, m)
+    spacing = float(rng.uniform(0.05, 0.5))
+    pts, ok, radius = corridor._grid_points(u0, u1, v0, v1, phi, spacing)
+    d = np.where(ok, np.asarray(field(pts.reshape(-1, 2))).reshape(ok.shape), np.inf)
+    lowest = d.min(axis=1)
+    split = float(np.median(lowest)) - radius
+    for clearance in (0.0, float(rng.uniform(0.0, 0.8)), split):
+        want = corridor._free(field, u0, u1, v0, v1, phi, spacing, clearance)
+        assert np.array_equal(want, np.all(d >= radius + clearance, axis=1))
+        got = corridor._free(compiled, u0, u1, v0, v1, phi, spacing, clearance)
+        assert got.dtype == bool and np.array_equal(got, want), f"clearance {clearance}"
+    # the median need splits the boxes: both verdicts are compared there
+    assert 0 < corridor._free(field, u0, u1, v0, v1, phi, spacing, split).sum() < m
+
+
+def test_the_c_box_test_refuses_mismatched_arrays(carpark_checker: FootprintChecker) -> None:
+    compiled = search_kernel.field_clearance(carpark_checker.field)
+    assert compiled is not None
+    one, two = np.zeros(1), np.zeros(2)
+    with pytest.raises(ValueError, match="one entry per box"):
+        compiled.boxes_free(one, two, one, one, one, np.ones(1, int), np.ones(1, int), 0.0)
