@@ -67,13 +67,35 @@ def _preset(name: str) -> Path:
     return Path(str(files("bridge").joinpath("vehicles", f"{name}.toml")))
 
 
-def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, no reflection, xorout 0xFF), bit by bit."""
+def _crc8_bitwise(data: bytes) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, no reflection, xorout 0xFF), bit by bit: the
+    definition, written here independently of :mod:`bridge.can.crc` (the checker trusts no code
+    of the stack it checks)."""
     crc = 0xFF
     for byte in data:
         crc ^= byte
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def _register_table() -> tuple[int, ...]:
+    """Each register value's successor after one byte, from the bitwise definition above: feeding
+    the byte ``r`` into a register holding 0 runs the same eight steps (the register is ``r`` after
+    the XOR either way); undo the init and the final XOR of :func:`_crc8_bitwise` around it."""
+    return tuple(_crc8_bitwise(bytes([r ^ 0xFF])) ^ 0xFF for r in range(256))
+
+
+_TABLE = _register_table()
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850 of ``data``: :func:`_crc8_bitwise`'s value, one table look-up per byte (the
+    checker computes one per frame it sees: bit by bit it was ~3 % of a lockstep trial)."""
+    crc = 0xFF
+    table = _TABLE
+    for byte in data:
+        crc = table[crc ^ byte]
     return crc ^ 0xFF
 
 
