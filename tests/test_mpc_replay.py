@@ -69,3 +69,26 @@ def test_a_malformed_variant_is_refused_with_the_expected_form(bench: ModuleType
 
 def test_a_variant_value_keeps_its_type(bench: ModuleType) -> None:
     assert bench.parse_variant("v:a=3,b=1e-4,c=adaptive") == ("v", {"a": 3, "b": 1e-4, "c": "adaptive"})
+
+
+def test_the_fatrop_variant_solves_the_same_problem(bench: ModuleType, recording: dict[str, Any]) -> None:
+    """The stage-ordered NLP fatrop solves is the shipped one re-arranged: the same optimum (to the
+    solvers' tolerances) on every recorded problem, from a cold start each time. At fatrop's tol
+    1e-4, IPOPT's acceptable level here: at 1e-6 fatrop crawls on the dual infeasibility once it
+    has the optimum (7 of these 33 problems ran to 1,001 iterations)."""
+    lines, deviation = bench.replay(recording, [("base", {}), ("fatrop", {"tol": 1e-4, "mu_init": 1e-2})])
+    assert "0 failed" in lines[1], lines[1]
+    assert float(np.median(deviation[1])) < 1e-2 and float(deviation[1].max()) < 0.2, deviation[1]
+
+
+def test_a_failed_fatrop_solve_is_redone_by_ipopt(bench: ModuleType, recording: dict[str, Any]) -> None:
+    """The closed-loop experiment's fallback: fatrop stopped after one iteration fails, the shipped
+    IPOPT MPC gives the command."""
+    a = recording["arrays"]
+    cls = bench._FatropWithFallback
+    cls.options, cls.fallbacks = {"max_iter": 1}, 0
+    m = cls(recording["vehicle"], recording["params"])
+    wa = None if np.isnan(a["wa"][0]).all() else a["wa"][0]
+    sol = m.solve(a["s0"][0], a["ref"][0], wa)
+    assert cls.fallbacks == 1 and sol.ok
+    assert np.array_equal(np.concatenate([sol.states.ravel(), sol.controls.ravel()]), a["solution"][0])
