@@ -172,17 +172,13 @@ class FatropMpc(mpc.Mpc):
         import casadi as ca
 
         p, n, veh = self.params, self.n, self.vehicle
-        dt = p.dt
         S = [ca.SX.sym(f"s{k}", 6) for k in range(n + 1)]
         U = [ca.SX.sym(f"u{k}", 3) for k in range(n)]
         E = [ca.SX.sym(f"e{k}", 4) for k in range(n + 1)]  # E[k]: knot k's slacks (E[0] unused)
         s0, ref = ca.SX.sym("s0", 6), ca.SX.sym("ref", 6, n + 1)
         line = ca.SX.sym("line", 2, veh.n_wheels)
 
-        def phi(s: Any, a: Any) -> Any:
-            return ca.vertcat(s[0:3] + s[3:6] * dt + 0.5 * a * dt * dt, s[3:6] + a * dt)
-
-        s_rows = ca.horzcat(*S[:n], phi(S[n - 1], U[n - 1]))  # knot N's rows in stage N-1's variables
+        s_rows = ca.horzcat(*S[:n], self.step(S[n - 1], U[n - 1]))  # knot N's rows in stage N-1's variables
         u_mat, e_mat = ca.horzcat(*U), ca.horzcat(*E[1:])
         g: list[Any] = []
         lbg: list[float] = []
@@ -198,12 +194,11 @@ class FatropMpc(mpc.Mpc):
         idx_e: list[np.ndarray] = []
         off = 0
         for k in range(n):
-            g.append(S[k + 1] - phi(S[k], U[k]))
+            g.append(S[k + 1] - self.step(S[k], U[k]))
             lbg += [0.0] * 6
             ubg += [0.0] * 6
             equality += [True] * 6
-            a = U[k]
-            cost += p.w_acc * (a[0] ** 2 + a[1] ** 2) + p.w_yaw_acc * a[2] ** 2
+            cost += self.control_cost(U[k])
             rows = mpc._Rows()
             knots = ([k] if k >= 1 else []) + ([n] if k == n - 1 else [])
             for kk in knots:

@@ -172,15 +172,24 @@ class Mpc:
 
     def _dynamics(self, rows: _Rows, s: Any, u: Any) -> Any:
         """The zero-order-hold double integrator as equality rows; returns the control cost."""
-        p, dt = self.params, self.params.dt
         cost: Any = 0
         for k in range(self.n):
-            pos, vel = s[0:3, k], s[3:6, k]
             acc = u[:, k]
-            nxt = ca.vertcat(pos + vel * dt + 0.5 * acc * dt * dt, vel + acc * dt)
-            rows.add(s[:, k + 1] - nxt, 0.0, 0.0, 6)
-            cost += p.w_acc * (acc[0] ** 2 + acc[1] ** 2) + p.w_yaw_acc * acc[2] ** 2
+            rows.add(s[:, k + 1] - self.step(s[:, k], acc), 0.0, 0.0, 6)
+            cost += self.control_cost(acc)
         return cost
+
+    def step(self, state: Any, acc: Any) -> Any:
+        """The state one interval on under constant acceleration ``acc`` (the exact zero-order
+        hold of the double integrator)."""
+        dt = self.params.dt
+        pos, vel = state[0:3], state[3:6]
+        return ca.vertcat(pos + vel * dt + 0.5 * acc * dt * dt, vel + acc * dt)
+
+    def control_cost(self, acc: Any) -> Any:
+        """One interval's acceleration cost."""
+        p = self.params
+        return p.w_acc * (acc[0] ** 2 + acc[1] ** 2) + p.w_yaw_acc * acc[2] ** 2
 
     def _wheel_rows(self, rows: _Rows, k: int, s: Any, u: Any, slack: Any, line: Any) -> None:
         """Knot k's soft wheel rows: speed, steering rate against the commanded lines, steering
