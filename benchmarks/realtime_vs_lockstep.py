@@ -60,7 +60,7 @@ error 0.0175 m; every figure from a run of this script, raw outputs summarised i
 5. **The dynamic (MuJoCo) plant** (``--plant dynamic``, one run): lockstep λ 1.94e-6, real time
    as recorded 4.54e-5, paired by sender stamp 1.96e-6; tracking error 0.0188 m against 0.0185 m.
 
-``--solve-pairs`` (issue 12, lockstep, 14 car-park pairs, thread CPU time and IPOPT iterations
+``--solve-pairs`` (issue 12, lockstep, 14 car-park pairs, thread CPU time and solver iterations
 per solve, machine shared with other work): OMNI followed *with* the steering-rate rows
 (``--rate-rows-always``, the follower before) p99 110.5 ms CPU, 102 iterations, 3 solves at the
 iteration limit, 13 of 14 arrived; *without* them (now) p99 26.7 ms, 27 iterations, none at the
@@ -295,7 +295,7 @@ def realtime_diagnostics(vehicle: Vehicle, res: RealtimeResult, m: RunMetrics, m
 
 
 def _instrument_mpc() -> list[tuple[float, int]]:
-    """Wrap the follower MPC's solve in this process to record (thread CPU s, IPOPT iterations)
+    """Wrap the follower MPC's solve in this process to record (thread CPU s, solver iterations)
     per call: wall time swings with whatever else the machine runs, these do not."""
     from planner.mpc import Mpc
 
@@ -303,11 +303,9 @@ def _instrument_mpc() -> list[tuple[float, int]]:
     real = Mpc.solve
 
     def solve(self: Any, *a: Any, **kw: Any) -> Any:
-        warm = self._lam_x is not None and self._lam_g is not None
         c0 = time.thread_time()
         sol = real(self, *a, **kw)
-        stats = (self._warm if warm else self._cold).stats()
-        seen.append((time.thread_time() - c0, int(stats.get("iter_count", 0))))
+        seen.append((time.thread_time() - c0, sol.iterations))
         return sol
 
     Mpc.solve = solve  # type: ignore[method-assign]
@@ -315,7 +313,7 @@ def _instrument_mpc() -> list[tuple[float, int]]:
 
 
 def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], rate_rows_always: bool) -> int:
-    """Follower MPC solve times (perf_counter around IPOPT, in this process) per method over
+    """Follower MPC solve times (perf_counter around the solver, in this process) per method over
     lockstep runs of ``pairs``: issue 12's OMNI p99, and what the change does to the runs."""
     if rate_rows_always:
         import planner.follower as follower_mod
@@ -351,7 +349,7 @@ def solve_stats(pairs: list[str], vehicle_arg: str | None, methods: list[str], r
         cpu_s = [c for c, _i in cpu]
         iters = [i for _c, i in cpu]
         print(f"{method}: follower solve CPU (thread time) p50 {pct(cpu_s, 50) * 1e3:.2f} ms, "
-              f"p99 {pct(cpu_s, 99) * 1e3:.2f} ms; IPOPT iterations p50 {pct(iters, 50):.0f}, "
+              f"p99 {pct(cpu_s, 99) * 1e3:.2f} ms; iterations p50 {pct(iters, 50):.0f}, "
               f"p99 {pct(iters, 99):.0f}, max {max(iters, default=0)}", flush=True)
         print(f"{method}: follower solve p50 {pct(times, 50) * 1e3:.2f} ms, p99 {pct(times, 99) * 1e3:.2f} ms, "
               f"max {max(times, default=math.nan) * 1e3:.2f} ms over {len(times)} solves "

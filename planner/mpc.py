@@ -18,8 +18,14 @@ can sit slightly outside a limit (slip, noise), and an infeasible QP at 10 Hz wo
 robot without a command. The first state is the measurement (hard).
 
 The NLP is built once per (vehicle, params) with every reference and the commanded wheel angles as
-parameters, solved with IPOPT warm-started from the shifted previous solution (two solver
-instances of the one NLP: barrier settings for a cold and for a warm start).
+parameters, in stage order (per interval k: the state s_k, the controls u_k and the slacks of the
+knots whose rows stage k holds), so every row is local to one stage. It is solved by
+fatrop (:attr:`MpcParams.solver`), which exploits that structure, from the shifted previous
+solution; a solve fatrop does not finish is redone by IPOPT from the same start (cold), so a
+hard problem still gets a command. Why fatrop: on the bench's recorded problems a solve costs
+~0.8 ms + 0.27 ms per iteration against IPOPT's ~2.3 ms + 0.85 ms (``benchmarks/mpc_replay_bench.py``),
+which brought the bench's slowest solves (p99) under 10 ms for every method. ``solver="ipopt"``
+solves the same NLP with IPOPT alone, warm-started with the previous multipliers.
 """
 
 from __future__ import annotations
@@ -54,8 +60,17 @@ class MpcParams:
     w_yaw_acc: float = 0.2  #: weight on yaw acceleration
     w_terminal: float = 5.0  #: multiplier of the tracking weights at the last knot
     w_slack: float = 1.0e3  #: L1 weight of wheel-constraint slack
+    #: "fatrop" (IPOPT redoes a solve it does not finish) or "ipopt" (alone, multiplier warm start)
+    solver: str = "fatrop"
+    #: fatrop's tolerance: IPOPT's acceptable level here. At 1e-6 fatrop crawls on the dual
+    #: infeasibility once it has the optimum (49–66 of 1,499 recorded OMNI problems ran into max_iter).
+    fatrop_tol: float = 1e-4
+    #: fatrop's first barrier parameter: the shifted previous solution is close to the optimum
+    fatrop_mu_init: float = 1e-2
+    #: fatrop has no wall-time limit: this bounds a solve (~0.3 ms an iteration) before IPOPT takes over
+    fatrop_max_iter: int = 100
     max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
-    max_iter: int = 200  #: bounded in time by max_wall_s anyway
+    max_iter: int = 200  #: IPOPT; bounded in time by max_wall_s anyway
     tol: float = 1e-6  #: IPOPT tol
     acceptable_tol: float = 1e-4  #: IPOPT acceptable_tol (after acceptable_iter such iterations)
     acceptable_iter: int = 1  #: one acceptable iteration suffices at 10 Hz (tracking unchanged)
@@ -79,6 +94,8 @@ class MpcSolution:
     status: str
     solve_s: float
     max_slack: float
+    iterations: int = 0  #: solver iterations (fatrop's plus IPOPT's when IPOPT redid the solve)
+    fallback: bool = False  #: IPOPT redid a solve fatrop did not finish
 
 
 class _Rows:
@@ -97,26 +114,35 @@ class _Rows:
 
 @dataclass(frozen=True, eq=False)
 class _Built:
-    """The NLP of one (vehicle, params): its two solver instances, bounds and sizes. Shared by every
+    """The NLP of one (vehicle, params): its solver instances, bounds and layout. Shared by every
     :class:`Mpc` of that shape in a process (:data:`_BUILT`); the warm-start state stays per Mpc."""
 
-    cold: ca.Function
-    warm: ca.Function
+    fatrop: ca.Function | None  #: the primary solver (None with ``solver="ipopt"``)
+    cold: ca.Function  #: IPOPT from the shifted previous solution only (fatrop's fallback)
+    warm: ca.Function | None  #: IPOPT with the previous multipliers too (``solver="ipopt"``)
     lbx: np.ndarray
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    nx: int
-    n_s: int
+    idx_s: np.ndarray  #: (N+1, 6) indices of the knot states in x
+    idx_u: np.ndarray  #: (N, 3) indices of the controls
+    idx_e: np.ndarray  #: (4·N,) indices of the slacks, knots 1..N
     rate_rows: int
     #: a casadi Function's work memory is not shared safely across threads
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    @property
+    def nx(self) -> int:
+        """Decision variables."""
+        return int(self.lbx.size)
 
-#: Built NLPs by (vehicle, params). Why: building one costs ~0.15 s (the SX rows, then two IPOPT
+
+#: Built NLPs by (vehicle, params). Why: building one costs ~0.2 s (the SX rows, then the solver
 #: instances), and the lockstep bench starts a follower for every trial (400 per run); a follower
 #: node builds one per process either way. Few shapes exist per process (methods × rate rows).
 _BUILT = BoundedLru(16, 64 * MB, name="MPC cache")
+
+SOLVERS = ("fatrop", "ipopt")
 
 
 class Mpc:
@@ -125,6 +151,8 @@ class Mpc:
     def __init__(self, vehicle: Vehicle, params: MpcParams | None = None) -> None:
         self.vehicle = vehicle
         self.params = p = params or MpcParams()
+        if p.solver not in SOLVERS:
+            raise ValueError(f"MpcParams.solver {p.solver!r}: use one of {', '.join(SOLVERS)}")
         self.n = p.horizon
         key = (vehicle, p)
         built = _BUILT.get(key)
@@ -132,52 +160,87 @@ class Mpc:
             built = _BUILT.setdefault(key, self._build())
         self._built = built
         self.rate_rows = built.rate_rows  #: steering-rate rows in the NLP (0 with ``steer_lead_s=None``)
-        self._nx, self._n_s = built.nx, built.n_s
-        self._lbx, self._ubx, self._lbg, self._ubg = built.lbx, built.ubx, built.lbg, built.ubg
-        self._cold, self._warm = built.cold, built.warm
         self._last: MpcSolution | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
 
     def _build(self) -> _Built:
-        """The NLP with every reference and the commanded wheel angles as parameters."""
-        p, n = self.params, self.n
-        s = ca.SX.sym("s", 6, n + 1)
-        u = ca.SX.sym("u", 3, n)
-        # per knot k ≥ 1: one slack per wheel-constraint family
-        e = ca.SX.sym("e", 4, n)
-        s0 = ca.SX.sym("s0", 6)
+        """The stage-ordered NLP with every reference and the commanded wheel angles as parameters.
+
+        Stage k < N holds s_k, u_k and the slacks of knot k (knot 0 is the measurement and has
+        none; the last stage carries knot N's too). Its rows are the dynamics to s_{k+1} and knot
+        k's wheel rows; the last stage's also knot N's, written with s_N = Φ(s_{N−1}, u_{N−1}) —
+        exact, the dynamics being the double integrator — so every row is stage-local, as fatrop's
+        structure needs. The measured state is fixed through the bounds of s_0 (per solve).
+        """
+        p, n, veh = self.params, self.n, self.vehicle
+        S = [ca.SX.sym(f"s{k}", 6) for k in range(n + 1)]
+        U = [ca.SX.sym(f"u{k}", 3) for k in range(n)]
+        E = [ca.SX.sym(f"e{k}", 4) for k in range(n + 1)]  # E[k]: knot k's slacks (E[0] unused)
         ref = ca.SX.sym("ref", 6, n + 1)
         # per wheel: the unit vector of the rolling line it was last commanded to (body frame)
-        line = ca.SX.sym("line", 2, self.vehicle.n_wheels)
-        rows = _Rows()
-        self.rate_rows = 0  # counted by _wheel_rows
-        rows.add(s[:, 0] - s0, 0.0, 0.0, 6)
-        cost = self._dynamics(rows, s, u)
-        for k in range(1, n + 1):
-            self._wheel_rows(rows, k, s, u, e[:, k - 1], line)
-            cost += p.w_slack * ca.sum1(e[:, k - 1])
-        cost = self._add_tracking_cost(cost, s, ref)
-        x = ca.vertcat(ca.vec(s), ca.vec(u), ca.vec(e))
-        nx, n_s = int(x.shape[0]), 6 * (n + 1)
-        lbx, ubx = self._variable_bounds(nx, n_s)
-        nlp = {"x": x, "p": ca.vertcat(s0, ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*rows.g)}
-        cold, warm = self._solvers(nlp)
-        for a in (lbx, ubx):
-            a.setflags(write=False)
-        lbg, ubg = np.array(rows.lb), np.array(rows.ub)
-        lbg.setflags(write=False)
-        ubg.setflags(write=False)
-        return _Built(cold, warm, lbx, ubx, lbg, ubg, nx, n_s, self.rate_rows)
-
-    def _dynamics(self, rows: _Rows, s: Any, u: Any) -> Any:
-        """The zero-order-hold double integrator as equality rows; returns the control cost."""
+        line = ca.SX.sym("line", 2, veh.n_wheels)
+        s_rows = ca.horzcat(*S[:n], self.step(S[n - 1], U[n - 1]))  # knot N's rows in stage N-1's variables
+        u_mat, e_mat = ca.horzcat(*U), ca.horzcat(*E[1:])
+        g: list[Any] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        equality: list[bool] = []
+        ng: list[int] = []
+        nu: list[int] = []
+        parts: list[Any] = []
         cost: Any = 0
-        for k in range(self.n):
-            acc = u[:, k]
-            rows.add(s[:, k + 1] - self.step(s[:, k], acc), 0.0, 0.0, 6)
-            cost += self.control_cost(acc)
-        return cost
+        self.rate_rows = 0  # counted by _wheel_rows
+        for k in range(n):
+            g.append(S[k + 1] - self.step(S[k], U[k]))
+            lbg += [0.0] * 6
+            ubg += [0.0] * 6
+            equality += [True] * 6
+            cost += self.control_cost(U[k])
+            rows = _Rows()
+            knots = ([k] if k >= 1 else []) + ([n] if k == n - 1 else [])
+            for kk in knots:
+                self._wheel_rows(rows, kk, s_rows, u_mat, e_mat[:, kk - 1], line)
+                cost += p.w_slack * ca.sum1(E[kk])
+            g += rows.g
+            lbg += rows.lb
+            ubg += rows.ub
+            equality += [lo == hi for lo, hi in zip(rows.lb, rows.ub, strict=True)]
+            ng.append(len(rows.lb))
+            parts += [S[k], U[k]] + [E[kk] for kk in knots]
+            nu.append(3 + 4 * len(knots))
+        parts.append(S[n])
+        cost = self._add_tracking_cost(cost, ca.horzcat(*S), ref)
+        # the layout: offsets of each stage's blocks in x
+        idx_s, idx_u, idx_e = [], [], []
+        off = 0
+        for k in range(n):
+            idx_s.append(off + np.arange(6))
+            idx_u.append(off + 6 + np.arange(3))
+            off += 9
+            for _ in range(nu[k] // 4):  # (3 + 4·slack blocks) // 4 = slack blocks
+                idx_e.append(off + np.arange(4))
+                off += 4
+        idx_s.append(off + np.arange(6))
+        x = ca.vertcat(*parts)
+        nx = int(x.shape[0])
+        assert off + 6 == nx
+        lay = (np.array(idx_s), np.array(idx_u), np.concatenate(idx_e))
+        lbx, ubx = self._variable_bounds(nx, *lay)
+        nlp = {"x": x, "p": ca.vertcat(ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}
+        cold_opts, warm_opts = self.solver_options()
+        fatrop = warm = None
+        if p.solver == "fatrop":
+            structure = {"structure_detection": "manual", "N": n, "nx": [6] * (n + 1), "nu": [*nu, 0],
+                         "ng": [*ng, 0], "equality": equality}
+            fatrop = ca.nlpsol("follower_mpc_fatrop", "fatrop", nlp, {**self.fatrop_options(), **structure})
+        else:
+            warm = ca.nlpsol("follower_mpc", "ipopt", nlp, warm_opts)
+        cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, cold_opts)
+        arrays = [lbx, ubx, np.array(lbg), np.array(ubg), *lay]
+        for a in arrays:
+            a.setflags(write=False)
+        return _Built(fatrop, cold, warm, *arrays, self.rate_rows)
 
     def step(self, state: Any, acc: Any) -> Any:
         """The state one interval on under constant acceleration ``acc`` (the exact zero-order
@@ -236,24 +299,26 @@ class Mpc:
             cost += wt * p.w_vel * (d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
         return cost
 
-    def _variable_bounds(self, nx: int, n_s: int) -> tuple[np.ndarray, np.ndarray]:
-        """Yaw rate on the states, yaw acceleration on the controls, slack ≥ 0."""
-        p, vehicle, n = self.params, self.vehicle, self.n
+    def _variable_bounds(self, nx: int, idx_s: np.ndarray, idx_u: np.ndarray,
+                         idx_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Yaw rate on the states, yaw acceleration on the controls, slack ≥ 0 (s_0 is fixed to the
+        measurement per solve)."""
+        p, vehicle = self.params, self.vehicle
         lbx = np.full(nx, -np.inf)
         ubx = np.full(nx, np.inf)
-        for k in range(1, n + 1):
-            lbx[6 * k + 5] = -p.margin * vehicle.max_yaw_rate
-            ubx[6 * k + 5] = p.margin * vehicle.max_yaw_rate
-        for k in range(n):
-            lbx[n_s + 3 * k + 2] = -vehicle.max_yaw_accel
-            ubx[n_s + 3 * k + 2] = vehicle.max_yaw_accel
-        lbx[n_s + 3 * n :] = 0.0
+        rate = p.margin * vehicle.max_yaw_rate
+        lbx[idx_s[1:, 5]], ubx[idx_s[1:, 5]] = -rate, rate
+        lbx[idx_u[:, 2]], ubx[idx_u[:, 2]] = -vehicle.max_yaw_accel, vehicle.max_yaw_accel
+        lbx[idx_e] = 0.0
         return lbx, ubx
 
-    def _solvers(self, nlp: dict[str, Any]) -> tuple[ca.Function, ca.Function]:
-        """(cold, warm) IPOPT instances of the one NLP."""
-        cold, warm = self.solver_options()
-        return ca.nlpsol("follower_mpc_cold", "ipopt", nlp, cold), ca.nlpsol("follower_mpc", "ipopt", nlp, warm)
+    def fatrop_options(self) -> dict[str, Any]:
+        """The fatrop instance's options (``benchmarks/mpc_replay_bench.py`` replays recorded
+        problems with variants of them)."""
+        p = self.params
+        return {"print_time": False, "error_on_fail": False,
+                "fatrop": {"print_level": 0, "tol": p.fatrop_tol, "mu_init": p.fatrop_mu_init,
+                           "max_iter": p.fatrop_max_iter}}
 
     def solver_options(self) -> tuple[dict[str, Any], dict[str, Any]]:
         """The IPOPT options of the (cold, warm) instances (``benchmarks/mpc_replay_bench.py``
@@ -284,18 +349,18 @@ class Mpc:
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6}
         return opts, warm
 
-    def initial_guess(self, s0: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """Warm start: the previous solution shifted by one interval, else the reference."""
+    def initial_guess(self, s0: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Warm start, states (N+1, 6) and controls (N, 3): the previous solution shifted by one
+        interval, else the reference at rest."""
         n = self.n
         if self._last is not None and self._last.ok:
             st = np.vstack([self._last.states[1:], self._last.states[-1:]])
-            st[0] = s0
             ctl = np.vstack([self._last.controls[1:], self._last.controls[-1:]])
         else:
             st = ref.T.copy()
-            st[0] = s0
             ctl = np.zeros((n, 3))
-        return np.concatenate([st.reshape(-1), ctl.reshape(-1), np.zeros(4 * n)])
+        st[0] = s0
+        return st, ctl
 
     def _turn_bound(self, k: int) -> float | None:
         """rad, how far knot ``k``'s rolling lines may lie from the commanded ones (None: no row;
@@ -312,33 +377,42 @@ class Mpc:
         :param wheel_angles: (n_wheels,) rad, the angles the wheels were last commanded to (what
             the VCU holds at rest); None: the middle of each range.
         """
-        n = self.n
-        x0 = self.initial_guess(s0, ref)
+        b, n = self._built, self.n
+        st, ctl = self.initial_guess(s0, ref)
+        x0 = np.zeros(b.nx)
+        x0[b.idx_s] = st
+        x0[b.idx_u] = ctl
+        lbx, ubx = b.lbx.copy(), b.ubx.copy()
+        lbx[b.idx_s[0]] = ubx[b.idx_s[0]] = s0
         ang = np.mean(self.vehicle.steer_limits, axis=1) if wheel_angles is None else np.asarray(wheel_angles)
-        pv = np.concatenate([s0, ref.T.reshape(-1), np.column_stack([np.cos(ang), np.sin(ang)]).reshape(-1)])
-        args = {"x0": x0, "p": pv, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
-        solver = self._cold
-        if self._lam_x is not None and self._lam_g is not None:
-            args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
-            solver = self._warm
-        with self._built.lock:
+        pv = np.concatenate([ref.T.reshape(-1), np.column_stack([np.cos(ang), np.sin(ang)]).reshape(-1)])
+        args: dict[str, Any] = {"x0": x0, "p": pv, "lbx": lbx, "ubx": ubx, "lbg": b.lbg, "ubg": b.ubg}
+        fallback = False
+        with b.lock:
             t0 = time.perf_counter()
-            out = solver(**args)
+            if b.fatrop is not None:
+                out, status, ok, iterations = _run(b.fatrop, args)
+                if not ok:  # IPOPT, from the same start, gives the command
+                    fallback = True
+                    log.debug("fatrop did not finish (%s) after %d iterations: IPOPT redoes the solve",
+                              status, iterations)
+                    out, status, ok, more = _run(b.cold, args)
+                    iterations += more
+            else:
+                solver = b.cold
+                if self._lam_x is not None and self._lam_g is not None and b.warm is not None:
+                    args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
+                    solver = b.warm
+                out, status, ok, iterations = _run(solver, args)
             solve_s = time.perf_counter() - t0
-            stats = solver.stats()
-        status = str(stats.get("return_status", "?"))
-        ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level",)
         x = np.asarray(out["x"]).reshape(-1)
-        if not np.all(np.isfinite(x)):
-            ok = False
-        states = x[: self._n_s].reshape(n + 1, 6)
-        controls = x[self._n_s : self._n_s + 3 * n].reshape(n, 3)
-        max_slack = float(np.max(x[self._n_s + 3 * n :])) if n else 0.0
-        sol = MpcSolution(states, controls, ok, status, solve_s, max_slack)
+        sol = MpcSolution(x[b.idx_s].reshape(n + 1, 6), x[b.idx_u].reshape(n, 3), ok, status, solve_s,
+                          float(np.max(x[b.idx_e])) if n else 0.0, iterations, fallback)
         if ok:
             self._last = sol
-            self._lam_x = np.asarray(out["lam_x"]).reshape(-1)
-            self._lam_g = np.asarray(out["lam_g"]).reshape(-1)
+            if b.fatrop is None:
+                self._lam_x = np.asarray(out["lam_x"]).reshape(-1)
+                self._lam_g = np.asarray(out["lam_g"]).reshape(-1)
         return sol
 
     def shifted_previous(self, steps: int = 1) -> MpcSolution | None:
@@ -360,3 +434,14 @@ def world_to_body(state: np.ndarray) -> tuple[float, float, float]:
     th = float(state[2])
     c, s = math.cos(th), math.sin(th)
     return (float(c * state[3] + s * state[4]), float(-s * state[3] + c * state[4]), float(state[5]))
+
+
+def _run(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], str, bool, int]:
+    """One solver call: its outputs, return status, whether it gives a usable command (converged,
+    or IPOPT's acceptable level, and finite), and its iterations."""
+    out = solver(**args)
+    stats = solver.stats()
+    status = str(stats.get("return_status", "?"))
+    ok = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+    ok = ok and bool(np.all(np.isfinite(np.asarray(out["x"]))))
+    return out, status, ok, int(stats.get("iter_count", 0))
