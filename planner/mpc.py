@@ -65,8 +65,14 @@ class MpcParams:
     #: fatrop's tolerance: IPOPT's acceptable level here. At 1e-6 fatrop crawls on the dual
     #: infeasibility once it has the optimum (49–66 of 1,499 recorded OMNI problems ran into max_iter).
     fatrop_tol: float = 1e-4
-    #: fatrop's first barrier parameter: the shifted previous solution is close to the optimum
-    fatrop_mu_init: float = 1e-2
+    #: fatrop's first barrier parameter, and how far it pushes the start inside the bounds
+    #: (bound_push = bound_frac): the shifted previous solution is close to the optimum, so start
+    #: near the barrier's end and keep the start where it is. On the recorded bench problems
+    #: (``benchmarks/mpc_replay_bench.py``, C-AWS / OMNI / W/O Smooth, 571 / 1,016 / 838 solves)
+    #: iterations p50 11 / 8 / 11 → 5 / 4 / 6 and CPU p50 −35–45 % against 1e-2 with fatrop's
+    #: default push, no IPOPT fallback instead of 1 / 1 / 0.
+    fatrop_mu_init: float = 1e-4
+    fatrop_bound_push: float = 1e-8
     #: fatrop has no wall-time limit: this bounds a solve (~0.3 ms an iteration) before IPOPT takes over
     fatrop_max_iter: int = 100
     max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
@@ -318,6 +324,7 @@ class Mpc:
         p = self.params
         return {"print_time": False, "error_on_fail": False,
                 "fatrop": {"print_level": 0, "tol": p.fatrop_tol, "mu_init": p.fatrop_mu_init,
+                           "bound_push": p.fatrop_bound_push, "bound_frac": p.fatrop_bound_push,
                            "max_iter": p.fatrop_max_iter}}
 
     def solver_options(self) -> tuple[dict[str, Any], dict[str, Any]]:
