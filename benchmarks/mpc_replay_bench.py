@@ -123,8 +123,14 @@ def load(path: Path) -> dict[str, Any]:
     if vehicle.name != meta["vehicle"]:
         raise SystemExit(f"{path}: recorded with vehicle {meta['vehicle']!r}, this build follows "
                          f"{meta['method']} with {vehicle.name!r}: record again")
-    return {"arrays": arrays, "vehicle": vehicle, "params": mpc.MpcParams(**meta["params"]),
+    return {"arrays": arrays, "vehicle": vehicle, "params": _params(meta["params"]),
             "method": meta["method"], "trials": meta["trials"]}
+
+
+def _params(saved: dict[str, Any]) -> mpc.MpcParams:
+    """MpcParams from a recording's JSON (lists back to tuples; fields this build lacks dropped)."""
+    fields = {f.name for f in dataclasses.fields(mpc.MpcParams)}
+    return mpc.MpcParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
 
 
 def _variant_mpc(vehicle: Any, params: mpc.MpcParams, extra: dict[str, Any]) -> mpc.Mpc:
@@ -157,6 +163,8 @@ def _variant_mpc(vehicle: Any, params: mpc.MpcParams, extra: dict[str, Any]) -> 
 
 
 def _value(text: str) -> Any:
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
     for kind in (int, float):
         try:
             return kind(text)

@@ -43,6 +43,7 @@ import numpy as np
 from bridge.model.kinematics import contact_acceleration, limit_product, wheel_velocity
 from bridge.model.vehicle import Vehicle
 from planner.cache import MB, BoundedLru
+from planner.codegen import compile_functions
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +76,11 @@ class MpcParams:
     fatrop_bound_push: float = 1e-8
     #: fatrop has no wall-time limit: this bounds a solve (~0.3 ms an iteration) before IPOPT takes over
     fatrop_max_iter: int = 100
+    #: evaluate the NLP's functions as compiled C (:mod:`planner.codegen`, cached on disk) instead
+    #: of in CasADi's SX virtual machine, which took ~30 % of a fatrop solve (perf, replayed OMNI
+    #: problems); without a compiler the VM runs them
+    compile: bool = True
+    compile_flags: tuple[str, ...] = ("-O1",)
     max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
     max_iter: int = 200  #: IPOPT; bounded in time by max_wall_s anyway
     tol: float = 1e-6  #: IPOPT tol
@@ -235,14 +241,17 @@ class Mpc:
         lbx, ubx = self._variable_bounds(nx, *lay)
         nlp = {"x": x, "p": ca.vertcat(ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}
         cold_opts, warm_opts = self.solver_options()
-        fatrop = warm = None
+        structure = {"structure_detection": "manual", "N": n, "nx": [6] * (n + 1), "nu": [*nu, 0],
+                     "ng": [*ng, 0], "equality": equality}
+        specs = {"cold": ("follower_mpc_cold", "ipopt", cold_opts)}
         if p.solver == "fatrop":
-            structure = {"structure_detection": "manual", "N": n, "nx": [6] * (n + 1), "nu": [*nu, 0],
-                         "ng": [*ng, 0], "equality": equality}
-            fatrop = ca.nlpsol("follower_mpc_fatrop", "fatrop", nlp, {**self.fatrop_options(), **structure})
+            specs["fatrop"] = ("follower_mpc_fatrop", "fatrop", {**self.fatrop_options(), **structure})
         else:
-            warm = ca.nlpsol("follower_mpc", "ipopt", nlp, warm_opts)
-        cold = ca.nlpsol("follower_mpc_cold", "ipopt", nlp, cold_opts)
+            specs["warm"] = ("follower_mpc", "ipopt", warm_opts)
+        solvers = {k: ca.nlpsol(name, plugin, nlp, opts) for k, (name, plugin, opts) in specs.items()}
+        if p.compile:
+            solvers = _compiled(solvers, specs, nlp, p.compile_flags) or solvers
+        fatrop, warm, cold = solvers.get("fatrop"), solvers.get("warm"), solvers["cold"]
         arrays = [lbx, ubx, np.array(lbg), np.array(ubg), *lay]
         for a in arrays:
             a.setflags(write=False)
@@ -441,6 +450,44 @@ def world_to_body(state: np.ndarray) -> tuple[float, float, float]:
     th = float(state[2])
     c, s = math.cos(th), math.sin(th)
     return (float(c * state[3] + s * state[4]), float(-s * state[3] + c * state[4]), float(state[5]))
+
+
+def _compiled(solvers: dict[str, ca.Function], specs: dict[str, tuple[str, str, dict[str, Any]]],
+              nlp: dict[str, Any], flags: tuple[str, ...]) -> dict[str, ca.Function] | None:
+    """The same solvers on compiled copies of the functions CasADi derived for them (objective,
+    rows, gradients, Jacobian, Hessian: each solver's own ``get_function``), or None when nothing
+    could be compiled (then logged by :func:`planner.codegen.compile_functions`)."""
+    unique: dict[str, ca.Function] = {}
+    wanted: dict[str, dict[str, str]] = {}
+    for key, solver in solvers.items():
+        wanted[key] = {}
+        for name in solver.get_function():
+            fn = solver.get_function(name)
+            # functions shared by the instances (same structure) are compiled once
+            cname = f"caws_mpc_{name}_{key}" if name in ("nlp_grad_f", "nlp_hess_l") else f"caws_mpc_{name}"
+            if cname not in unique:
+                args = fn.sx_in()
+                unique[cname] = ca.Function(cname, args, fn.call(args), fn.name_in(), fn.name_out())
+            wanted[key][name] = cname
+    built = compile_functions(list(unique.values()), flags, name="caws_mpc", subdir="mpc",
+                              what="the follower MPC's NLP functions (else the CasADi VM runs them)")
+    if built is None:
+        return None
+    ext = dict(zip(unique, built[0], strict=True))
+    # the solvers call these under CasADi's names: MX wrappers around the compiled functions
+    w, pp = ca.MX.sym("x", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
+    mx_nlp = {"x": w, "p": pp, "f": ext["caws_mpc_nlp_f"](w, pp), "g": ext["caws_mpc_nlp_g"](w, pp)}
+    out = {}
+    for key, (name, plugin, opts) in specs.items():
+        cache = {}
+        for fname, cname in wanted[key].items():
+            if fname in ("nlp_f", "nlp_g"):
+                continue
+            e = ext[cname]
+            args = [ca.MX.sym(e.name_in(i), e.sparsity_in(i)) for i in range(e.n_in())]
+            cache[fname] = ca.Function(fname, args, e.call(args), e.name_in(), e.name_out())
+        out[key] = ca.nlpsol(name, plugin, mx_nlp, {**opts, "cache": cache})
+    return out
 
 
 def _run(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], str, bool, int]:

@@ -27,9 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,9 +38,10 @@ import casadi as ca
 import numpy as np
 
 from bridge.model.vehicle import Vehicle
-from bridge.shell import c_library, disk_cache
+from bridge.shell import disk_cache
 from planner import nlp_disk_cache
 from planner.cache import MB, BoundedLru, disk_saves, release_memory
+from planner.codegen import compile_functions
 from planner.ocp_stage import (
     NM,
     NS,
@@ -192,20 +191,10 @@ def _cache_dir() -> Path:
 
 
 def _compile(fns: list[ca.Function], flags: tuple[str, ...]) -> tuple[list[ca.Function], Path] | None:
-    """C code for the stage functions, compiled into a shared library cached on disk by the hash of
-    its source (:func:`bridge.shell.c_library.shared_library`: a changed model or vehicle never loads
-    a stale library). None if no compiler, or the compile failed (the CasADi VM runs them then)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        gen = ca.CodeGenerator("caws_stage.c", {"with_header": False})
-        for fn in fns:
-            gen.add(fn)
-        gen.generate(tmp + os.sep)
-        src = Path(tmp, "caws_stage.c").read_bytes()
-    out = c_library.shared_library("caws_stage", src, flags, subdir="ocp", salt=str(getattr(ca, "__version__", "")),
-                                   what="the NLP stage functions (else the CasADi VM runs them)")
-    if out is None:
-        return None
-    return [ca.external(fn.name(), str(out)) for fn in fns], out
+    """The stage functions compiled (:func:`planner.codegen.compile_functions`); None if no
+    compiler, or the compile failed (the CasADi VM runs them then)."""
+    return compile_functions(fns, flags, name="caws_stage", subdir="ocp",
+                             what="the NLP stage functions (else the CasADi VM runs them)")
 
 
 #: Sources whose text decides the stage functions (with the vehicle, model, flags and CasADi

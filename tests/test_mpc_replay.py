@@ -76,12 +76,13 @@ def test_a_malformed_variant_is_refused_with_the_expected_form(bench: ModuleType
 
 def test_an_unknown_variant_key_is_refused_naming_the_accepted_ones(bench: ModuleType,
                                                                     recording: dict[str, Any]) -> None:
-    with pytest.raises(SystemExit, match="horizn.*fatrop_tol"):
+    with pytest.raises(SystemExit, match=r"horizn.*fatrop_tol"):
         bench.replay(recording, [("base", {}), ("bad", {"horizn": 5})])
 
 
 def test_a_variant_value_keeps_its_type(bench: ModuleType) -> None:
-    assert bench.parse_variant("v:a=3,b=1e-4,c=adaptive") == ("v", {"a": 3, "b": 1e-4, "c": "adaptive"})
+    assert bench.parse_variant("v:a=3,b=1e-4,c=adaptive,d=False,e=true") == (
+        "v", {"a": 3, "b": 1e-4, "c": "adaptive", "d": False, "e": True})
 
 
 def test_ipopt_alone_solves_the_same_problem(bench: ModuleType, recording: dict[str, Any]) -> None:
@@ -91,3 +92,28 @@ def test_ipopt_alone_solves_the_same_problem(bench: ModuleType, recording: dict[
     lines, deviation, _ = bench.replay(recording, [("base", {}), ("ipopt", {"solver": "ipopt"})])
     assert "0 failed" in lines[1], lines[1]
     assert float(np.median(deviation[1])) < 1e-2 and float(deviation[1].max()) < 0.2, deviation[1]
+
+
+def test_the_compiled_mpc_gives_the_vm_s_solutions_bit_for_bit(bench: ModuleType, recording: dict[str, Any]) -> None:
+    """The NLP's functions as compiled C (the shipped MPC) and in CasADi's VM: the same IEEE
+    operations, so the same iterates and solutions."""
+    lines, _, from_first = bench.replay(recording, [("base", {}), ("vm", {"compile": False})])
+    assert np.all(from_first[1] == 0.0), lines[1]
+
+
+def test_without_a_compiler_the_mpc_runs_in_the_vm(recording: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    from bridge.shell import c_library
+    from planner import mpc
+
+    a = recording["arrays"]
+    monkeypatch.setattr(c_library, "compiler", lambda: None)
+    monkeypatch.setattr(mpc, "_BUILT", mpc.BoundedLru(4, 64 * mpc.MB, name="test MPC cache"))
+    with caplog.at_level("WARNING", logger="bridge.shell.c_library"):
+        m = mpc.Mpc(recording["vehicle"], recording["params"])
+    assert "no C compiler" in caplog.text
+    assert m._built.fatrop is not None and m._built.fatrop.get_function("nlp_hess_l").class_name() == "SXFunction"
+    wa = None if np.isnan(a["wa"][0]).all() else a["wa"][0]
+    sol = m.solve(a["s0"][0], a["ref"][0], wa)
+    assert sol.ok and not sol.fallback
+    assert np.array_equal(np.concatenate([sol.states.ravel(), sol.controls.ravel()]), a["solution"][0])
