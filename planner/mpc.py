@@ -252,10 +252,10 @@ class Mpc:
         if p.compile:
             solvers = _compiled(solvers, specs, nlp, p.compile_flags) or solvers
         fatrop, warm, cold = solvers.get("fatrop"), solvers.get("warm"), solvers["cold"]
-        arrays = [lbx, ubx, np.array(lbg), np.array(ubg), *lay]
-        for a in arrays:
+        lbg_a, ubg_a = np.array(lbg), np.array(ubg)
+        for a in (lbx, ubx, lbg_a, ubg_a, *lay):
             a.setflags(write=False)
-        return _Built(fatrop, cold, warm, *arrays, self.rate_rows)
+        return _Built(fatrop, cold, warm, lbx, ubx, lbg_a, ubg_a, *lay, rate_rows=self.rate_rows)
 
     def step(self, state: Any, acc: Any) -> Any:
         """The state one interval on under constant acceleration ``acc`` (the exact zero-order
@@ -484,8 +484,8 @@ def _compiled(solvers: dict[str, ca.Function], specs: dict[str, tuple[str, str, 
             if fname in ("nlp_f", "nlp_g"):
                 continue
             e = ext[cname]
-            args = [ca.MX.sym(e.name_in(i), e.sparsity_in(i)) for i in range(e.n_in())]
-            cache[fname] = ca.Function(fname, args, e.call(args), e.name_in(), e.name_out())
+            syms: list[ca.MX] = [ca.MX.sym(e.name_in(i), e.sparsity_in(i)) for i in range(e.n_in())]
+            cache[fname] = ca.Function(fname, syms, e.call(syms), e.name_in(), e.name_out())
         out[key] = ca.nlpsol(name, plugin, mx_nlp, {**opts, "cache": cache})
     return out
 
