@@ -550,7 +550,8 @@ def run(args: argparse.Namespace) -> int:
                 session.declare_subscriber(keys.trajectory, inputs.on_traj)]
         outputs = _Outputs(session.declare_publisher(keys.body_twist),
                            session.declare_publisher(keys.follower_status), period)
-        # every method's MPC now, not when its first trajectory arrives (~0.1 s of CasADi build)
+        # every method's MPC now, not when its first trajectory arrives (a CasADi build each, ~0.3 s;
+        # the first on a machine also compiles its functions, 5–9 s)
         for method in NAMES:
             core.mpc_for(method)
         token = declare_alive(session, keys, "follower")

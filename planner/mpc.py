@@ -81,7 +81,10 @@ class MpcParams:
     #: problems); without a compiler the VM runs them
     compile: bool = True
     compile_flags: tuple[str, ...] = ("-O1",)
-    max_wall_s: float = 0.08  #: IPOPT wall-time limit per solve (the deadline inside 100 ms)
+    #: s, the deadline of a solve inside the 100 ms period: IPOPT alone (``solver="ipopt"``) gets all
+    #: of it, IPOPT redoing a solve fatrop did not finish half (fatrop's 100 iterations take
+    #: ~30 ms), so the two together stay inside the period; the follower counts a solve over it late
+    max_wall_s: float = 0.08
     max_iter: int = 200  #: IPOPT; bounded in time by max_wall_s anyway
     tol: float = 1e-6  #: IPOPT tol
     acceptable_tol: float = 1e-4  #: IPOPT acceptable_tol (after acceptable_iter such iterations)
@@ -149,8 +152,9 @@ class _Built:
         return int(self.lbx.size)
 
 
-#: Built NLPs by (vehicle, params). Why: building one costs ~0.2 s (the SX rows, then the solver
-#: instances), and the lockstep bench starts a follower for every trial (400 per run); a follower
+#: Built NLPs by (vehicle, params). Why: building one costs ~0.2–0.4 s (the SX rows, the solver
+#: instances, loading the compiled functions; the first build of a shape on a machine also compiles
+#: them, 5–9 s), and the lockstep bench starts a follower for every trial (400 per run); a follower
 #: node builds one per process either way. Few shapes exist per process (methods × rate rows).
 _BUILT = BoundedLru(16, 64 * MB, name="MPC cache")
 
@@ -243,6 +247,8 @@ class Mpc:
         cold_opts, warm_opts = self.solver_options()
         structure = {"structure_detection": "manual", "N": n, "nx": [6] * (n + 1), "nu": [*nu, 0],
                      "ng": [*ng, 0], "equality": equality}
+        if p.solver == "fatrop":  # the fallback has half the deadline (MpcParams.max_wall_s)
+            cold_opts = {**cold_opts, "ipopt.max_wall_time": 0.5 * p.max_wall_s}
         specs = {"cold": ("follower_mpc_cold", "ipopt", cold_opts)}
         if p.solver == "fatrop":
             specs["fatrop"] = ("follower_mpc_fatrop", "fatrop", {**self.fatrop_options(), **structure})
@@ -394,6 +400,12 @@ class Mpc:
             the VCU holds at rest); None: the middle of each range.
         """
         b, n = self._built, self.n
+        s0, ref = np.asarray(s0, dtype=float), np.asarray(ref, dtype=float)
+        bad = [name for name, a in (("s0", s0), ("ref", ref), ("wheel_angles", wheel_angles))
+               if a is not None and not np.all(np.isfinite(a))]
+        if bad:  # fatrop would spin on them, and a non-finite s_0 bound is refused outright
+            log.warning("MPC input %s not finite: no solve this period", ", ".join(bad))
+            return MpcSolution(np.zeros((n + 1, 6)), np.zeros((n, 3)), False, f"non-finite {', '.join(bad)}", 0.0, 0.0)
         st, ctl = self.initial_guess(s0, ref)
         x0 = np.zeros(b.nx)
         x0[b.idx_s] = st
@@ -464,16 +476,27 @@ def _compiled(solvers: dict[str, ca.Function], specs: dict[str, tuple[str, str, 
         for name in solver.get_function():
             fn = solver.get_function(name)
             # functions shared by the instances (same structure) are compiled once
-            cname = f"caws_mpc_{name}_{key}" if name in ("nlp_grad_f", "nlp_hess_l") else f"caws_mpc_{name}"
+            plugin = specs[key][1]
+            cname = f"caws_mpc_{name}_{plugin}" if name in ("nlp_grad_f", "nlp_hess_l") else f"caws_mpc_{name}"
             if cname not in unique:
                 args = fn.sx_in()
                 unique[cname] = ca.Function(cname, args, fn.call(args), fn.name_in(), fn.name_out())
             wanted[key][name] = cname
-    built = compile_functions(list(unique.values()), flags, name="caws_mpc", subdir="mpc",
-                              what="the follower MPC's NLP functions (else the CasADi VM runs them)")
-    if built is None:
+    what = "the follower MPC's NLP functions (else the CasADi VM runs them)"
+    try:
+        built = compile_functions(list(unique.values()), flags, name="caws_mpc", subdir="mpc", what=what)
+        if built is None:
+            return None
+        return _on_compiled(dict(zip(unique, built[0], strict=True)), wanted, specs, nlp)
+    except RuntimeError as exc:  # a library that will not load (e.g. a noexec cache directory)
+        log.warning("using %s failed (%s): the CasADi VM runs them", what, str(exc).strip()[-300:])
         return None
-    ext = dict(zip(unique, built[0], strict=True))
+
+
+def _on_compiled(ext: dict[str, ca.Function], wanted: dict[str, dict[str, str]],
+                 specs: dict[str, tuple[str, str, dict[str, Any]]], nlp: dict[str, Any]) -> dict[str, ca.Function]:
+    """The solvers of ``specs`` on the compiled functions ``ext`` (``wanted``: per solver, CasADi's
+    name of each function and its compiled one)."""
     # the solvers call these under CasADi's names: MX wrappers around the compiled functions
     w, pp = ca.MX.sym("x", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
     mx_nlp = {"x": w, "p": pp, "f": ext["caws_mpc_nlp_f"](w, pp), "g": ext["caws_mpc_nlp_g"](w, pp)}
@@ -495,7 +518,9 @@ def _run(solver: ca.Function, args: dict[str, Any]) -> tuple[dict[str, Any], str
     or IPOPT's acceptable level, and finite), and its iterations."""
     out = solver(**args)
     stats = solver.stats()
-    status = str(stats.get("return_status", "?"))
+    status = stats.get("return_status", "?")
+    if not isinstance(status, str):  # fatrop's is a number: CasADi's name for it
+        status = str(stats.get("unified_return_status", status))
     ok = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
     ok = ok and bool(np.all(np.isfinite(np.asarray(out["x"]))))
     return out, status, ok, int(stats.get("iter_count", 0))

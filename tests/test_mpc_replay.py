@@ -117,3 +117,25 @@ def test_without_a_compiler_the_mpc_runs_in_the_vm(recording: dict[str, Any], mo
     sol = m.solve(a["s0"][0], a["ref"][0], wa)
     assert sol.ok and not sol.fallback
     assert np.array_equal(np.concatenate([sol.states.ravel(), sol.controls.ravel()]), a["solution"][0])
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+@pytest.mark.parametrize("bad", ["s0", "ref", "wheel_angles"])
+def test_a_non_finite_input_fails_the_solve_without_a_hang_or_an_exception(
+        recording: dict[str, Any], solver: str, bad: str) -> None:
+    """fatrop spins forever on a NaN in its parameters and a NaN bound of s_0 is refused with an
+    exception: the MPC refuses such an input itself, and the next good input solves as before."""
+    import dataclasses
+
+    from planner import mpc
+
+    a = recording["arrays"]
+    m = mpc.Mpc(recording["vehicle"], dataclasses.replace(recording["params"], solver=solver))
+    inputs = {"s0": a["s0"][0].copy(), "ref": a["ref"][0].copy(),
+              "wheel_angles": np.zeros(recording["vehicle"].n_wheels)}
+    inputs[bad].flat[1] = np.nan if bad != "ref" else np.inf
+    sol = m.solve(inputs["s0"], inputs["ref"], inputs["wheel_angles"])
+    assert not sol.ok and bad in sol.status and sol.iterations == 0
+    assert sol.states.shape == (m.n + 1, 6) and sol.controls.shape == (m.n, 3)
+    good = m.solve(a["s0"][0], a["ref"][0], None if np.isnan(a["wa"][0]).all() else a["wa"][0])
+    assert good.ok
