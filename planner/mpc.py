@@ -70,7 +70,7 @@ class MpcParams:
     #: (bound_push = bound_frac): the shifted previous solution is close to the optimum, so start
     #: near the barrier's end and keep the start where it is. On the recorded bench problems
     #: (``benchmarks/mpc_replay_bench.py``, C-AWS / OMNI / W/O Smooth, 571 / 1,016 / 838 solves)
-    #: iterations p50 11 / 8 / 11 → 5 / 4 / 6 and CPU p50 −35–45 % against 1e-2 with fatrop's
+    #: iterations p50 11 / 8 / 11 → 5 / 4 / 6 and CPU p50 −45 / −22 / −37 % against 1e-2 with fatrop's
     #: default push, no IPOPT fallback instead of 1 / 1 / 0.
     fatrop_mu_init: float = 1e-4
     fatrop_bound_push: float = 1e-8
