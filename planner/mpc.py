@@ -205,6 +205,10 @@ class Mpc:
         ng: list[int] = []
         nu: list[int] = []
         parts: list[Any] = []
+        idx_s: list[np.ndarray] = []  # where each block of x sits, filled as it is appended
+        idx_u: list[np.ndarray] = []
+        idx_e: list[np.ndarray] = []
+        off = 0  # the length of x so far
         cost: Any = 0
         self.rate_rows = 0  # counted by _wheel_rows
         for k in range(n):
@@ -223,37 +227,30 @@ class Mpc:
             ubg += rows.ub
             equality += [lo == hi for lo, hi in zip(rows.lb, rows.ub, strict=True)]
             ng.append(len(rows.lb))
-            parts += [S[k], U[k]] + [E[kk] for kk in knots]
             nu.append(3 + 4 * len(knots))
-        parts.append(S[n])
-        cost = self._add_tracking_cost(cost, ca.horzcat(*S), ref)
-        # the layout: offsets of each stage's blocks in x
-        idx_s, idx_u, idx_e = [], [], []
-        off = 0
-        for k in range(n):
+            parts += [S[k], U[k]] + [E[kk] for kk in knots]
             idx_s.append(off + np.arange(6))
             idx_u.append(off + 6 + np.arange(3))
             off += 9
-            for _ in range(nu[k] // 4):  # (3 + 4·slack blocks) // 4 = slack blocks
+            for _ in knots:
                 idx_e.append(off + np.arange(4))
                 off += 4
         idx_s.append(off + np.arange(6))
+        parts.append(S[n])
+        cost = self._add_tracking_cost(cost, ca.horzcat(*S), ref)
         x = ca.vertcat(*parts)
         nx = int(x.shape[0])
-        assert off + 6 == nx
         lay = (np.array(idx_s), np.array(idx_u), np.concatenate(idx_e))
         lbx, ubx = self._variable_bounds(nx, *lay)
         nlp = {"x": x, "p": ca.vertcat(ca.vec(ref), ca.vec(line)), "f": cost, "g": ca.vertcat(*g)}
         cold_opts, warm_opts = self.solver_options()
         structure = {"structure_detection": "manual", "N": n, "nx": [6] * (n + 1), "nu": [*nu, 0],
                      "ng": [*ng, 0], "equality": equality}
-        if p.solver == "fatrop":  # the fallback has half the deadline (MpcParams.max_wall_s)
-            cold_opts = {**cold_opts, "ipopt.max_wall_time": 0.5 * p.max_wall_s}
-        specs = {"cold": ("follower_mpc_cold", "ipopt", cold_opts)}
-        if p.solver == "fatrop":
-            specs["fatrop"] = ("follower_mpc_fatrop", "fatrop", {**self.fatrop_options(), **structure})
+        if p.solver == "fatrop":  # IPOPT, the fallback, has half the deadline (MpcParams.max_wall_s)
+            specs = {"cold": ("follower_mpc_cold", "ipopt", {**cold_opts, "ipopt.max_wall_time": 0.5 * p.max_wall_s}),
+                     "fatrop": ("follower_mpc_fatrop", "fatrop", {**self.fatrop_options(), **structure})}
         else:
-            specs["warm"] = ("follower_mpc", "ipopt", warm_opts)
+            specs = {"cold": ("follower_mpc_cold", "ipopt", cold_opts), "warm": ("follower_mpc", "ipopt", warm_opts)}
         solvers = {k: ca.nlpsol(name, plugin, nlp, opts) for k, (name, plugin, opts) in specs.items()}
         if p.compile:
             solvers = _compiled(solvers, specs, nlp, p.compile_flags) or solvers
